@@ -1,0 +1,95 @@
+"""`ndst-app bench`: speed figures for the simulator, the renderer and the networks.
+
+Figures, not pass/fail: speed targets are checked by reading these, never by timed tests.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+
+from ndst_app.config import WorldConfig
+from ndst_app.types import Control
+
+
+def _time_us(fn: Callable[[], object], n: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def bench_physics(n: int = 20000) -> dict[str, float]:
+    from ndst_app.config import VehicleConfig
+    from ndst_app.sim import vehicle
+
+    cfg = VehicleConfig()
+    state = vehicle.initial_state(0.0, 0.0, 0.0, 20.0)
+    u = Control(0.1, 0.3, 0.0)
+
+    def one() -> None:
+        nonlocal state
+        state = vehicle.step(cfg, state, u, 0.005)
+
+    return {"physics_step_us": _time_us(one, n)}
+
+
+def bench_recording(track_name: str, seconds: float) -> dict[str, float]:
+    """The `record` loop: physics, 320x160 render, scripted driver, JPEG + CSV writes."""
+    from ndst_app.data.session import SessionWriter
+    from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
+    from ndst_app.recording import StopRule, run_drive
+    from ndst_app.sim.track import load_track
+    from ndst_app.sim.world import World
+
+    track = load_track(track_name)
+    config = WorldConfig()
+    with World(track, config) as world, tempfile.TemporaryDirectory() as tmp:
+        driver = ScriptedDriver(track, PRESETS["standard"], config.vehicle, config.dt_s)
+        writer = SessionWriter(tmp, "bench", track.name, "scripted", config.control_hz)
+        t0 = time.perf_counter()
+        summary = run_drive(world, driver, StopRule(duration_s=seconds), writer)
+        wall = time.perf_counter() - t0
+    steps_per_s = summary.frames / wall
+    return {
+        "record_steps_per_s": steps_per_s,
+        "record_realtime_factor": steps_per_s / config.control_hz,
+        "record_ms_per_step": 1000.0 / steps_per_s,
+    }
+
+
+def bench_render_sizes(track_name: str, frames: int) -> dict[str, float]:
+    from ndst_app.nn.preprocess import InputConfig
+    from ndst_app.sim.render import Renderer
+    from ndst_app.sim.track import load_track
+
+    track = load_track(track_name)
+    net = InputConfig()
+    out: dict[str, float] = {}
+    with Renderer(track) as r:
+        for w, h in ((320, 160), (net.width_px, net.height_px)):
+            times = []
+            for i in range(frames):
+                x, y, yaw = (float(v) for v in track.pose_at(5.0 * i, track.lane_offset_m))
+                t0 = time.perf_counter()
+                r.render(x, y, yaw, w, h)
+                times.append((time.perf_counter() - t0) * 1000)
+            out[f"render_{w}x{h}_ms_median"] = statistics.median(times)
+    return out
+
+
+def run_bench(track_name: str = "circuit-train", quick: bool = False) -> dict[str, float]:
+    """All figures, one process, one thread for torch (like the app's driving loop)."""
+    results: dict[str, float | str] = {"track": track_name}
+    results |= bench_physics(5000 if quick else 20000)
+    results |= bench_render_sizes(track_name, 50 if quick else 200)
+    results |= bench_recording(track_name, 10.0 if quick else 30.0)
+    try:
+        from ndst_app.nn.bench import bench_nn
+    except ImportError:  # torch missing: the simulator figures still stand
+        return results
+    results |= bench_nn(quick=quick)
+    return results

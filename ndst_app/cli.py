@@ -1,0 +1,280 @@
+"""`ndst-app` and its subcommands. One subcommand per step of the workflow.
+
+Errors a user can cause (a bad name, a missing file, a bad option) end in one clear line on
+stderr and exit code 2; nothing here prints a traceback for them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from ndst_app import __version__
+
+
+class UserError(Exception):
+    """A problem with the user's input, reported as one line."""
+
+
+def _positive(kind: type):
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return v
+
+    return parse
+
+
+def _dirs(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--sessions-dir", type=Path, default=Path("sessions"), help="recordings (./sessions)"
+    )
+    p.add_argument("--models-dir", type=Path, default=Path("models"), help="models (./models)")
+
+
+# -- record -----------------------------------------------------------------------------------
+def cmd_record(args: argparse.Namespace) -> int:
+    from ndst_app.config import WorldConfig
+    from ndst_app.data.names import validate_driver_name
+    from ndst_app.data.session import SessionWriter
+    from ndst_app.drivers.noise import CorrelatedNoise
+    from ndst_app.drivers.scripted import ScriptedDriver, parse_style
+    from ndst_app.progress import ProgressBar
+    from ndst_app.recording import StopRule, describe_world, run_drive
+    from ndst_app.sim.targets import parse_target_profile
+    from ndst_app.sim.track import load_track
+    from ndst_app.sim.world import World
+
+    driver_name = validate_driver_name(args.driver)
+    track = load_track(args.track)
+    style = parse_style(args.autodrive)
+    profile = parse_target_profile(args.target_profile, track, args.target_speed)
+    if args.laps is not None and not track.closed:
+        raise UserError(f"track '{track.name}' is open: use --duration or --distance, not --laps")
+    stop = StopRule(duration_s=args.duration, laps=args.laps, distance_m=args.distance)
+    config = WorldConfig()
+    with World(track, config, profiles=[profile]) as world:
+        world.reset(0, station_m=args.start_station, speed_mps=args.start_speed)
+        driver = ScriptedDriver(track, style, config.vehicle, config.dt_s, seed=args.seed)
+        dart = None
+        if args.dart > 0:
+            dart = CorrelatedNoise(args.dart, 1.0, config.dt_s, seed=args.seed + 7)
+        extra = {
+            "autodrive": args.autodrive,
+            "driver_model": driver.describe(),
+            "seed": args.seed,
+            "target_profile": args.target_profile
+            or (f"constant:{args.target_speed}" if args.target_speed is not None else "track"),
+            "dart_sigma": args.dart,
+            "start_station_m": args.start_station,
+            "start_speed_mps": args.start_speed,
+        }
+        writer = SessionWriter(
+            args.sessions_dir,
+            driver_name,
+            str(args.track),
+            "scripted",
+            config.control_hz,
+            extra=extra,
+            **describe_world(world),
+        )
+        bar = ProgressBar(1.0 * 100, label=f"record {driver_name}", unit="%")
+        with writer:
+            summary = run_drive(
+                world,
+                driver,
+                stop,
+                writer,
+                steering_noise=dart,
+                progress=lambda f, obs: bar.update(f * 100, f"{obs.speed_mps:4.1f} m/s"),
+            )
+        bar.close(f"{summary.frames} frames, {summary.distance_m:.0f} m")
+    if summary.off_road_events:
+        print(f"warning: left the road {summary.off_road_events} time(s)", file=sys.stderr)
+    print(summary.path)
+    return 0
+
+
+# -- listings ---------------------------------------------------------------------------------
+def cmd_sessions(args: argparse.Namespace) -> int:
+    from ndst_app.data.session import list_sessions
+
+    rows = []
+    for s in list_sessions(args.sessions_dir, args.driver):
+        m = s.meta
+        rows.append(
+            {
+                "driver": m.driver,
+                "session": m.session_id,
+                "track": m.track,
+                "source": m.source,
+                "duration_s": round(m.duration_s, 1),
+                "frames": m.frame_count,
+                "complete": m.complete,
+                "path": str(s.path),
+            }
+        )
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    if not rows:
+        print(f"no sessions in {args.sessions_dir}")
+        return 0
+    print(f"{'driver':<16} {'session':<22} {'track':<14} {'source':<9} {'dur_s':>7} "
+          f"{'frames':>7} complete")
+    for r in rows:
+        print(
+            f"{r['driver']:<16} {r['session']:<22} {r['track'][:14]:<14} {r['source']:<9} "
+            f"{r['duration_s']:>7.1f} {r['frames']:>7} {'yes' if r['complete'] else 'NO'}"
+        )
+    return 0
+
+
+def cmd_tracks(args: argparse.Namespace) -> int:
+    from ndst_app.sim.track import bundled_track_names, load_track
+
+    rows = [load_track(n).summary() for n in bundled_track_names()]
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(f"{'name':<15} {'length_m':>9} {'closed':>6} {'curves':>6} {'min_radius_m':>12}")
+    for r in rows:
+        radius = "-" if r["min_radius_m"] is None else f"{r['min_radius_m']:.0f}"
+        print(
+            f"{r['name']:<15} {r['length_m']:>9.0f} {str(r['closed']).lower():>6} "
+            f"{r['curves']:>6} {radius:>12}"
+        )
+    return 0
+
+
+# -- bench ------------------------------------------------------------------------------------
+def cmd_bench(args: argparse.Namespace) -> int:
+    from ndst_app.bench import run_bench
+
+    results = run_bench(args.track, quick=args.quick)
+    if args.json:
+        print(json.dumps(results, indent=1))
+    else:
+        for key, value in results.items():
+            print(f"{key:<40} {value:>10.3f}" if isinstance(value, float) else f"{key:<40} {value}")
+    return 0
+
+
+# -- serve ------------------------------------------------------------------------------------
+def cmd_serve(args: argparse.Namespace) -> int:
+    try:
+        from ndst_app.app.server import serve
+    except ImportError:
+        print(
+            "The browser GUI is not built yet. Meanwhile: `ndst-app record --help` records a "
+            "scripted session, `ndst-app tracks` lists the tracks.",
+            file=sys.stderr,
+        )
+        return 0
+    return serve(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ndst-app",
+        description="Neural Driving Style Transfer: record your driving, personalize a "
+        "vision-based driving model, watch it drive like you. Without a subcommand: serve.",
+    )
+    parser.add_argument("--version", action="version", version=f"ndst-app {__version__}")
+    sub = parser.add_subparsers(dest="command")
+
+    p = sub.add_parser("serve", help="the browser GUI (the default command)")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
+    p.add_argument("--port", type=int, default=8080, help="port (8080)")
+    p.add_argument("--no-browser", action="store_true", help="do not open a browser")
+    _dirs(p)
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser(
+        "record",
+        help="drive headless with a scripted driver and record a session",
+        description="Drive a scripted driver headless (faster than real time) and record a "
+        "session. Prints the session folder as the last line.",
+    )
+    p.add_argument("--driver", required=True, help="driver name (letters, digits, _ . -)")
+    p.add_argument("--track", required=True, help="bundled track name or path to a track file")
+    p.add_argument(
+        "--autodrive",
+        required=True,
+        metavar="SPEC",
+        help="PRESET or PRESET:key=value,... with PRESET standard|style-a|style-b and keys "
+        "accel, decel, jerk, curve_ay, noise, ... e.g. style-b:accel=1.4,decel=2.5",
+    )
+    limit = p.add_mutually_exclusive_group(required=True)
+    limit.add_argument("--duration", type=_positive(float), metavar="S", help="seconds to drive")
+    limit.add_argument("--laps", type=_positive(int), metavar="N", help="laps of a closed track")
+    limit.add_argument("--distance", type=_positive(float), metavar="M", help="metres to drive")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument(
+        "--target-speed", type=float, metavar="V", help="constant target speed, m/s "
+        "(default: the track's speed zones, else 20)"
+    )
+    target.add_argument(
+        "--target-profile",
+        metavar="random[:SEED]",
+        help="targets of 12-30 m/s varying in 200-450 m zones, with stops and launches",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the driver's noise (0)")
+    p.add_argument(
+        "--dart", type=float, default=0.0, metavar="SIGMA",
+        help="DART: correlated steering disturbance (fraction of full lock, e.g. 0.05); the "
+        "recorded label stays the clean command",
+    )
+    p.add_argument("--start-station", type=float, default=0.0, metavar="M", help="start station")
+    p.add_argument("--start-speed", type=float, default=0.0, metavar="V", help="start speed, m/s")
+    _dirs(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("sessions", help="list recorded sessions")
+    p.add_argument("--driver", help="only this driver's sessions")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    _dirs(p)
+    p.set_defaults(func=cmd_sessions)
+
+    p = sub.add_parser("tracks", help="list the bundled tracks")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_tracks)
+
+    p = sub.add_parser(
+        "bench", help="speed figures: physics, render, control steps per second (no pass/fail)"
+    )
+    p.add_argument("--track", default="circuit-train", help="track to bench on")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        args = parser.parse_args(["serve", *(argv or sys.argv[1:])])
+    from ndst_app.data.names import InvalidNameError
+    from ndst_app.data.session import SessionError
+    from ndst_app.sim.track import TrackError
+
+    try:
+        return args.func(args)
+    except (UserError, InvalidNameError, SessionError, TrackError, ValueError) as e:
+        print(f"ndst-app {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ndst-app {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

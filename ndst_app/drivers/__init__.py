@@ -1,0 +1,1 @@
+"""Drivers turn observations into controls: scripted experts, humans, neural policies."""

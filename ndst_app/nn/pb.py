@@ -1,0 +1,109 @@
+"""The Personalized Block, and the BDM + PB pair as one driving policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ndst_app.nn.bdm import BDM
+from ndst_app.nn.preprocess import ActionScale, crop_resize, to_tensor
+
+
+class PB(nn.Module):
+    """The paper's four inputs -> (N, 3) scaled personalised actions.
+
+    BDM action (3, scaled) -> Dense 100; road features -> Dense 500; current speed (raw m/s)
+    -> Dense 100; goal speed - current speed (m/s) -> Dense 100; concat 800 -> Dense 200
+    -> Dropout 0.2 -> Dense 100 -> Dense 3 (linear); ReLU on every hidden layer. Speeds are
+    fed raw, as the authors did; nothing else (no history, no curvature) is added.
+    """
+
+    def __init__(self, road_features_size: int, dropout: float = 0.2) -> None:
+        super().__init__()
+        self.road_features_size = int(road_features_size)
+        self.fc_action = nn.Linear(3, 100)
+        self.fc_road = nn.Linear(self.road_features_size, 500)
+        self.fc_speed = nn.Linear(1, 100)
+        self.fc_speed_error = nn.Linear(1, 100)
+        self.fc1 = nn.Linear(800, 200)
+        self.dropout = nn.Dropout(dropout)
+        self.fc2 = nn.Linear(200, 100)
+        self.head = nn.Linear(100, 3)
+
+    def forward(
+        self,
+        bdm_action: torch.Tensor,
+        road_features: torch.Tensor,
+        speed: torch.Tensor,
+        speed_error: torch.Tensor,
+    ) -> torch.Tensor:
+        dtype = self.fc_road.weight.dtype
+        z = torch.cat(
+            [
+                F.relu(self.fc_action(bdm_action.to(dtype))),
+                F.relu(self.fc_road(road_features.to(dtype))),
+                F.relu(self.fc_speed(speed.reshape(-1, 1).to(dtype))),
+                F.relu(self.fc_speed_error(speed_error.reshape(-1, 1).to(dtype))),
+            ],
+            dim=1,
+        )
+        z = self.dropout(F.relu(self.fc1(z)))
+        z = F.relu(self.fc2(z))
+        return self.head(z)
+
+
+class NDST(nn.Module):
+    """A frozen BDM with an optional PB on top: the policy the neural driver runs.
+
+    The BDM's parameters have requires_grad off and it stays in eval mode even when the pair
+    is put in train mode, so nothing done through this module can change it.
+    """
+
+    def __init__(
+        self,
+        bdm: BDM,
+        pb: PB | None,
+        bdm_scale: ActionScale,
+        pb_scale: ActionScale | None = None,
+    ) -> None:
+        super().__init__()
+        if pb is not None and pb.road_features_size != bdm.road_features_size:
+            raise ValueError(
+                f"NDST: PB expects {pb.road_features_size} road features, "
+                f"the BDM gives {bdm.road_features_size}"
+            )
+        self.bdm = bdm.requires_grad_(False).eval()
+        self.pb = pb.eval() if pb is not None else None
+        self.bdm_scale = bdm_scale
+        self.pb_scale = pb_scale or bdm_scale
+
+    def train(self, mode: bool = True) -> NDST:
+        super().train(mode)
+        self.bdm.eval()
+        return self
+
+    def forward(
+        self, image: torch.Tensor, speed: torch.Tensor, target_speed: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """-> (BDM scaled actions, PB scaled actions or None without a PB)."""
+        bdm_action, road = self.bdm.forward_with_features(image, speed)
+        if self.pb is None:
+            return bdm_action, None
+        speed = speed.reshape(-1)
+        return bdm_action, self.pb(bdm_action, road, speed, target_speed.reshape(-1) - speed)
+
+    def predict_frame(
+        self, image_rgb: np.ndarray, speed_mps: float, target_speed_mps: float
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """One camera frame (source-size uint8 RGB) -> raw (steering, throttle, brake) arrays
+        from the BDM and the PB (None without a PB), unscaled but not clipped."""
+        x = to_tensor(crop_resize(image_rgb, self.bdm.input_cfg))
+        speed = torch.tensor([speed_mps], dtype=torch.float32)
+        target = torch.tensor([target_speed_mps], dtype=torch.float32)
+        with torch.inference_mode():
+            bdm_action, pb_action = self(x, speed, target)
+        bdm_raw = self.bdm_scale.unscale(bdm_action[0].numpy())
+        pb_raw = None if pb_action is None else self.pb_scale.unscale(pb_action[0].numpy())
+        return bdm_raw, pb_raw

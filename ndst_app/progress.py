@@ -1,0 +1,46 @@
+"""A minimal terminal progress bar (stderr), so long CLI jobs show where they are."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+
+class ProgressBar:
+    """`bar.update(done)`; redraws at most 5 times a second; `close()` ends the line."""
+
+    def __init__(
+        self, total: float, label: str = "", unit: str = "", stream: TextIO | None = None
+    ) -> None:
+        self.total = max(float(total), 1e-9)
+        self.label = label
+        self.unit = unit
+        self.stream = stream or sys.stderr
+        self._start = time.monotonic()
+        self._last_draw = 0.0
+        self.done = 0.0
+
+    def update(self, done: float, note: str = "") -> None:
+        self.done = done
+        now = time.monotonic()
+        if now - self._last_draw >= 0.2 or done >= self.total:
+            self._last_draw = now
+            self._draw(note)
+
+    def _draw(self, note: str) -> None:
+        frac = min(1.0, self.done / self.total)
+        elapsed = time.monotonic() - self._start
+        eta = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
+        bar = "#" * int(frac * 30)
+        text = (
+            f"\r{self.label} [{bar:<30}] {frac * 100:5.1f}% "
+            f"{self.done:.0f}/{self.total:.0f}{self.unit} {elapsed:5.0f}s eta {eta:4.0f}s {note}"
+        )
+        self.stream.write(text[:160].ljust(100))
+        self.stream.flush()
+
+    def close(self, note: str = "") -> None:
+        self._draw(note)
+        self.stream.write("\n")
+        self.stream.flush()

@@ -1,0 +1,128 @@
+"""Headless drives: a driver in a world, every control step written to a session.
+
+Used by `ndst-app record` (scripted drivers) and `ndst-app drive` (policies). The session is
+written as it goes, so an interrupted drive leaves a readable, incomplete session.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from ndst_app.data.session import SessionWriter
+from ndst_app.drivers.base import Driver
+from ndst_app.drivers.noise import CorrelatedNoise
+from ndst_app.sim.world import World
+from ndst_app.types import Control, Observation
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """When a drive ends: the first limit reached (an open track also ends at its end)."""
+
+    duration_s: float | None = None  # simulated time
+    laps: int | None = None  # completed laps of a closed track
+    distance_m: float | None = None  # distance along the track
+
+    def __post_init__(self) -> None:
+        if self.duration_s is None and self.laps is None and self.distance_m is None:
+            raise ValueError("a drive needs a limit: duration, laps or distance")
+
+    def done(self, world: World, obs: Observation) -> bool:
+        return (
+            (self.duration_s is not None and obs.t_s >= self.duration_s)
+            or (self.laps is not None and obs.lap >= self.laps)
+            or (self.distance_m is not None and obs.progress_m >= self.distance_m)
+            or world.at_end()
+        )
+
+    def fraction(self, world: World, obs: Observation) -> float:
+        parts = []
+        if self.duration_s is not None:
+            parts.append(obs.t_s / self.duration_s)
+        if self.laps is not None:
+            parts.append(obs.progress_m / (self.laps * world.track.length_m))
+        if self.distance_m is not None:
+            parts.append(obs.progress_m / self.distance_m)
+        if not world.track.closed:
+            parts.append(obs.station_m / world.track.length_m)
+        return max(0.0, min(1.0, max(parts)))
+
+
+def telemetry_row(obs: Observation, label: Control, extra: Mapping[str, float] | None = None):
+    """The session row for one step: the observation before acting and the driver's label."""
+    row = {
+        "t_s": obs.t_s,
+        "steering": label.steering,
+        "throttle": label.throttle,
+        "brake": label.brake,
+        "speed_mps": obs.speed_mps,
+        "vx_mps": obs.vx_mps,
+        "vy_mps": obs.vy_mps,
+        "ax_mps2": obs.ax_mps2,
+        "ay_mps2": obs.ay_mps2,
+        "yaw_rate_rps": obs.yaw_rate_rps,
+        "x_m": obs.x_m,
+        "y_m": obs.y_m,
+        "yaw_rad": obs.yaw_rad,
+        "station_m": obs.station_m,
+        "lateral_offset_m": obs.lateral_offset_m,
+        "target_speed_mps": obs.target_speed_mps,
+    }
+    if extra:
+        row.update(extra)
+    return row
+
+
+@dataclass
+class DriveSummary:
+    """What a finished headless drive reports."""
+
+    path: Path | None  # the session folder, if recorded
+    frames: int  # control steps driven
+    duration_s: float  # simulated time
+    distance_m: float  # distance along the track
+    laps: int  # completed laps
+    off_road_events: int  # times the car went from on-road to off-road
+
+
+def run_drive(
+    world: World,
+    driver: Driver,
+    stop: StopRule,
+    writer: SessionWriter | None = None,
+    steering_noise: CorrelatedNoise | None = None,
+    info: Callable[[], Mapping[str, float]] | None = None,
+    progress: Callable[[float, Observation], None] | None = None,
+) -> DriveSummary:
+    """Drive car 0 until `stop` says so, recording each step through `writer`.
+
+    `steering_noise` disturbs the applied steering only: the recorded label stays the clean
+    driver command (DART), and the same hook injects noise into a policy under test.
+    `info` supplies extra columns (a policy's BDM and PB outputs) after each `act`.
+    """
+    driver.reset()
+    obs = world.observe(0)
+    off_road_events = 0
+    was_off = obs.off_road
+    while not stop.done(world, obs):
+        label = driver.act(obs)
+        if writer is not None:
+            writer.append(telemetry_row(obs, label, info() if info else None), obs.image)
+        applied = label
+        if steering_noise is not None:
+            applied = Control(label.steering + steering_noise.sample(), label.throttle, label.brake)
+        obs = world.step([applied])[0]
+        if obs.off_road and not was_off:
+            off_road_events += 1
+        was_off = obs.off_road
+        if progress is not None:
+            progress(stop.fraction(world, obs), obs)
+    path = writer.close(complete=True) if writer is not None else None
+    return DriveSummary(path, obs.frame, obs.t_s, obs.progress_m, obs.lap, off_road_events)
+
+
+def describe_world(world: World) -> dict:
+    """Camera and vehicle settings for a session's meta.json."""
+    return {"camera": asdict(world.config.camera), "vehicle": asdict(world.config.vehicle)}

@@ -1,0 +1,118 @@
+"""Target-speed profiles: what the set-speed knob says at each moment.
+
+The target speed is an input of the Personalized Block, so a profile may depend on anything
+the car can know (station, time, its own speed), never on hidden randomness at query time:
+random profiles draw from their own seeded generator as the car advances.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ndst_app.sim.track import Track
+
+DEFAULT_TARGET_MPS = 20.0
+
+
+class TargetProfile(Protocol):
+    def reset(self) -> None: ...
+
+    def target(self, progress_m: float, station_m: float, t_s: float, speed_mps: float) -> float:
+        """Target speed (m/s) for a car `progress_m` along the track since its reset."""
+        ...
+
+
+@dataclass
+class ConstantTarget:
+    """One set speed everywhere."""
+
+    speed_mps: float = DEFAULT_TARGET_MPS  # the set speed
+
+    def reset(self) -> None:
+        pass
+
+    def target(self, progress_m: float, station_m: float, t_s: float, speed_mps: float) -> float:
+        return self.speed_mps
+
+
+@dataclass
+class TrackZones:
+    """The track's speed zones, `default_mps` where it has none."""
+
+    track: Track  # whose zones apply
+    default_mps: float = DEFAULT_TARGET_MPS  # before the first zone, or without zones
+
+    def reset(self) -> None:
+        pass
+
+    def target(self, progress_m: float, station_m: float, t_s: float, speed_mps: float) -> float:
+        return float(self.track.target_speed_at(station_m, self.default_mps))
+
+
+@dataclass
+class RandomZones:
+    """Targets varying in zones of random length, with occasional stops and launches.
+
+    Coverage is what a Personalized Block needs to learn a style: cruising near the top
+    speed, launches from standstill, slowing and speeding up at many speeds. A stop holds a
+    zero target until the car has stood still for `stop_hold_s`, then a new zone begins.
+    """
+
+    seed: int = 0  # generator seed: the same seed gives the same sequence of zones
+    min_mps: float = 12.0  # lowest non-zero target
+    max_mps: float = 30.0  # highest target
+    zone_min_m: float = 200.0  # shortest zone
+    zone_max_m: float = 450.0  # longest zone
+    stop_probability: float = 0.12  # chance that a zone is a stop instead of a speed
+    stop_hold_s: float = 3.0  # standstill time before the car moves off again
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+        self._zone_end_m = 0.0
+        self._speed = 0.0
+        self._stopped_since_s: float | None = None
+        self._stopping = False
+
+    def _next_zone(self, progress_m: float) -> None:
+        if self._speed > 0 and self._rng.random() < self.stop_probability:
+            self._stopping, self._speed = True, 0.0
+            self._stopped_since_s = None
+            return
+        self._stopping = False
+        self._speed = float(self._rng.uniform(self.min_mps, self.max_mps))
+        self._zone_end_m = progress_m + float(self._rng.uniform(self.zone_min_m, self.zone_max_m))
+
+    def target(self, progress_m: float, station_m: float, t_s: float, speed_mps: float) -> float:
+        if self._stopping:
+            if speed_mps < 0.1:
+                if self._stopped_since_s is None:
+                    self._stopped_since_s = t_s
+                elif t_s - self._stopped_since_s >= self.stop_hold_s:
+                    self._next_zone(progress_m)
+        elif progress_m >= self._zone_end_m:
+            self._next_zone(progress_m)
+        return self._speed
+
+
+def parse_target_profile(spec: str | None, track: Track, target_speed_mps: float | None):
+    """`--target-speed V` / `--target-profile random[:seed]` / the track's zones / 20 m/s."""
+    if spec:
+        kind, _, arg = spec.partition(":")
+        if kind != "random":
+            raise ValueError(f"unknown target profile '{spec}' (expected random or random:SEED)")
+        try:
+            seed = int(arg) if arg else 0
+        except ValueError:
+            raise ValueError(f"target profile seed must be an integer, got '{arg}'") from None
+        return RandomZones(seed=seed)
+    if target_speed_mps is not None:
+        if not 0 <= target_speed_mps <= 60:
+            raise ValueError(f"target speed must be within 0-60 m/s, got {target_speed_mps}")
+        return ConstantTarget(target_speed_mps)
+    return TrackZones(track)
