@@ -48,7 +48,8 @@ def test_styles_slow_to_15_mps_for_the_papers_curves_and_reaccelerate():
     speeds = np.array([o.speed_mps for o in in_curve])
     assert speeds.mean() == pytest.approx(15.0, abs=0.7)
     # 15^2 / 550 = 0.41; the step in curvature at the curve entry adds a short transient.
-    assert np.percentile(np.abs([o.ay_mps2 for o in in_curve]), 99) < 0.55
+    ay = np.abs([o.ay_mps2 for o in in_curve])
+    assert np.percentile(ay, 95) < 0.5 and ay.max() < 0.8
 
 
 @pytest.mark.parametrize(("style", "lo", "hi"), [("style-a", 110, 260), ("style-b", 50, 120)])

@@ -119,6 +119,8 @@ def to_tensor(batch_uint8: np.ndarray) -> torch.Tensor:
             f"to_tensor: expected (N, H, W, 3) uint8, got shape {arr.shape} dtype {arr.dtype}"
         )
     arr = np.ascontiguousarray(arr)
+    if not arr.flags.writeable:  # e.g. a read-only memmap; torch wants writable memory
+        arr = arr.copy()
     # Min and max on the uint8 pixels in numpy are ~100x cheaper than on the float tensor.
     flat = arr.reshape(len(arr), -1)
     lo = flat.min(axis=1).astype(np.float32)

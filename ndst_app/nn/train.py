@@ -490,7 +490,7 @@ def compute_features(
     halves their memory (F = 7040 at 200x66: about 14 KB per frame).
     """
     n = len(images_uint8)
-    speeds_arr = np.asarray(speeds, dtype=np.float32)
+    speeds_arr = np.array(speeds, dtype=np.float32)  # a writable copy for torch.from_numpy
     _check_len("speeds", speeds_arr, n)
     actions = np.empty((n, 3), dtype=np.float32)
     features = np.empty((n, bdm.road_features_size), dtype=np.float16)
