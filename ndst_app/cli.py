@@ -127,8 +127,10 @@ def cmd_sessions(args: argparse.Namespace) -> int:
     if not rows:
         print(f"no sessions in {args.sessions_dir}")
         return 0
-    print(f"{'driver':<16} {'session':<22} {'track':<14} {'source':<9} {'dur_s':>7} "
-          f"{'frames':>7} complete")
+    print(
+        f"{'driver':<16} {'session':<22} {'track':<14} {'source':<9} {'dur_s':>7} "
+        f"{'frames':>7} complete"
+    )
     for r in rows:
         print(
             f"{r['driver']:<16} {r['session']:<22} {r['track'][:14]:<14} {r['source']:<9} "
@@ -218,8 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
     limit.add_argument("--distance", type=_positive(float), metavar="M", help="metres to drive")
     target = p.add_mutually_exclusive_group()
     target.add_argument(
-        "--target-speed", type=float, metavar="V", help="constant target speed, m/s "
-        "(default: the track's speed zones, else 20)"
+        "--target-speed",
+        type=float,
+        metavar="V",
+        help="constant target speed, m/s (default: the track's speed zones, else 20)",
     )
     target.add_argument(
         "--target-profile",
@@ -228,7 +232,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the driver's noise (0)")
     p.add_argument(
-        "--dart", type=float, default=0.0, metavar="SIGMA",
+        "--dart",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
         help="DART: correlated steering disturbance (fraction of full lock, e.g. 0.05); the "
         "recorded label stays the clean command",
     )

@@ -20,11 +20,14 @@ class ProgressBar:
         self._start = time.monotonic()
         self._last_draw = 0.0
         self.done = 0.0
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
     def update(self, done: float, note: str = "") -> None:
         self.done = done
         now = time.monotonic()
-        if now - self._last_draw >= 0.2 or done >= self.total:
+        # A terminal gets a live bar; a log file gets a line every 10 s.
+        interval = 0.2 if self._tty else 10.0
+        if now - self._last_draw >= interval or done >= self.total:
             self._last_draw = now
             self._draw(note)
 
@@ -37,10 +40,11 @@ class ProgressBar:
             f"\r{self.label} [{bar:<30}] {frac * 100:5.1f}% "
             f"{self.done:.0f}/{self.total:.0f}{self.unit} {elapsed:5.0f}s eta {eta:4.0f}s {note}"
         )
-        self.stream.write(text[:160].ljust(100))
+        self.stream.write(text[:160].ljust(100) if self._tty else text[1:].rstrip() + "\n")
         self.stream.flush()
 
     def close(self, note: str = "") -> None:
         self._draw(note)
-        self.stream.write("\n")
+        if self._tty:
+            self.stream.write("\n")
         self.stream.flush()

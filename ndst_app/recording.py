@@ -24,6 +24,7 @@ class StopRule:
     duration_s: float | None = None  # simulated time
     laps: int | None = None  # completed laps of a closed track
     distance_m: float | None = None  # distance along the track
+    stop_off_road: bool = False  # end the drive when a wheel leaves the road
 
     def __post_init__(self) -> None:
         if self.duration_s is None and self.laps is None and self.distance_m is None:
@@ -35,6 +36,7 @@ class StopRule:
             or (self.laps is not None and obs.lap >= self.laps)
             or (self.distance_m is not None and obs.progress_m >= self.distance_m)
             or world.at_end()
+            or (self.stop_off_road and obs.off_road)
         )
 
     def fraction(self, world: World, obs: Observation) -> float:

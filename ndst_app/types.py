@@ -25,7 +25,9 @@ class Control:
             return lo if not np.isfinite(v) else min(hi, max(lo, float(v)))
 
         return Control(
-            clip(self.steering, -1.0, 1.0), clip(self.throttle, 0.0, 1.0), clip(self.brake, 0.0, 1.0)
+            clip(self.steering, -1.0, 1.0),
+            clip(self.throttle, 0.0, 1.0),
+            clip(self.brake, 0.0, 1.0),
         )
 
 

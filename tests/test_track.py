@@ -124,7 +124,9 @@ def test_projection_hint_keeps_the_car_on_its_own_stretch():
 
 def test_on_road():
     t = load_track("straight-10km")
-    assert t.on_road(np.array([10.0, 10.0, 10.0, -1.0]), np.array([0.0, 5.4, -5.6, 0.0])).tolist() == [
+    assert t.on_road(
+        np.array([10.0, 10.0, 10.0, -1.0]), np.array([0.0, 5.4, -5.6, 0.0])
+    ).tolist() == [
         True,
         True,
         False,

@@ -85,7 +85,9 @@ def parse_style(spec: str) -> Style:
         key, eq, value = item.partition("=")
         key = key.strip()
         if not eq or key not in _SPEC_KEYS:
-            raise ValueError(f"bad style parameter '{item}' (known: {', '.join(sorted(_SPEC_KEYS))})")
+            raise ValueError(
+                f"bad style parameter '{item}' (known: {', '.join(sorted(_SPEC_KEYS))})"
+            )
         try:
             v = float(value)
         except ValueError:
@@ -164,7 +166,9 @@ class ScriptedDriver:
     def desired_accel(self, obs: Observation) -> float:
         st = self.style
         v = obs.speed_mps
-        v_cmd = min(obs.target_speed_mps, self.curve_limited_speed(obs.station_m, v, obs.target_speed_mps))
+        v_cmd = min(
+            obs.target_speed_mps, self.curve_limited_speed(obs.station_m, v, obs.target_speed_mps)
+        )
         return min(st.accel_cap(v), max(-st.decel, st.speed_gain * (v_cmd - v)))
 
     def act(self, obs: Observation) -> Control:

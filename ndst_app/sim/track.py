@@ -128,7 +128,9 @@ class Track:
         s = self.wrap(station_m)
         k = self._arrays()[2][self._piece_index(s)]
         if not self.closed:
-            k = np.where((np.asarray(station_m) < 0) | (np.asarray(station_m) > self.length_m), 0, k)
+            k = np.where(
+                (np.asarray(station_m) < 0) | (np.asarray(station_m) > self.length_m), 0, k
+            )
         return k
 
     def project(

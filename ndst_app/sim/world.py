@@ -131,7 +131,9 @@ class World:
         delta = new_station - c.station_m
         if self.track.closed:
             # The shortest way round: a wrap past the start line is forward progress.
-            delta = (delta + self.track.length_m / 2) % self.track.length_m - self.track.length_m / 2
+            delta = (
+                delta + self.track.length_m / 2
+            ) % self.track.length_m - self.track.length_m / 2
         c.progress_m += delta
         c.station_m, c.road_offset_m = new_station, float(offsets[0])
         beyond_edge = np.abs(offsets[1:]) > self.track.half_width_m

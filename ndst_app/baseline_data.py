@@ -1,0 +1,169 @@
+"""The baseline's training data: scripted drives on the training tracks only.
+
+One consistent standard speed policy (cruise at 20 m/s, slow for curves by the standard
+curve rule), because the BDM sees no target speed: its throttle and brake labels must be a
+function of the image and the speed. Around that policy the episodes vary what a fleet of
+ordinary drivers varies, the acceleration, braking and jerk rates, and they add what a
+perfect expert never shows: launches from standstill, starts above the cruise speed, starts
+off the lane centre, and DART steering disturbances (the label stays the clean command) on
+most episodes, which is what taught a prototype to recover instead of leaving the road.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from ndst_app.config import WorldConfig
+from ndst_app.data.session import Session, SessionError, SessionWriter
+from ndst_app.drivers.noise import CorrelatedNoise
+from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
+from ndst_app.recording import StopRule, describe_world, run_drive
+from ndst_app.sim.targets import ConstantTarget
+from ndst_app.sim.track import load_track
+from ndst_app.sim.world import World
+
+TRAINING_TRACKS = ("ndst-train", "circuit-train")  # never the test tracks
+
+
+@dataclass(frozen=True)
+class BaselineRecipe:
+    """How the baseline data set is drawn. Every episode follows from `seed` and its index."""
+
+    samples: int = 90000  # total control steps (the paper's BDM set had 85,910)
+    episode_s: float = 60.0  # length of one episode
+    cruise_mps: float = 20.0  # the standard cruise speed (the paper's goal velocity)
+    launch_fraction: float = 0.35  # episodes that start from standstill
+    dart_fraction: float = 0.6  # episodes with DART steering disturbances
+    dart_sigma_range: tuple[float, float] = (0.02, 0.05)  # of full steering, 1 s correlation
+    accel_range: tuple[float, float] = (0.8, 1.6)  # m/s^2, varied per episode
+    decel_range: tuple[float, float] = (1.5, 3.5)  # m/s^2
+    jerk_range: tuple[float, float] = (1.2, 3.0)  # m/s^3
+    start_offset_m: float = 1.0  # lateral start offset drawn from +-this
+    seed: int = 0  # the whole data set's seed
+
+    @property
+    def episodes(self) -> int:
+        return math.ceil(self.samples / (self.episode_s * WorldConfig().control_hz))
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One drawn episode of the recipe."""
+
+    index: int  # position in the data set
+    track: str  # training track name
+    start_station_m: float  # where it starts
+    start_offset_m: float  # lateral offset from the lane centre at the start
+    start_speed_mps: float  # 0 for a launch
+    accel: float  # style parameters of this episode
+    decel: float
+    jerk: float
+    dart_sigma: float  # 0 = no disturbance
+    seed: int  # driver and disturbance seed
+
+
+def draw_episodes(recipe: BaselineRecipe) -> list[Episode]:
+    rng = np.random.default_rng(recipe.seed)
+    episodes = []
+    for i in range(recipe.episodes):
+        track = TRAINING_TRACKS[i % len(TRAINING_TRACKS)]
+        length = load_track(track).length_m
+        launch = rng.random() < recipe.launch_fraction
+        dart = rng.random() < recipe.dart_fraction
+        episodes.append(
+            Episode(
+                index=i,
+                track=track,
+                start_station_m=float(rng.uniform(0, length)),
+                start_offset_m=float(rng.uniform(-recipe.start_offset_m, recipe.start_offset_m)),
+                start_speed_mps=0.0 if launch else float(rng.uniform(5.0, 28.0)),
+                accel=float(rng.uniform(*recipe.accel_range)),
+                decel=float(rng.uniform(*recipe.decel_range)),
+                jerk=float(rng.uniform(*recipe.jerk_range)),
+                dart_sigma=float(rng.uniform(*recipe.dart_sigma_range)) if dart else 0.0,
+                seed=int(rng.integers(0, 2**31 - 1)),
+            )
+        )
+    return episodes
+
+
+def record_episode(args: tuple[Episode, BaselineRecipe, str]) -> tuple[str, int, int]:
+    """Record one episode as a session; returns (path, frames, off-road events)."""
+    ep, recipe, out_dir = args
+    track = load_track(ep.track)
+    config = WorldConfig()
+    style = replace(PRESETS["standard"], accel=ep.accel, decel=ep.decel, jerk=ep.jerk)
+    with World(track, config, profiles=[ConstantTarget(recipe.cruise_mps)]) as world:
+        world.reset(
+            0,
+            station_m=ep.start_station_m,
+            offset_m=track.lane_offset_m + ep.start_offset_m,
+            speed_mps=ep.start_speed_mps,
+        )
+        driver = ScriptedDriver(track, style, config.vehicle, config.dt_s, seed=ep.seed)
+        noise = (
+            CorrelatedNoise(ep.dart_sigma, 1.0, config.dt_s, ep.seed + 1) if ep.dart_sigma else None
+        )
+        writer = SessionWriter(
+            out_dir,
+            "baseline",
+            ep.track,
+            "scripted",
+            config.control_hz,
+            extra={"episode": asdict(ep), "recipe_seed": recipe.seed, "autodrive": "standard"},
+            session_id=f"ep{ep.index:04d}",
+            **describe_world(world),
+        )
+        with writer:
+            stop = StopRule(duration_s=recipe.episode_s, stop_off_road=True)
+            s = run_drive(world, driver, stop, writer, noise)
+    return str(s.path), s.frames, s.off_road_events
+
+
+def generate_baseline_data(
+    recipe: BaselineRecipe,
+    out_dir: Path,
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[tuple[str, int, int]]:
+    """Record every episode of the recipe under `out_dir` (skipping ones already complete)."""
+    out_dir = Path(out_dir)
+    todo = []
+    done: list[tuple[str, int, int]] = []
+    for ep in draw_episodes(recipe):
+        folder = out_dir / "baseline" / f"ep{ep.index:04d}"
+        if folder.exists():
+            try:
+                session = Session.open(folder)
+                if session.meta.complete:
+                    done.append((str(folder), len(session), 0))
+                    continue
+            except SessionError:
+                pass
+            # An interrupted episode is redrawn from its seed: the same data, whole.
+            shutil.rmtree(folder)
+        todo.append((ep, recipe, str(out_dir)))
+    total = len(todo) + len(done)
+    if progress:
+        progress(len(done), total)
+    if workers <= 1:
+        results = map(record_episode, todo)
+        for r in results:
+            done.append(r)
+            if progress:
+                progress(len(done), total)
+        return done
+    # spawn: each worker builds its own pybullet client; nothing is shared.
+    with get_context("spawn").Pool(workers) as pool:
+        for r in pool.imap_unordered(record_episode, todo):
+            done.append(r)
+            if progress:
+                progress(len(done), total)
+    return done
