@@ -102,6 +102,148 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- drive ------------------------------------------------------------------------------------
+def cmd_drive(args: argparse.Namespace) -> int:
+    from ndst_app.analysis.metrics import session_metrics, write_metrics_json
+    from ndst_app.config import WorldConfig
+    from ndst_app.data.session import SessionWriter
+    from ndst_app.drivers.noise import CorrelatedNoise
+    from ndst_app.policies import make_driver, parse_policy
+    from ndst_app.progress import ProgressBar
+    from ndst_app.recording import StopRule, describe_world, run_drive
+    from ndst_app.sim.targets import parse_target_profile
+    from ndst_app.sim.track import load_track
+    from ndst_app.sim.world import World
+
+    spec = parse_policy(args.policy)
+    if args.pb is not None and spec.kind != "personal":
+        raise UserError("--pb applies to personal policies only")
+    track = load_track(args.track)
+    if args.laps is not None and not track.closed:
+        raise UserError(f"track '{track.name}' is open: use --duration or --distance, not --laps")
+    profile = parse_target_profile(args.target_profile, track, args.target_speed)
+    stop = StopRule(duration_s=args.duration, laps=args.laps, distance_m=args.distance)
+    config = WorldConfig()
+    driver, describe = make_driver(spec, args.models_dir, track, config, args.seed)
+    if spec.kind == "personal" and args.pb == "off":
+        driver.set_pb(False)
+    neural = spec.kind != "scripted"
+    with World(track, config, profiles=[profile]) as world:
+        world.reset(0, station_m=args.start_station, speed_mps=args.start_speed)
+        noise = (
+            CorrelatedNoise(args.noise, 1.0, config.dt_s, args.seed + 11) if args.noise else None
+        )
+        writer = SessionWriter(
+            args.out,
+            spec.label,
+            str(args.track),
+            "policy" if neural else "scripted",
+            config.control_hz,
+            extra={
+                "policy": args.policy,
+                "pb": args.pb or ("on" if spec.kind == "personal" else "none"),
+                "driver_model": describe,
+                "noise_sigma": args.noise,
+                "seed": args.seed,
+                "target_profile": args.target_profile
+                or (f"constant:{args.target_speed}" if args.target_speed is not None else "track"),
+                "start_speed_mps": args.start_speed,
+            },
+            policy_columns=neural,
+            **describe_world(world),
+        )
+        bar = ProgressBar(100, label=f"drive {spec.label}", unit="%")
+        with writer:
+            summary = run_drive(
+                world,
+                driver,
+                stop,
+                writer,
+                steering_noise=noise,
+                info=(lambda: driver.last) if neural else None,
+                progress=lambda f, obs: bar.update(f * 100, f"{obs.speed_mps:4.1f} m/s"),
+            )
+        bar.close(f"{summary.frames} frames, {summary.distance_m:.0f} m")
+    metrics = session_metrics(summary.path)
+    metrics["laps_completed"] = summary.laps
+    metrics["off_road_events"] = summary.off_road_events
+    write_metrics_json(summary.path / "metrics.json", metrics)
+    for key in (
+        "distance_m",
+        "off_road_events",
+        "mean_abs_lateral_offset_m",
+        "mean_speed_mps",
+        "ay_p95_abs_mps2",
+        "dist_to_target_from_standstill_m",
+        "curve_exit_dist_to_target_m",
+        "guard_interventions",
+    ):
+        print(f"{key:<36} {metrics.get(key)}")
+    print(summary.path)
+    return 0
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from ndst_app.analysis.metrics import session_metrics
+    from ndst_app.data.session import resolve_session
+
+    metrics = session_metrics(resolve_session(args.sessions_dir, args.session))
+    if args.json:
+        print(json.dumps(metrics, indent=1))
+    else:
+        for key, value in metrics.items():
+            if not isinstance(value, dict):
+                print(f"{key:<36} {value}")
+    return 0
+
+
+# -- train-baseline ---------------------------------------------------------------------------
+def cmd_train_baseline(args: argparse.Namespace) -> int:
+    from ndst_app.baseline import BaselineRecipe, generate_baseline_data, train_baseline
+    from ndst_app.nn.train import TrainConfig
+    from ndst_app.progress import ProgressBar
+
+    recipe = None
+    if args.generate:
+        recipe = BaselineRecipe(samples=args.generate, seed=args.seed)
+        bar = ProgressBar(recipe.episodes, label="generate", unit=" episodes")
+        results = generate_baseline_data(
+            recipe, args.data, args.workers, lambda d, n: bar.update(d)
+        )
+        bar.close(f"{sum(r[1] for r in results)} frames in {args.data}")
+    cfg = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        patience_epochs=args.patience,
+        val_fraction=args.val_fraction,
+        seed=args.seed,
+        num_threads=args.threads,
+    )
+    bar = None
+
+    def progress(p) -> None:
+        nonlocal bar
+        if p.stage != "train":
+            return
+        if bar is None or bar.label != f"epoch {p.epoch}/{p.epochs}":
+            if bar is not None:
+                bar.close()
+            bar = ProgressBar(p.batches, label=f"epoch {p.epoch}/{p.epochs}", unit=" batches")
+        val = "-" if p.val_loss is None else f"{p.val_loss:.4f}"
+        loss = "-" if p.train_loss is None else f"{p.train_loss:.4f}"
+        bar.update(p.batch, f"train {loss} val {val} {p.samples_per_s:.0f}/s")
+
+    result = train_baseline(args.data, args.out, cfg, recipe, args.resume, progress, log=print)
+    if bar is not None:
+        bar.close()
+    for i, h in enumerate(result["history"], 1):
+        print(f"epoch {i}: train {h['train_loss']:.5f} val {h['val_loss']:.5f}")
+    print(f"best val {result['best_val_loss']:.5f} at epoch {result['best_epoch']}")
+    print(result["model_path"])
+    return 0
+
+
 # -- listings ---------------------------------------------------------------------------------
 def cmd_sessions(args: argparse.Namespace) -> int:
     from ndst_app.data.session import list_sessions
@@ -243,6 +385,68 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-speed", type=float, default=0.0, metavar="V", help="start speed, m/s")
     _dirs(p)
     p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser(
+        "train-baseline",
+        help="generate the baseline's data and train the BDM",
+        description="Train the Baseline Driving Model on scripted sessions of the training "
+        "tracks (ndst-train, circuit-train). With --generate N the data set is recorded first "
+        "(episodes already complete are kept, so an interrupted generation resumes).",
+    )
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=Path("runs/baseline-data"),
+        help="sessions to train on (runs/baseline-data)",
+    )
+    p.add_argument("--generate", type=_positive(int), metavar="N", help="first record N samples")
+    p.add_argument("--out", type=Path, required=True, help="model folder to write")
+    p.add_argument("--epochs", type=_positive(int), default=12, help="maximum epochs (12)")
+    p.add_argument("--patience", type=_positive(int), default=4, help="early-stopping patience (4)")
+    p.add_argument("--batch-size", type=_positive(int), default=64, help="batch size (64)")
+    p.add_argument("--lr", type=_positive(float), default=1e-4, help="Adam learning rate (1e-4)")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="validation share (0.1)")
+    p.add_argument("--threads", type=_positive(int), default=2, help="torch threads (2)")
+    p.add_argument("--workers", type=_positive(int), default=2, help="generation processes (2)")
+    p.add_argument("--seed", type=int, default=0, help="data and training seed (0)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.set_defaults(func=cmd_train_baseline)
+
+    p = sub.add_parser(
+        "drive",
+        help="a headless closed-loop drive of a policy, recorded, with metrics.json",
+        description="Drive a policy headless on a track, record it as a session under OUT and "
+        "write metrics.json in the session folder (printed as the last line).",
+    )
+    p.add_argument("--track", required=True, help="bundled track name or path to a track file")
+    p.add_argument("--policy", required=True, help="baseline | personal:NAME[/ID] | scripted:SPEC")
+    p.add_argument("--pb", choices=("on", "off"), help="personal policies: PB on (default) or off")
+    limit = p.add_mutually_exclusive_group(required=True)
+    limit.add_argument("--laps", type=_positive(int), metavar="N", help="laps of a closed track")
+    limit.add_argument("--distance", type=_positive(float), metavar="M", help="metres to drive")
+    limit.add_argument("--duration", type=_positive(float), metavar="S", help="seconds to drive")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument("--target-speed", type=float, metavar="V", help="target speed, m/s")
+    target.add_argument("--target-profile", metavar="random[:SEED]", help="varying targets")
+    p.add_argument("--start-speed", type=float, default=0.0, metavar="V", help="m/s (0)")
+    p.add_argument("--start-station", type=float, default=0.0, metavar="M", help="start station")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="correlated steering noise injected while driving (fraction of full lock)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed (0)")
+    p.add_argument("--out", type=Path, required=True, help="folder for the drive's session")
+    _dirs(p)
+    p.set_defaults(func=cmd_drive)
+
+    p = sub.add_parser("metrics", help="the drive metrics of a session")
+    p.add_argument("session", help="session folder, DRIVER/ID or a unique ID")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    _dirs(p)
+    p.set_defaults(func=cmd_metrics)
 
     p = sub.add_parser("sessions", help="list recorded sessions")
     p.add_argument("--driver", help="only this driver's sessions")

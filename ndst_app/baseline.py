@@ -1,4 +1,5 @@
-"""The baseline's training data: scripted drives on the training tracks only.
+"""The baseline (BDM): its training data, scripted drives on the training tracks only, and
+its training run.
 
 One consistent standard speed policy (cruise at 20 m/s, slow for curves by the standard
 curve rule), because the BDM sees no target speed: its throttle and brake labels must be a
@@ -24,10 +25,12 @@ from ndst_app.config import WorldConfig
 from ndst_app.data.session import Session, SessionError, SessionWriter
 from ndst_app.drivers.noise import CorrelatedNoise
 from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
+from ndst_app.nn.train import Progress, TrainConfig
 from ndst_app.recording import StopRule, describe_world, run_drive
 from ndst_app.sim.targets import ConstantTarget
 from ndst_app.sim.track import load_track
 from ndst_app.sim.world import World
+from ndst_app.version import code_version
 
 TRAINING_TRACKS = ("ndst-train", "circuit-train")  # never the test tracks
 
@@ -167,3 +170,52 @@ def generate_baseline_data(
             if progress:
                 progress(len(done), total)
     return done
+
+
+def train_baseline(
+    data_dir: Path,
+    out_dir: Path,
+    cfg: TrainConfig,
+    recipe: BaselineRecipe | None = None,
+    resume: bool = False,
+    progress: Callable[[Progress], None] | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Train the BDM on every complete session under `data_dir` and write its model card."""
+    from ndst_app.data.session import list_sessions
+    from ndst_app.nn.dataset import load_drive_arrays
+    from ndst_app.nn.preprocess import ActionScale, InputConfig
+    from ndst_app.nn.train import train_bdm
+
+    sessions = [s for s in list_sessions(data_dir) if s.meta.complete]
+    if not sessions:
+        raise SessionError(f"{data_dir}: no complete sessions to train on (use --generate N)")
+    input_cfg = InputConfig()
+    log(f"loading {len(sessions)} sessions from {data_dir}")
+    arrays = load_drive_arrays([s.path for s in sessions], input_cfg, threads=cfg.num_threads)
+    tracks = sorted({s.meta.track for s in sessions})
+    log(f"{len(arrays)} samples from tracks {', '.join(tracks)}")
+    card_extra = {
+        "training_data": {
+            "samples": len(arrays),
+            "sessions": len(sessions),
+            "tracks": tracks,
+            "recipe": asdict(recipe) if recipe is not None else None,
+            "data_dir": str(data_dir),
+        },
+        "train_config": asdict(cfg),
+        "code_version": code_version(),
+    }
+    return train_bdm(
+        arrays.images,
+        arrays.speeds_mps,
+        arrays.actions,
+        cfg,
+        Path(out_dir),
+        input_cfg,
+        ActionScale(),
+        progress=progress,
+        resume=resume,
+        card_extra=card_extra,
+        groups=arrays.groups,
+    )

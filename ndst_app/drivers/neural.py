@@ -1,0 +1,150 @@
+"""The neural driver: the BDM alone, or BDM + PB, with post-processing and a safety guard.
+
+Order of operations each step:
+1. both networks predict from the camera frame, the speed and the target speed;
+2. the guard bounds the PB's output against the BDM's (below);
+3. the PB weight moves toward 1 (PB on) or 0 (off) at a limited rate, and the command is the
+   blend, so switching the PB mid-drive never jerks the car;
+4. the authors' run-loop post-processing: clip, then the brake thresholds.
+
+The guard keeps the BDM's safety-critical actions, the property the paper builds NDST on
+("any safety-related decisions made by the BDM will be reflected in the final output"):
+- a BDM brake above `keep_brake_above` is never weakened, and then the PB may not add throttle;
+- the PB may not steer further from the BDM than `max_steer_correction`;
+- the PB may not push the lateral acceleration beyond `max_ay_mps2`: where the car already
+  corners harder than that, it may not add throttle beyond the BDM's nor brake less;
+  and its steering is clipped to the envelope unless the BDM itself asks for more.
+Every step where a rule changed the PB's output counts as one intervention.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ndst_app.config import VehicleConfig
+from ndst_app.nn.pb import NDST
+from ndst_app.types import Control, Observation
+
+
+@dataclass(frozen=True)
+class PostProcess:
+    """The authors' run loop (ndst-facts.md), thresholds in this simulator's brake units.
+
+    The authors zeroed brake below 0.2 with a brake whose full travel gave about 5 m/s^2.
+    Here brake 0.2 already gives about 1.9 m/s^2, so that threshold would erase every gentle
+    stop of a gentle style; the dead band is kept, smaller, and the steering factors are theirs.
+    """
+
+    hard_brake: float = 0.5  # above: throttle 0, steering x hard_steer_factor
+    hard_steer_factor: float = 0.8  # the authors' value
+    firm_brake: float = 0.2  # above: throttle 0, steering x firm_steer_factor
+    firm_steer_factor: float = 0.9  # the authors' value
+    brake_deadband: float = 0.02  # below: brake 0 (the authors: 0.2, see above)
+
+    def apply(self, steering: float, throttle: float, brake: float) -> Control:
+        steering = min(1.0, max(-1.0, steering))
+        throttle = min(1.0, max(0.0, throttle))
+        brake = min(1.0, max(0.0, brake))
+        if brake > self.hard_brake:
+            return Control(steering * self.hard_steer_factor, 0.0, brake)
+        if brake > self.firm_brake:
+            return Control(steering * self.firm_steer_factor, 0.0, brake)
+        if brake < self.brake_deadband:
+            return Control(steering, throttle, 0.0)
+        # Gentle braking: the pedals are exclusive, the larger one wins.
+        return (
+            Control(steering, 0.0, brake) if brake >= throttle else Control(steering, throttle, 0.0)
+        )
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """Bounds on what the PB may change (see the module docstring)."""
+
+    keep_brake_above: float = 0.15  # a BDM brake above this is kept (about 1.4 m/s^2)
+    max_steer_correction: float = 0.05  # |PB steering - BDM steering|, fraction of full lock
+    max_ay_mps2: float = 5.0  # lateral-acceleration envelope
+    pb_switch_per_s: float = 2.0  # PB weight change rate: off -> on in 0.5 s
+
+
+class NeuralDriver:
+    """Drives from the camera. `pb_enabled` may be flipped at any step."""
+
+    def __init__(
+        self,
+        policy: NDST,
+        vehicle: VehicleConfig | None = None,
+        dt_s: float = 0.05,
+        pb_enabled: bool = True,
+        guard: GuardConfig | None = None,
+        post: PostProcess | None = None,
+    ) -> None:
+        self.policy = policy
+        self.vehicle = vehicle or VehicleConfig()
+        self.dt_s = dt_s
+        self.guard = guard or GuardConfig()
+        self.post = post or PostProcess()
+        self.pb_enabled = pb_enabled and policy.pb is not None
+        self.reset()
+
+    @property
+    def has_pb(self) -> bool:
+        return self.policy.pb is not None
+
+    def set_pb(self, enabled: bool) -> None:
+        self.pb_enabled = bool(enabled) and self.has_pb
+
+    def reset(self) -> None:
+        self.pb_weight = 1.0 if self.pb_enabled else 0.0
+        self.interventions = 0
+        self.last: dict[str, float] = {}
+
+    def guarded(self, bdm: np.ndarray, pb: np.ndarray, obs: Observation) -> tuple[np.ndarray, bool]:
+        """The PB's action bounded by the guard; True when a rule changed it."""
+        g = self.guard
+        out = pb.astype(float).copy()
+        s_lo, s_hi = bdm[0] - g.max_steer_correction, bdm[0] + g.max_steer_correction
+        out[0] = min(s_hi, max(s_lo, out[0]))
+        # Steering envelope: |ay| ~ v^2 tan(delta) / L, unless the BDM itself steers harder.
+        v2 = max(obs.speed_mps, 1.0) ** 2
+        limit = (
+            math.atan(g.max_ay_mps2 * self.vehicle.wheelbase_m / v2) / self.vehicle.max_steer_rad
+        )
+        limit = max(limit, abs(float(bdm[0])))
+        out[0] = min(limit, max(-limit, out[0]))
+        if bdm[2] > g.keep_brake_above:
+            out[2] = max(out[2], bdm[2])
+            out[1] = min(out[1], bdm[1])
+        if abs(obs.ay_mps2) > g.max_ay_mps2:
+            out[1] = min(out[1], bdm[1])
+            out[2] = max(out[2], bdm[2])
+        return out, bool(np.any(np.abs(out - pb) > 1e-9))
+
+    def act(self, obs: Observation) -> Control:
+        if obs.image is None:
+            raise ValueError("the neural driver needs camera images (world rendering is off)")
+        bdm, pb = self.policy.predict_frame(obs.image, obs.speed_mps, obs.target_speed_mps)
+        step = self.guard.pb_switch_per_s * self.dt_s
+        goal = 1.0 if self.pb_enabled else 0.0
+        self.pb_weight += min(step, max(-step, goal - self.pb_weight))
+        intervened = False
+        action = bdm
+        if pb is not None and self.pb_weight > 0.0:
+            safe_pb, intervened = self.guarded(bdm, pb, obs)
+            action = (1.0 - self.pb_weight) * bdm + self.pb_weight * safe_pb
+            self.interventions += int(intervened)
+        nan = float("nan")
+        self.last = {
+            "bdm_steering": float(bdm[0]),
+            "bdm_throttle": float(bdm[1]),
+            "bdm_brake": float(bdm[2]),
+            "pb_steering": float(pb[0]) if pb is not None else nan,
+            "pb_throttle": float(pb[1]) if pb is not None else nan,
+            "pb_brake": float(pb[2]) if pb is not None else nan,
+            "pb_weight": self.pb_weight,
+            "guard": float(intervened),
+        }
+        return self.post.apply(float(action[0]), float(action[1]), float(action[2]))

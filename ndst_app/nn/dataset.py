@@ -1,0 +1,92 @@
+"""Sessions on disk -> the arrays the trainers take (network-size images, speeds, labels).
+
+Frames are decoded and cropped once per training run, with a small thread pool (OpenCV
+releases the GIL), into one preallocated uint8 array: 90k network-size frames are 3.6 GB.
+Rows excluded by the session's cleaning marks, and rows without an image, are left out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ndst_app.data.session import Session, SessionError
+from ndst_app.nn.preprocess import InputConfig, crop_resize
+
+
+@dataclass
+class DriveArrays:
+    """Training samples from one or more sessions, row-aligned."""
+
+    images: np.ndarray  # (N, H, W, 3) uint8, already crop_resized to the network's input
+    speeds_mps: np.ndarray  # (N,) float32
+    target_speeds_mps: np.ndarray  # (N,) float32
+    actions: np.ndarray  # (N, 3) float32 raw steering, throttle, brake labels
+    groups: np.ndarray  # (N,) int64 chunk ids: validation takes whole chunks of driving
+    sessions: list[str]  # the sessions used, in order
+    left_out: dict[str, int]  # per session, rows left out (excluded or without an image)
+
+    def __len__(self) -> int:
+        return len(self.speeds_mps)
+
+
+def _usable_rows(session: Session) -> np.ndarray:
+    has_image = session.column("image") != ""
+    return np.flatnonzero(session.training_mask() & has_image)
+
+
+def load_drive_arrays(
+    paths: Sequence[str | Path],
+    input_cfg: InputConfig,
+    chunk_s: float = 10.0,
+    threads: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> DriveArrays:
+    """Decode every usable frame of the sessions into network-size arrays."""
+    sessions = [Session.open(p) for p in paths]
+    rows = [_usable_rows(s) for s in sessions]
+    total = int(sum(len(r) for r in rows))
+    if total == 0:
+        raise SessionError("no usable frames in the given sessions (excluded or telemetry-only)")
+    images = np.empty((total, input_cfg.height_px, input_cfg.width_px, 3), np.uint8)
+    jobs = []
+    offset = 0
+    for s, r in zip(sessions, rows, strict=True):
+        jobs += [(offset + k, s.path / s.column("image")[i]) for k, i in enumerate(r)]
+        offset += len(r)
+
+    def decode(job: tuple[int, Path]) -> None:
+        k, path = job
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise SessionError(f"{path}: cannot decode the frame")
+        images[k] = crop_resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), input_cfg)
+
+    done = 0
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        for _ in pool.map(decode, jobs, chunksize=256):
+            done += 1
+            if progress is not None and (done % 2000 == 0 or done == total):
+                progress(done, total)
+
+    def col(name: str) -> np.ndarray:
+        return np.concatenate([s.column(name)[r] for s, r in zip(sessions, rows, strict=True)])
+
+    chunk = [
+        i * 1_000_000 + np.floor(s.column("t_s")[r] / chunk_s).astype(np.int64)
+        for i, (s, r) in enumerate(zip(sessions, rows, strict=True))
+    ]
+    return DriveArrays(
+        images=images,
+        speeds_mps=col("speed_mps").astype(np.float32),
+        target_speeds_mps=col("target_speed_mps").astype(np.float32),
+        actions=np.stack([col("steering"), col("throttle"), col("brake")], 1).astype(np.float32),
+        groups=np.concatenate(chunk),
+        sessions=[str(s.path) for s in sessions],
+        left_out={str(s.path): len(s) - len(r) for s, r in zip(sessions, rows, strict=True)},
+    )

@@ -1,0 +1,129 @@
+"""Policy specs -> drivers: `baseline`, `personal:NAME[/ID]`, `scripted:SPEC`.
+
+Model folders: `<models>/baseline/` (shipped) and `<models>/personal/<driver>/<id>/`, each a
+`model.pt` + `card.json` (see `ndst_app.nn.checkpoint`). A personal model names the BDM it was
+trained on by hash; loading refuses a PB whose BDM is not the one found beside it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ndst_app.config import WorldConfig
+from ndst_app.data.names import validate_driver_name, validate_session_id
+from ndst_app.sim.track import Track
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A parsed `--policy` value."""
+
+    kind: str  # "baseline", "personal" or "scripted"
+    driver: str = ""  # personal: the driver's name
+    model_id: str = ""  # personal: a model id, "" for the newest
+    style: str = ""  # scripted: the style spec
+
+    @property
+    def label(self) -> str:
+        """A folder-safe name for sessions this policy drives."""
+        if self.kind == "personal":
+            return f"personal-{self.driver}"
+        if self.kind == "scripted":
+            return "scripted-" + self.style.split(":")[0]
+        return "baseline"
+
+
+def parse_policy(text: str) -> PolicySpec:
+    kind, _, rest = text.partition(":")
+    if kind == "baseline" and not rest:
+        return PolicySpec("baseline")
+    if kind == "scripted" and rest:
+        from ndst_app.drivers.scripted import parse_style
+
+        parse_style(rest)  # validate now, with its own message
+        return PolicySpec("scripted", style=rest)
+    if kind == "personal" and rest:
+        driver, _, model_id = rest.partition("/")
+        validate_driver_name(driver)
+        if model_id:
+            validate_session_id(model_id)
+        return PolicySpec("personal", driver=driver, model_id=model_id)
+    raise ValueError(
+        f"bad policy '{text}' (expected baseline, personal:NAME[/ID] or scripted:SPEC)"
+    )
+
+
+def baseline_dir(models_dir: Path) -> Path:
+    return Path(models_dir) / "baseline"
+
+
+def personal_models(models_dir: Path, driver: str) -> list[Path]:
+    """The driver's model folders, oldest first (ids sort by creation time)."""
+    root = Path(models_dir) / "personal" / validate_driver_name(driver)
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if (p / "card.json").is_file())
+
+
+def personal_dir(models_dir: Path, spec: PolicySpec) -> Path:
+    models = personal_models(models_dir, spec.driver)
+    if spec.model_id:
+        match = [p for p in models if p.name == spec.model_id]
+        if not match:
+            raise ValueError(f"no personal model '{spec.model_id}' for driver '{spec.driver}'")
+        return match[0]
+    if not models:
+        raise ValueError(
+            f"driver '{spec.driver}' has no personal model in {models_dir}/personal "
+            f"(run `ndst-app personalize --driver {spec.driver}`)"
+        )
+    return models[-1]
+
+
+def load_ndst(models_dir: Path, spec: PolicySpec):
+    """The NDST policy (frozen BDM, optional PB) and the cards of what was loaded."""
+    from ndst_app.nn.checkpoint import file_sha256, load_bdm, load_pb
+    from ndst_app.nn.pb import NDST
+    from ndst_app.nn.preprocess import ActionScale
+
+    bdm_path = baseline_dir(models_dir)
+    bdm, bdm_card = load_bdm(bdm_path)
+    cards = {"bdm": bdm_card, "bdm_dir": str(bdm_path)}
+    pb = pb_card = None
+    if spec.kind == "personal":
+        pb_path = personal_dir(models_dir, spec)
+        pb, pb_card = load_pb(pb_path, bdm_sha256=file_sha256(bdm_path / "model.pt"))
+        cards |= {"pb": pb_card, "pb_dir": str(pb_path)}
+    policy = NDST(
+        bdm,
+        pb,
+        ActionScale.from_dict(bdm_card["action_scale"]),
+        ActionScale.from_dict(pb_card["action_scale"]) if pb_card else None,
+    )
+    return policy, cards
+
+
+def make_driver(spec: PolicySpec, models_dir: Path, track: Track, config: WorldConfig, seed=0):
+    """A driver for the spec, and a description for the session's metadata."""
+    if spec.kind == "scripted":
+        from ndst_app.drivers.scripted import ScriptedDriver, parse_style
+
+        driver = ScriptedDriver(track, parse_style(spec.style), config.vehicle, config.dt_s, seed)
+        return driver, driver.describe()
+    import torch
+
+    from ndst_app.drivers.neural import NeuralDriver
+
+    # One thread: two multi-threaded torch processes on two cores made inference 40x slower.
+    torch.set_num_threads(1)
+    policy, cards = load_ndst(models_dir, spec)
+    driver = NeuralDriver(policy, config.vehicle, config.dt_s, pb_enabled=spec.kind == "personal")
+    describe = {
+        "kind": spec.kind,
+        "bdm_dir": cards["bdm_dir"],
+        "bdm_sha256": cards["bdm"].get("weights_sha256"),
+        "pb_dir": cards.get("pb_dir"),
+        "pb_sha256": cards["pb"].get("weights_sha256") if "pb" in cards else None,
+    }
+    return driver, describe

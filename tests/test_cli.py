@@ -1,0 +1,126 @@
+"""The command line: one subcommand per step, clear one-line errors."""
+
+import json
+
+import pytest
+
+from ndst_app.cli import main
+from ndst_app.data.session import Session
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_record_writes_a_complete_session(tmp_path, capsys):
+    code, out, err = run(
+        capsys,
+        "record",
+        "--driver",
+        "demo",
+        "--track",
+        "circuit-train",
+        "--autodrive",
+        "style-b:accel=1.4",
+        "--duration",
+        "3",
+        "--sessions-dir",
+        str(tmp_path),
+        "--seed",
+        "2",
+    )
+    assert code == 0, err
+    folder = out.strip().splitlines()[-1]
+    s = Session.open(folder)
+    assert s.meta.complete and len(s) == 60 and s.meta.source == "scripted"
+    assert s.meta.driver == "demo" and s.meta.extra["autodrive"] == "style-b:accel=1.4"
+    assert s.image(59).shape == (160, 320, 3)
+    speed = s.column("speed_mps")
+    assert speed[-1] > speed[0]  # it drove off
+    code, out, _ = run(capsys, "sessions", "--json", "--sessions-dir", str(tmp_path))
+    rows = json.loads(out)
+    assert rows[0]["frames"] == 60 and rows[0]["complete"] is True
+
+
+def test_record_target_profile_and_distance(tmp_path, capsys):
+    code, out, err = run(
+        capsys,
+        "record",
+        "--driver",
+        "z",
+        "--track",
+        "straight-10km",
+        "--autodrive",
+        "standard",
+        "--distance",
+        "30",
+        "--target-profile",
+        "random:3",
+        "--start-station",
+        "5",
+        "--sessions-dir",
+        str(tmp_path),
+    )
+    assert code == 0, err
+    s = Session.open(out.strip().splitlines()[-1])
+    assert s.column("station_m")[-1] >= 30 and s.meta.extra["target_profile"] == "random:3"
+
+
+def test_tracks_listing(capsys):
+    code, out, _ = run(capsys, "tracks", "--json")
+    rows = {r["name"]: r for r in json.loads(out)}
+    assert code == 0
+    assert rows["ndst-train"]["length_m"] == pytest.approx(14909, abs=1)
+    assert rows["ndst-test"]["curves"] == 8
+    assert rows["straight-10km"]["closed"] is False
+    code, out, _ = run(capsys, "tracks")
+    assert "circuit-test" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--driver", "../evil", "--track", "circuit-train"], "driver name"),
+        (["--driver", "", "--track", "circuit-train"], "driver name"),
+        (["--driver", "a", "--track", "nowhere"], "unknown track"),
+        (["--driver", "a", "--track", "/tmp/does-not-exist.json"], "not found"),
+        (["--driver", "a", "--track", "straight-10km", "--laps", "1"], "open"),
+        (["--driver", "a", "--track", "circuit-train", "--autodrive", "fast"], "preset"),
+        (["--driver", "a", "--track", "circuit-train", "--target-profile", "wavy"], "profile"),
+    ],
+)
+def test_record_errors_are_one_clear_line(tmp_path, capsys, argv, message):
+    argv = ["record", *argv, "--sessions-dir", str(tmp_path)]
+    if "--autodrive" not in argv:
+        argv += ["--autodrive", "standard"]
+    if "--laps" not in argv:
+        argv += ["--duration", "1"]
+    code, out, err = run(capsys, *argv)
+    assert code == 2
+    lines = [line for line in err.strip().splitlines() if line]
+    assert len(lines) == 1 and message in lines[0], err
+    assert not list(tmp_path.rglob("meta.json"))  # nothing half-written
+
+
+def test_usage_errors_exit_nonzero(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["record", "--driver", "a"])
+    assert e.value.code != 0
+
+
+def test_serve_without_gui_does_not_crash(capsys):
+    code, _, err = run(capsys, "serve", "--no-browser")
+    assert code == 0
+
+
+def test_every_subcommand_has_help(capsys):
+    from ndst_app.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for name in sub.choices:
+        with pytest.raises(SystemExit) as e:
+            main([name, "--help"])
+        assert e.value.code == 0
+        assert "usage" in capsys.readouterr().out

@@ -1,0 +1,115 @@
+"""The neural driver's run loop: post-processing, the guard, the PB switch."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ndst_app.drivers.neural import GuardConfig, NeuralDriver, PostProcess
+from ndst_app.types import Observation
+
+OBS = Observation(
+    frame=0,
+    t_s=0.0,
+    image=np.zeros((160, 320, 3), np.uint8),
+    speed_mps=20.0,
+    vx_mps=20.0,
+    vy_mps=0.0,
+    ax_mps2=0.0,
+    ay_mps2=0.0,
+    yaw_rate_rps=0.0,
+    x_m=0.0,
+    y_m=0.0,
+    yaw_rad=0.0,
+    station_m=0.0,
+    lateral_offset_m=0.0,
+    road_offset_m=-2.2,
+    target_speed_mps=20.0,
+    lap=0,
+    off_road=False,
+    steer_angle_rad=0.0,
+)
+
+
+class FakePolicy:
+    """Stands in for NDST: fixed raw BDM and PB actions."""
+
+    def __init__(self, bdm, pb):
+        self.bdm_action, self.pb_action = np.array(bdm, float), pb
+        self.pb = None if pb is None else object()
+
+    def predict_frame(self, image, speed, target):
+        pb = None if self.pb_action is None else np.array(self.pb_action, float)
+        return self.bdm_action.copy(), pb
+
+
+def test_post_process_follows_the_authors_thresholds():
+    p = PostProcess()
+    hard = p.apply(0.5, 0.7, 0.6)
+    assert (hard.steering, hard.throttle, hard.brake) == pytest.approx((0.4, 0.0, 0.6))
+    firm = p.apply(0.5, 0.7, 0.3)
+    assert (firm.steering, firm.throttle) == pytest.approx((0.45, 0.0))
+    light = p.apply(0.5, 0.7, 0.01)
+    assert (light.throttle, light.brake) == pytest.approx((0.7, 0.0))
+    clipped = p.apply(3.0, 1.5, -0.2)
+    assert (clipped.steering, clipped.throttle, clipped.brake) == (1.0, 1.0, 0.0)
+
+
+def test_bdm_alone_passes_through():
+    d = NeuralDriver(FakePolicy([0.1, 0.4, 0.0], None))
+    u = d.act(OBS)
+    assert (u.steering, u.throttle, u.brake) == pytest.approx((0.1, 0.4, 0.0))
+    assert np.isnan(d.last["pb_throttle"]) and d.last["pb_weight"] == 0.0
+    assert not d.has_pb and not d.pb_enabled
+
+
+def test_pb_replaces_the_bdm_when_on():
+    d = NeuralDriver(FakePolicy([0.02, 0.4, 0.0], [0.025, 0.9, 0.0]))
+    u = d.act(OBS)
+    assert (u.steering, u.throttle) == pytest.approx((0.025, 0.9))
+    assert d.interventions == 0 and d.last["guard"] == 0.0
+
+
+def test_pb_switch_is_rate_limited_both_ways():
+    d = NeuralDriver(FakePolicy([0.0, 0.2, 0.0], [0.0, 0.8, 0.0]), pb_enabled=False)
+    d.set_pb(True)
+    throttles = [d.act(OBS).throttle for _ in range(12)]
+    # 2 per second at 20 Hz: 0.1 of the way per step, full after 10 steps.
+    assert throttles[0] == pytest.approx(0.2 + 0.1 * 0.6)
+    assert np.all(np.diff(throttles) <= 0.06 + 1e-9)
+    assert throttles[-1] == pytest.approx(0.8)
+    d.set_pb(False)
+    back = [d.act(OBS).throttle for _ in range(12)]
+    assert back[0] == pytest.approx(0.8 - 0.06) and back[-1] == pytest.approx(0.2)
+
+
+def test_guard_keeps_a_bdm_brake():
+    d = NeuralDriver(FakePolicy([0.0, 0.0, 0.4], [0.0, 0.5, 0.05]))
+    u = d.act(OBS)
+    assert u.brake == pytest.approx(0.4) and u.throttle == 0.0
+    assert d.interventions == 1 and d.last["guard"] == 1.0
+
+
+def test_guard_bounds_the_steering_correction():
+    d = NeuralDriver(FakePolicy([0.1, 0.3, 0.0], [0.4, 0.3, 0.0]))
+    # At 5 m/s the lateral envelope is wide: only the correction bound applies.
+    assert d.act(replace(OBS, speed_mps=5.0)).steering == pytest.approx(0.15)
+    assert d.interventions == 1
+
+
+def test_guard_lateral_envelope():
+    # Cornering beyond the envelope: no more throttle than the BDM's.
+    d = NeuralDriver(FakePolicy([0.05, 0.2, 0.0], [0.05, 0.9, 0.0]))
+    hot = replace(OBS, ay_mps2=6.0)
+    assert d.act(hot).throttle == pytest.approx(0.2)
+    # At 30 m/s a 5 m/s^2 envelope allows about 0.0158 rad of road-wheel angle.
+    g = GuardConfig(max_steer_correction=1.0)
+    d = NeuralDriver(FakePolicy([0.0, 0.2, 0.0], [0.5, 0.2, 0.0]), guard=g)
+    u = d.act(replace(OBS, speed_mps=30.0))
+    assert 0.02 < u.steering < 0.03
+
+
+def test_needs_images():
+    d = NeuralDriver(FakePolicy([0.0, 0.0, 0.0], None))
+    with pytest.raises(ValueError, match="images"):
+        d.act(replace(OBS, image=None))
