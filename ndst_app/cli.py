@@ -244,6 +244,47 @@ def cmd_train_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- personalize ------------------------------------------------------------------------------
+def cmd_personalize(args: argparse.Namespace) -> int:
+    from ndst_app.personalize import PersonalizeConfig, personalize
+    from ndst_app.progress import ProgressBar
+
+    cfg = PersonalizeConfig(
+        epochs=args.epochs,
+        patience_epochs=args.patience,
+        lr=args.lr,
+        threads=args.threads,
+        seed=args.seed,
+    )
+    bars: dict[str, ProgressBar] = {}
+
+    def progress(p) -> None:
+        key = "features" if p.stage == "features" else f"epoch {p.epoch}/{p.epochs}"
+        if key not in bars:
+            for b in bars.values():
+                b.close()
+            bars.clear()
+            bars[key] = ProgressBar(p.batches, label=key, unit=" batches")
+        note = "" if p.val_loss is None else f"val {p.val_loss:.4f}"
+        bars[key].update(p.batch, note)
+
+    result = personalize(
+        args.driver, args.sessions_dir, args.models_dir, cfg, args.session or None, progress
+    )
+    for b in bars.values():
+        b.close()
+    for i, h in enumerate(result["history"], 1):
+        print(f"epoch {i}: train {h['train_loss']:.5f} val {h['val_loss']:.5f}")
+    if result.get("model_dir") is None:
+        raise UserError("training stopped before the first validation: no model was saved")
+    print(
+        f"best val {result['best_val_loss']:.5f} at epoch {result['best_epoch']}, "
+        f"{result['wall_s']:.0f} s"
+    )
+    print(result["model_dir"])
+    return 0
+
+
 # -- listings ---------------------------------------------------------------------------------
 def cmd_sessions(args: argparse.Namespace) -> int:
     from ndst_app.data.session import list_sessions
@@ -447,6 +488,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     _dirs(p)
     p.set_defaults(func=cmd_metrics)
+
+    p = sub.add_parser(
+        "personalize",
+        help="train a driver's Personalized Block on the frozen baseline",
+        description="Train a PB on the driver's complete sessions (human or scripted) on top of "
+        "the frozen BDM in MODELS/baseline; save it in MODELS/personal/DRIVER/<id>/ (printed "
+        "as the last line). Reports the data's coverage first and names the gaps.",
+    )
+    p.add_argument("--driver", required=True, help="driver name")
+    p.add_argument(
+        "--session", action="append", metavar="ID", help="only this session (repeatable)"
+    )
+    p.add_argument("--epochs", type=_positive(int), default=40, help="maximum epochs (40)")
+    p.add_argument("--patience", type=_positive(int), default=6, help="early stopping (6)")
+    p.add_argument("--lr", type=_positive(float), default=1e-4, help="learning rate (1e-4)")
+    p.add_argument("--threads", type=_positive(int), default=2, help="torch threads (2)")
+    p.add_argument("--seed", type=int, default=0, help="seed (0)")
+    _dirs(p)
+    p.set_defaults(func=cmd_personalize)
 
     p = sub.add_parser("sessions", help="list recorded sessions")
     p.add_argument("--driver", help="only this driver's sessions")

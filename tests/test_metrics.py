@@ -21,7 +21,7 @@ from ndst_app.analysis import (
     write_metrics_json,
 )
 from ndst_app.data.session import POLICY_COLUMNS, Session, SessionWriter
-from ndst_app.sim.track import track_from_dict
+from ndst_app.sim.track import Track, track_from_dict
 
 DT = 0.05  # 20 Hz control steps
 CONTRACT_KEYS = {
@@ -130,7 +130,8 @@ def test_circle_at_constant_speed():
     assert m["ax_p05_mps2"] == pytest.approx(0.0, abs=1e-12)
     assert m["gg_area"] == pytest.approx(0.0, abs=1e-12)
     assert m["mean_speed_mps"] == pytest.approx(v)
-    assert m["distance_m"] == pytest.approx(v * (n - 1) * DT)
+    assert m["distance_m"] == pytest.approx(v * n * DT)  # the last row is a step too
+    assert m["duration_s"] == pytest.approx(n * DT)
     assert m["jerk_rms_mps3"] == 0.0
 
 
@@ -179,26 +180,40 @@ TRACK = {
 }
 
 
-def curve_drive(a_exit: float = 1.0, v_curve: float = 15.0, v_top: float = 20.0):
-    """20 m/s, slowing at 1.5 m/s^2 to `v_curve` before the arc, holding it through the arc,
-    then accelerating at `a_exit` from the exit to `v_top`."""
-    track = track_from_dict(TRACK)
-    exit_s = track.pieces[1].start_station_m + track.pieces[1].length_m
-    s, v = 0.0, v_top
+def curve_drive(
+    a_exit: float = 1.0,
+    v_curve: float = 15.0,
+    v_top: float = 20.0,
+    track_dict: dict | None = None,
+    start_m: float = 0.0,
+    distance_m: float | None = None,
+) -> tuple[Track, Trace]:
+    """At `v_top`, slowing at 1.5 m/s^2 to `v_curve` in time for every arc, holding it through
+    the arc, then accelerating at `a_exit` from the exit back to `v_top`."""
+    track = track_from_dict(track_dict or TRACK)
+    arc_starts = [p.start_station_m for p in track.pieces if p.kind == "arc"]
+    if track.closed:
+        arc_starts += [s0 + lap * track.length_m for lap in (1, 2, 3) for s0 in arc_starts]
+    if distance_m is None:
+        distance_m = track.length_m - start_m - 1.0
+    s, v = start_m, v_top
     rows = []
-    while s < exit_s + 600:
-        if s >= exit_s:
-            a = a_exit if v < v_top else 0.0
-        elif s >= 100.0 and v > v_curve:
-            a = -1.5
-        else:
+    while s < start_m + distance_m:
+        k = float(track.curvature_at(track.wrap(s)))
+        to_arc = min((s0 - s for s0 in arc_starts if s0 > s), default=math.inf)
+        if k != 0.0:
             a = 0.0
-        k = float(track.curvature_at(s))
+        elif to_arc < 70.0:
+            a = -1.5 if v > v_curve else 0.0
+        else:
+            a = a_exit if v < v_top else 0.0
         rows.append((s, v, a, v * v * k))
         s += v * DT + 0.5 * a * DT * DT
         v = min(v_top, v + a * DT) if a > 0 else max(v_curve, v + a * DT) if a < 0 else v
     st, sp, ax, ay = (np.array(c) for c in zip(*rows, strict=True))
-    return track, make_trace(sp, ax=ax, ay=ay, target=v_top, station=st, progress_m=st)
+    station = track.wrap(st) if track.closed else st
+    trace = make_trace(sp, ax=ax, ay=ay, target=v_top, station=station, progress_m=st - start_m)
+    return track, trace
 
 
 def test_curve_exit_distance_to_target():
@@ -234,35 +249,49 @@ def test_exit_at_target_speed_is_not_counted_and_no_track_means_none():
 
 
 def test_curve_exit_not_reached_before_the_next_curve_is_unreached():
-    d = dict(TRACK, pieces=TRACK["pieces"][:2] + [{"type": "straight", "length_m": 30}] * 2)
-    d["pieces"] = d["pieces"] + [TRACK["pieces"][1], {"type": "straight", "length_m": 500}]
-    track = track_from_dict(d)
-    _, trace = curve_drive()
+    arc = TRACK["pieces"][1]
+    short = {"type": "straight", "length_m": 30}
+    d = dict(TRACK, pieces=[TRACK["pieces"][0], arc, short, short, arc, TRACK["pieces"][2]])
+    track, trace = curve_drive(track_dict=d)
     m = drive_metrics(trace, track)
-    # The exit of the first arc leads into 60 m of straight: too short to get back to 19 m/s.
-    assert m["curve_exits_unreached"] >= 1
-    assert m["curve_exit_dist_to_target_m"] is None or m["curve_exits_counted"] > 1
+    # 60 m between the arcs is too short to get back to 19 m/s; the last exit leads into 1 km.
+    assert m["curve_exits_counted"] == 2
+    assert m["curve_exits_unreached"] == 1
+    assert m["curve_exit_dist_to_target_m"] == pytest.approx(68.0, abs=1.0)
+
+
+SQUARE = {
+    "name": "square",
+    "road_width_m": 10.0,
+    "lane_offset_m": -2.5,
+    "closed": True,
+    "pieces": [
+        {"type": "straight", "length_m": 300},
+        {"type": "arc", "radius_m": 50, "angle_deg": 90, "direction": "left"},
+    ]
+    * 4,
+}
 
 
 def test_closed_track_exits_and_laps_across_the_start_line():
-    d = {
-        "name": "square",
-        "road_width_m": 10.0,
-        "lane_offset_m": -2.5,
-        "closed": True,
-        "pieces": [
-            {"type": "straight", "length_m": 300},
-            {"type": "arc", "radius_m": 50, "angle_deg": 90, "direction": "left"},
-        ]
-        * 4,
-    }
-    track = track_from_dict(d)
+    track, trace = curve_drive(track_dict=SQUARE, start_m=800.0, distance_m=3100.0)
+    m = drive_metrics(trace, track)
+    assert m["laps_completed"] == 2  # 3.1 km of a 1514 m lap
+    # Exits at 378.5, 757, 1135.6 and 1514.2 m (on the start line) per lap: 8 from 800 to 3900 m.
+    assert m["curve_exits_counted"] == 8 and m["curve_exits_unreached"] == 0
+    assert m["curve_exit_dist_to_target_m"] == pytest.approx(68.0, abs=1.0)
+    assert m["per_road_type"]["left"]["ay_p95_abs_mps2"] == pytest.approx(15**2 / 50)
+    assert m["per_road_type"]["right"]["samples"] == 0
+
+
+def test_closed_track_exits_never_recovered():
+    track = track_from_dict(SQUARE)
     # Two laps at a steady 15 m/s under a 20 m/s target: every exit slow, none recovered.
-    n = round(2 * track.length_m / 15.0 / DT)
+    n = math.floor(2 * track.length_m / 15.0 / DT) - 2
     progress = 15.0 * DT * np.arange(n)
     station = np.mod(progress + 50.0, track.length_m)
     m = drive_metrics(make_trace(np.full(n, 15.0), station=station, progress_m=progress), track)
-    assert m["laps_completed"] == 1  # one step short of two laps
+    assert m["laps_completed"] == 1  # two steps short of two laps
     # Four exits a lap, the last one on the start line, each crossed twice.
     assert m["curve_exits_counted"] == 8
     assert m["curve_exits_unreached"] == 8
@@ -419,7 +448,8 @@ def test_session_metrics_and_json(tmp_path):
     assert m["guard_interventions"] == 3
     assert m["off_road_events"] == 1
     assert m["curve_exit_dist_to_target_m"] == pytest.approx(68.0, abs=1.0)
-    assert m["distance_m"] == pytest.approx(float(trace.station_m[-1]), abs=0.01)
+    assert m["distance_m"] == pytest.approx(trace.station_m[-1] + 20.0 * DT, abs=0.01)
+    assert m["duration_s"] == pytest.approx(session.meta.duration_s)
 
     out = write_metrics_json(tmp_path / "out" / "metrics.json", m)
     assert json.loads(out.read_text()) == m

@@ -401,8 +401,13 @@ def drive_metrics(
     ay_max_abs_mps2, off_road_steps, curve_exits_counted, curve_exits_unreached,
     guard_steps, per_road_type ({straight, left, right} -> G-G summary; None without a track).
 
-    `laps_completed` overrides the laps counted from progress on a closed track. Curve exits
-    and per-road-type summaries need `track`; without it they are None / 0.
+    Each row stands for one control step (the median time step): `duration_s` and
+    `distance_m` include the last row's step, as meta.duration_s does. `laps_completed`
+    overrides the laps counted from that distance on a closed track (None without a track).
+    Curve exits and per-road-type summaries need `track`; without it they are None / 0.
+    A slow curve exit whose speed is not back to 95 % of the target before the next arc
+    starts (or the drive ends) counts in `curve_exits_unreached`, not in the median:
+    `curve_exits_counted` is reached + unreached.
     """
     n = len(trace)
     t, v = trace.t_s, trace.speed_mps
@@ -412,9 +417,15 @@ def drive_metrics(
         progress = _integrated_progress(t, v)
     progress = np.nan_to_num(progress)
 
-    distance = float(progress[-1] - progress[0]) if n else 0.0
+    # A row is the state before its step: the drive went on for one step after the last row
+    # (as meta.duration_s counts it), and a lap finished in that step is a lap.
+    dt_all = np.diff(t)
+    dt_ok = dt_all[np.isfinite(dt_all) & (dt_all > 0)]
+    step_s = float(np.median(dt_ok)) if len(dt_ok) else 0.0
+    last_v = float(np.nan_to_num(v[-1])) if n else 0.0
+    distance = float(progress[-1] - progress[0]) + last_v * step_s if n else 0.0
     finite_t = _finite(t)
-    duration = float(finite_t[-1] - finite_t[0]) if len(finite_t) else 0.0
+    duration = float(finite_t[-1] - finite_t[0]) + step_s if len(finite_t) else 0.0
 
     if laps_completed is None and track is not None:
         laps_completed = max(0, math.floor(distance / track.length_m)) if track.closed and n else 0

@@ -1,0 +1,170 @@
+"""Personalize: train one driver's Personalized Block on top of the frozen baseline.
+
+The same function serves `ndst-app personalize` and the app's background job: it reports
+through a callback and honours a stop event. The BDM is frozen by construction, since only its
+cached outputs and road features (computed once per run) reach the PB's training loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from ndst_app.analysis.coverage import coverage_of_sessions
+from ndst_app.data.names import validate_driver_name
+from ndst_app.data.session import Session, SessionError, list_sessions, new_session_id
+from ndst_app.nn.checkpoint import file_sha256, load_bdm
+from ndst_app.nn.dataset import load_drive_arrays
+from ndst_app.nn.preprocess import ActionScale
+from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
+from ndst_app.policies import baseline_dir
+from ndst_app.version import code_version
+
+
+@dataclass(frozen=True)
+class PersonalizeConfig:
+    """Budget and split of one personalization run."""
+
+    epochs: int = 40  # maximum epochs
+    patience_epochs: int = 6  # early stopping
+    lr: float = 1e-4  # Adam learning rate (the authors' 1e-4)
+    batch_size: int = 64  # the authors' batch size
+    val_fraction: float = 0.2  # held out, as whole chunks of driving (the authors: 20 %)
+    chunk_s: float = 10.0  # length of a validation chunk
+    threads: int = 1  # torch threads: 1 beside the app's driving loop
+    seed: int = 0  # initialisation, split and shuffling
+
+
+def training_sessions(
+    sessions_dir: Path, driver: str, session_ids: Sequence[str] | None = None
+) -> tuple[list[Session], list[str]]:
+    """The driver's sessions a PB may learn from, and why the others were left out."""
+    driver = validate_driver_name(driver)
+    chosen, skipped = [], []
+    for s in list_sessions(sessions_dir, driver):
+        m = s.meta
+        if session_ids and m.session_id not in session_ids:
+            continue
+        why = (
+            "incomplete"
+            if not m.complete
+            else "telemetry only (no camera frames)"
+            if m.telemetry_only
+            else "excluded from training"
+            if m.excluded_all
+            else "an autopilot drive, not the driver's own"
+            if m.source == "policy"
+            else ""
+        )
+        (skipped.append(f"{m.session_id}: {why}") if why else chosen.append(s))
+    if session_ids:
+        missing = (
+            set(session_ids)
+            - {s.meta.session_id for s in chosen}
+            - {line.split(":")[0] for line in skipped}
+        )
+        if missing:
+            raise SessionError(f"driver '{driver}' has no session {', '.join(sorted(missing))}")
+    return chosen, skipped
+
+
+def personalize(
+    driver: str,
+    sessions_dir: Path,
+    models_dir: Path,
+    cfg: PersonalizeConfig | None = None,
+    session_ids: Sequence[str] | None = None,
+    progress: Callable[[Progress], None] | None = None,
+    stop: StopEvent | None = None,
+    log: Callable[[str], None] = print,
+    model_id: str | None = None,
+) -> dict[str, Any]:
+    """Train and save `models/personal/<driver>/<id>/`; returns the result with `model_dir`."""
+    cfg = cfg or PersonalizeConfig()
+    sessions, skipped = training_sessions(sessions_dir, driver, session_ids)
+    for line in skipped:
+        log(f"left out {line}")
+    if not sessions:
+        raise SessionError(
+            f"driver '{driver}' has no usable session in {sessions_dir} "
+            "(record one first; telemetry-only, incomplete and excluded sessions do not count)"
+        )
+    coverage = coverage_of_sessions(sessions)
+    log(coverage.table())
+    if not coverage.ok():
+        log("warning: the data cannot teach these situations: " + "; ".join(coverage.gaps))
+
+    bdm_path = baseline_dir(models_dir)
+    bdm, bdm_card = load_bdm(bdm_path)
+    bdm_sha = file_sha256(bdm_path / "model.pt")
+    from ndst_app.nn.preprocess import InputConfig
+
+    input_cfg = InputConfig.from_dict(bdm_card["input_config"])
+    arrays = load_drive_arrays([s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads)
+    left_out = {Path(k).name: v for k, v in arrays.left_out.items() if v}
+    if left_out:
+        log(f"rows left out (excluded ranges or no image): {left_out}")
+    log(f"{len(arrays)} samples from {len(sessions)} session(s)")
+
+    import torch
+
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        bdm_actions, features = compute_features(
+            bdm, arrays.images, arrays.speeds_mps, progress=progress
+        )
+    finally:
+        torch.set_num_threads(previous_threads)
+    del arrays.images  # 40 KB a frame; the features are all the PB needs from here on
+
+    out_dir = (
+        Path(models_dir)
+        / "personal"
+        / validate_driver_name(driver)
+        / (model_id or new_session_id())
+    )
+    train_cfg = TrainConfig(
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        patience_epochs=cfg.patience_epochs,
+        val_fraction=cfg.val_fraction,
+        seed=cfg.seed,
+        num_threads=cfg.threads,
+        resumable=False,  # a PB's optimiser state is 45 MB and the run takes a minute
+    )
+    card_extra = {
+        "driver": driver,
+        "input_config": bdm_card["input_config"],
+        "training_data": {
+            "sessions": [s.meta.session_id for s in sessions],
+            "tracks": sorted({s.meta.track for s in sessions}),
+            "samples": int(len(bdm_actions)),
+            "left_out_rows": left_out,
+            "skipped_sessions": skipped,
+        },
+        "coverage": coverage.to_dict(),
+        "personalize_config": asdict(cfg),
+        "code_version": code_version(),
+    }
+    result = train_pb(
+        features,
+        bdm_actions,
+        arrays.speeds_mps,
+        arrays.target_speeds_mps,
+        arrays.actions,
+        arrays.groups,
+        train_cfg,
+        out_dir,
+        ActionScale.from_dict(bdm_card["action_scale"]),
+        bdm_sha,
+        progress=progress,
+        stop=stop,
+        card_extra=card_extra,
+    )
+    result["model_dir"] = str(out_dir) if result.get("model_path") else None
+    result["coverage"] = coverage.to_dict()
+    return result

@@ -1,0 +1,212 @@
+"""Personalize and drive end to end on tiny budgets, with a small untrained BDM."""
+
+import json
+
+import pytest
+import torch
+
+from ndst_app.cli import main
+from ndst_app.data.session import Session, SessionWriter, update_meta
+from ndst_app.nn.bdm import BDM
+from ndst_app.nn.checkpoint import file_sha256, load_pb, save_model
+from ndst_app.nn.preprocess import ActionScale
+from ndst_app.personalize import PersonalizeConfig, personalize, training_sessions
+
+
+@pytest.fixture(scope="module")
+def world_dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ndst")
+    models, sessions = root / "models", root / "sessions"
+    torch.manual_seed(0)
+    save_model(models / "baseline", BDM(), {"action_scale": ActionScale()})
+    for seed in (1, 2):
+        code = main(
+            [
+                "record",
+                "--driver",
+                "alice",
+                "--track",
+                "circuit-train",
+                "--autodrive",
+                "style-b",
+                "--duration",
+                "6",
+                "--target-profile",
+                f"random:{seed}",
+                "--seed",
+                str(seed),
+                "--sessions-dir",
+                str(sessions),
+            ]
+        )
+        assert code == 0
+    return models, sessions
+
+
+def test_personalize_trains_a_pb_on_the_frozen_bdm(world_dirs, capsys):
+    models, sessions = world_dirs
+    bdm_hash = file_sha256(models / "baseline" / "model.pt")
+    messages = []
+    result = personalize(
+        "alice",
+        sessions,
+        models,
+        PersonalizeConfig(epochs=2, patience_epochs=2),
+        log=messages.append,
+    )
+    assert result["model_dir"] is not None
+    assert file_sha256(models / "baseline" / "model.pt") == bdm_hash  # the BDM is untouched
+    pb, card = load_pb(result["model_dir"], bdm_sha256=bdm_hash)
+    assert card["parent_bdm_sha256"] == bdm_hash
+    assert card["training_data"]["samples"] == 240
+    assert len(card["training_data"]["sessions"]) == 2
+    assert "coverage" in card and card["driver"] == "alice"
+    # 12 s of driving cannot cover every situation: the gaps are named.
+    assert any("warning" in m for m in messages)
+    assert len(result["history"]) == 2
+
+
+def test_drive_with_the_personal_model_records_both_outputs(world_dirs, tmp_path, capsys):
+    models, sessions = world_dirs
+    personalize("alice", sessions, models, PersonalizeConfig(epochs=1), log=lambda m: None)
+    code = main(
+        [
+            "drive",
+            "--track",
+            "circuit-test",
+            "--policy",
+            "personal:alice",
+            "--duration",
+            "2",
+            "--target-speed",
+            "15",
+            "--out",
+            str(tmp_path),
+            "--models-dir",
+            str(models),
+        ]
+    )
+    out = capsys.readouterr().out
+    assert code == 0
+    folder = out.strip().splitlines()[-1]
+    s = Session.open(folder)
+    assert s.meta.source == "policy" and len(s) == 40
+    assert s.policy_columns
+    assert (s.column("pb_weight") == 1.0).all()
+    metrics = json.loads((s.path / "metrics.json").read_text())
+    for key in ("distance_m", "off_road_events", "gg_area", "guard_interventions"):
+        assert key in metrics
+
+
+def test_drive_with_pb_off_and_baseline(world_dirs, tmp_path, capsys):
+    models, _ = world_dirs
+    code = main(
+        [
+            "drive",
+            "--track",
+            "straight-10km",
+            "--policy",
+            "personal:alice",
+            "--pb",
+            "off",
+            "--duration",
+            "1",
+            "--start-station",
+            "5",
+            "--out",
+            str(tmp_path),
+            "--models-dir",
+            str(models),
+        ]
+    )
+    assert code == 0
+    s = Session.open(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (s.column("pb_weight") == 0.0).all()
+    code = main(
+        [
+            "drive",
+            "--track",
+            "straight-10km",
+            "--policy",
+            "baseline",
+            "--distance",
+            "5",
+            "--start-station",
+            "5",
+            "--out",
+            str(tmp_path),
+            "--models-dir",
+            str(models),
+        ]
+    )
+    assert code == 0
+
+
+def test_unusable_sessions_are_left_out_with_a_reason(world_dirs, tmp_path):
+    models, sessions = world_dirs
+    w = SessionWriter(tmp_path, "bob", "circuit-train", "human", 20.0)
+    for i in range(5):
+        row = {
+            c: 0.0
+            for c in (
+                "t_s",
+                "steering",
+                "throttle",
+                "brake",
+                "speed_mps",
+                "vx_mps",
+                "vy_mps",
+                "ax_mps2",
+                "ay_mps2",
+                "yaw_rate_rps",
+                "x_m",
+                "y_m",
+                "yaw_rad",
+                "station_m",
+                "lateral_offset_m",
+                "target_speed_mps",
+            )
+        }
+        row["t_s"] = i * 0.05
+        w.append(row)
+    w.close()
+    chosen, skipped = training_sessions(tmp_path, "bob")
+    assert not chosen and "telemetry only" in skipped[0]
+    with pytest.raises(ValueError, match="no usable session"):
+        personalize("bob", tmp_path, models, PersonalizeConfig(epochs=1), log=lambda m: None)
+    # An excluded session is left out too.
+    first = sorted(training_sessions(sessions, "alice")[0], key=lambda s: s.meta.session_id)[0]
+    update_meta(first.path, excluded_all=True)
+    try:
+        chosen, skipped = training_sessions(sessions, "alice")
+        assert len(chosen) == 1 and "excluded" in skipped[0]
+    finally:
+        update_meta(first.path, excluded_all=False)
+
+
+def test_personalize_cli_errors(world_dirs, tmp_path, capsys):
+    models, sessions = world_dirs
+    code = main(
+        [
+            "personalize",
+            "--driver",
+            "nobody",
+            "--sessions-dir",
+            str(sessions),
+            "--models-dir",
+            str(models),
+        ]
+    )
+    assert code == 2 and "no usable session" in capsys.readouterr().err
+    code = main(
+        [
+            "personalize",
+            "--driver",
+            "alice",
+            "--sessions-dir",
+            str(sessions),
+            "--models-dir",
+            str(tmp_path / "empty"),
+        ]
+    )
+    assert code == 2 and "model" in capsys.readouterr().err.lower()
