@@ -5,7 +5,6 @@ Figures, not pass/fail: speed targets are checked by reading these, never by tim
 
 from __future__ import annotations
 
-import statistics
 import tempfile
 import time
 from collections.abc import Callable
@@ -61,35 +60,20 @@ def bench_recording(track_name: str, seconds: float) -> dict[str, float]:
     }
 
 
-def bench_render_sizes(track_name: str, frames: int) -> dict[str, float]:
-    from ndst_app.nn.preprocess import InputConfig
-    from ndst_app.sim.render import Renderer
-    from ndst_app.sim.track import load_track
-
-    track = load_track(track_name)
-    net = InputConfig()
-    out: dict[str, float] = {}
-    with Renderer(track) as r:
-        for w, h in ((320, 160), (net.width_px, net.height_px)):
-            times = []
-            for i in range(frames):
-                x, y, yaw = (float(v) for v in track.pose_at(5.0 * i, track.lane_offset_m))
-                t0 = time.perf_counter()
-                r.render(x, y, yaw, w, h)
-                times.append((time.perf_counter() - t0) * 1000)
-            out[f"render_{w}x{h}_ms_median"] = statistics.median(times)
-    return out
-
-
 def run_bench(track_name: str = "circuit-train", quick: bool = False) -> dict[str, float]:
     """All figures, one process, one thread for torch (like the app's driving loop)."""
     results: dict[str, float | str] = {"track": track_name}
     results |= bench_physics(5000 if quick else 20000)
-    results |= bench_render_sizes(track_name, 50 if quick else 200)
+    from ndst_app.sim.render import bench_render
+
+    results |= {f"render_{k}": v for k, v in bench_render(track_name).items()}
     results |= bench_recording(track_name, 10.0 if quick else 30.0)
     try:
         from ndst_app.nn.bench import bench_nn
     except ImportError:  # torch missing: the simulator figures still stand
         return results
-    results |= bench_nn(quick=quick)
+    if quick:
+        results |= bench_nn(train_samples=512, pb_samples=1024, feature_frames=256)
+    else:
+        results |= bench_nn()
     return results

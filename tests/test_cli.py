@@ -124,3 +124,55 @@ def test_every_subcommand_has_help(capsys):
             main([name, "--help"])
         assert e.value.code == 0
         assert "usage" in capsys.readouterr().out
+
+
+def test_killed_recording_keeps_all_but_the_last_second(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ndst_app.cli",
+            "record",
+            "--driver",
+            "crash",
+            "--track",
+            "circuit-train",
+            "--autodrive",
+            "standard",
+            "--duration",
+            "600",
+            "--sessions-dir",
+            str(tmp_path),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        csv = None
+        rows_seen = 0
+        while time.monotonic() < deadline:
+            found = list(tmp_path.glob("crash/*/telemetry.csv"))
+            if found:
+                csv = found[0]
+                rows_seen = max(0, csv.read_bytes().count(b"\n") - 1)
+                if rows_seen > 100:
+                    break
+            time.sleep(0.2)
+        assert csv is not None and rows_seen > 100, "the recorder did not start"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    s = Session.open(csv.parent)
+    assert not s.meta.complete
+    # Rows on disk when it died, less at most one second (20 rows) not yet synced.
+    assert len(s) >= rows_seen - 20
+    assert s.image(len(s) - 1).shape == (160, 320, 3)

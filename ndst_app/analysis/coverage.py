@@ -1,0 +1,429 @@
+"""Coverage of recorded driving data: which longitudinal situations it holds, and the gaps.
+
+A Personalized Block trained on thin data learns the missing situations wrong (a prototype on
+6k samples never learned to slow for curves; one without cruising near the top speed never
+reached 30 m/s). So before personalizing, the data is binned by speed band and phase
+(accelerating, cruising, braking) and the launches from standstill and curve approaches are
+counted; every cell or count below its minimum is named as a gap.
+
+Every band is judged alike: a band above the highest target speed of the drives is still a
+gap when empty, because the PB will be asked for those speeds on other tracks. Nothing here
+reads the target speed, which keeps the rule explicit.
+
+Only numpy, the standard library, `ndst_app.data` and `ndst_app.sim.track`: analysis must run
+without torch, viser or pybullet.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ndst_app.analysis.metrics import load_session_track
+from ndst_app.data.session import Session
+from ndst_app.sim.track import Track
+
+__all__ = [
+    "PHASES",
+    "Coverage",
+    "CoverageConfig",
+    "band_labels",
+    "coverage_of_arrays",
+    "coverage_of_sessions",
+]
+
+PHASES: tuple[str, ...] = ("accelerating", "cruising", "braking")
+# A station step implying more than this is a reset or teleport, not driving: crossing an arc
+# start by jumping there is no curve approach.
+_MAX_STATION_STEP_MPS = 100.0
+
+
+@dataclass(frozen=True)
+class CoverageConfig:
+    """What counts as covered. Defaults suit the paper's tracks (targets up to 30 m/s)."""
+
+    # Band edges, increasing; below the first is standstill (not a band), at or above the
+    # last falls in no band.
+    speed_bands_mps: tuple[float, ...] = (0.5, 8.0, 15.0, 22.0, 28.0, 60.0)
+    # ax above this is accelerating, below its negative braking, in between cruising.
+    accel_threshold_mps2: float = 0.25
+    # A (band, phase) cell with less time than this is a gap.
+    min_seconds_per_cell: float = 10.0
+    # Launches needed: a standstill followed, in the same drive, by reaching launch_speed_mps.
+    min_launches: int = 3
+    # Curve approaches needed: entries from a straight into an arc of the track.
+    min_curve_approaches: int = 4
+    # Rows per second of arrays given to coverage_of_arrays (sessions use their own meta).
+    control_hz: float = 20.0
+    # The speed that ends a launch (the paper's style shows between standstill and here).
+    launch_speed_mps: float = 8.0
+
+    def __post_init__(self) -> None:
+        edges = self.speed_bands_mps
+        if len(edges) < 2 or not all(math.isfinite(e) for e in edges):
+            raise ValueError(f"CoverageConfig: speed_bands_mps needs >= 2 finite edges: {edges}")
+        if edges[0] <= 0 or any(b <= a for a, b in zip(edges, edges[1:], strict=False)):
+            raise ValueError(
+                f"CoverageConfig: speed_bands_mps must be positive and increasing: {edges}"
+            )
+        if not self.accel_threshold_mps2 >= 0 or not self.min_seconds_per_cell >= 0:
+            raise ValueError(
+                "CoverageConfig: accel_threshold_mps2 and min_seconds_per_cell must be >= 0"
+            )
+        if self.min_launches < 0 or self.min_curve_approaches < 0:
+            raise ValueError("CoverageConfig: min_launches and min_curve_approaches must be >= 0")
+        if not (math.isfinite(self.control_hz) and self.control_hz > 0):
+            raise ValueError(f"CoverageConfig: control_hz must be > 0, got {self.control_hz}")
+        if not self.launch_speed_mps > edges[0]:
+            raise ValueError(
+                f"CoverageConfig: launch_speed_mps ({self.launch_speed_mps}) must exceed the "
+                f"standstill speed ({edges[0]})"
+            )
+
+    @property
+    def standstill_mps(self) -> float:
+        return self.speed_bands_mps[0]
+
+
+def _num(x: float) -> str:
+    return f"{x:g}"
+
+
+def band_labels(cfg: CoverageConfig) -> list[str]:
+    """The band labels in speed order: "0.5-8", "8-15", ..."""
+    e = cfg.speed_bands_mps
+    return [f"{_num(a)}-{_num(b)}" for a, b in zip(e, e[1:], strict=False)]
+
+
+def _floor_tenth(x: float) -> str:
+    # Rounded down, so that 9.96 s never reads as the "10 s" it falls short of.
+    return _num(math.floor(x * 10 + 1e-9) / 10)
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """What the data covers. Seconds count rows times the control period."""
+
+    cells: dict[str, dict[str, float]]  # band label -> phase -> seconds
+    standstill_s: float  # time below the first band edge
+    launches: int  # standstills followed by reaching launch_speed_mps in the same drive
+    curve_approaches: int  # forward entries into arcs; 0 where the track is unknown
+    total_s: float  # all rows counted, including those in no cell
+    gaps: list[str]  # human-readable, one per cell or count below its minimum
+    notes: list[str] = field(default_factory=list)  # remarks that are not gaps (unknown track)
+    config: CoverageConfig = field(default_factory=CoverageConfig)  # the minimums applied
+
+    def ok(self) -> bool:
+        """Whether no gap was found."""
+        return not self.gaps
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict (fresh copies of the containers)."""
+        return {
+            "cells": {band: dict(phases) for band, phases in self.cells.items()},
+            "standstill_s": self.standstill_s,
+            "launches": self.launches,
+            "curve_approaches": self.curve_approaches,
+            "total_s": self.total_s,
+            "gaps": list(self.gaps),
+            "notes": list(self.notes),
+            "ok": self.ok(),
+            "config": {
+                k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self.config).items()
+            },
+        }
+
+    def table(self) -> str:
+        """A text table (rows bands, columns phases, seconds; * marks a gap), then the gaps."""
+        cfg = self.config
+        width = max([len("band m/s")] + [len(b) for b in self.cells])
+        cols = [max(len(p), 8) for p in PHASES]
+        lines = [
+            "  ".join(
+                [
+                    f"{'band m/s':<{width}}",
+                    *(f"{p:>{w}}" for p, w in zip(PHASES, cols, strict=True)),
+                ]
+            )
+        ]
+        for band, phases in self.cells.items():
+            cells = []
+            for p, w in zip(PHASES, cols, strict=True):
+                s = phases.get(p, 0.0)
+                mark = "*" if s < cfg.min_seconds_per_cell else " "
+                cells.append(f"{s:>{w - 1}.1f}{mark}")
+            lines.append("  ".join([f"{band:<{width}}", *cells]).rstrip())
+        lines.append(f"* below {_num(cfg.min_seconds_per_cell)} s")
+        lines.append(
+            f"standstill {self.standstill_s:.1f} s, "
+            f"launches {self.launches} (need {cfg.min_launches}), "
+            f"curve approaches {self.curve_approaches} (need {cfg.min_curve_approaches}), "
+            f"total {self.total_s:.1f} s"
+        )
+        if self.gaps:
+            lines.append(f"gaps ({len(self.gaps)}):")
+            lines.extend(f"  - {g}" for g in self.gaps)
+        else:
+            lines.append("no gaps")
+        if self.notes:
+            lines.append("notes:")
+            lines.extend(f"  - {n}" for n in self.notes)
+        return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- counting
+
+
+@dataclass
+class _Tally:
+    """Sums over one or more chunks of rows, before the minimums are applied."""
+
+    cell_s: np.ndarray  # (bands, phases) seconds
+    standstill_s: float = 0.0
+    above_s: float = 0.0  # at or above the top band edge
+    unclassified_s: float = 0.0  # speed or ax not finite
+    launches: int = 0
+    curve_approaches: int = 0
+    total_s: float = 0.0
+
+
+def _runs(segment_ids: np.ndarray | None, n: int) -> np.ndarray:
+    """A run number per row, changing wherever the segment id does."""
+    if segment_ids is None or n == 0:
+        return np.zeros(n, dtype=np.int64)
+    ids = np.asarray(segment_ids)
+    if ids.shape != (n,):
+        raise ValueError(f"segment_ids has shape {ids.shape}, expected ({n},)")
+    return np.concatenate([[0], np.cumsum(ids[1:] != ids[:-1])])
+
+
+def _count_launches(speed: np.ndarray, runs: np.ndarray, cfg: CoverageConfig) -> int:
+    # Only standstill (-1) and launched (+1) rows matter; a launch is a -1 whose next such
+    # row is a +1 of the same run. Mid speeds and NaN between them neither end nor break it.
+    code = np.zeros(len(speed), dtype=np.int8)
+    with np.errstate(invalid="ignore"):
+        code[speed < cfg.standstill_mps] = -1
+        code[speed >= cfg.launch_speed_mps] = 1
+    idx = np.flatnonzero(code)
+    c, r = code[idx], runs[idx]
+    return int(np.count_nonzero((c[:-1] == -1) & (c[1:] == 1) & (r[:-1] == r[1:])))
+
+
+def _curve_entries(track: Track) -> np.ndarray:
+    """Start stations of arcs entered from a straight; a chain of arcs is one curve."""
+    pieces = track.pieces
+    out = []
+    for i, p in enumerate(pieces):
+        if p.kind != "arc":
+            continue
+        if i == 0:
+            # An open track starting in an arc is never entered; a closed one is from its end.
+            if not track.closed or pieces[-1].kind == "arc":
+                continue
+        elif pieces[i - 1].kind == "arc":
+            continue
+        out.append(p.start_station_m)
+    return np.asarray(out, dtype=float)
+
+
+def _count_curve_approaches(
+    station: np.ndarray, track: Track, runs: np.ndarray, dt_s: float
+) -> int:
+    entries = _curve_entries(track)
+    n = len(station)
+    if not len(entries) or n < 2:
+        return 0
+    length = track.length_m
+    with np.errstate(invalid="ignore"):
+        d = np.diff(station)
+        if track.closed:
+            # The station falls back at the start line: take the shortest way round.
+            d = (d + length / 2) % length - length / 2
+        brk = ~np.isfinite(d) | (np.abs(d) > _MAX_STATION_STEP_MPS * dt_s) | (runs[1:] != runs[:-1])
+    starts = np.concatenate([[0], np.flatnonzero(brk) + 1])
+    ends = np.concatenate([starts[1:], [n]])
+    count = 0
+    for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+        if b - a < 2 or not math.isfinite(station[a]):
+            continue
+        u = station[a] + np.concatenate([[0.0], np.cumsum(d[a : b - 1])])
+        # Entries in (start, furthest] are the crossings of the running maximum, which only
+        # moves forward: rocking over an arc start, or backing up and driving on, is one entry.
+        lo, hi = float(u[0]), float(np.max(u))
+        if track.closed:
+            count += int(
+                np.sum(np.floor((hi - entries) / length) - np.floor((lo - entries) / length))
+            )
+        else:
+            count += int(np.count_nonzero((entries > lo) & (entries <= hi)))
+    return count
+
+
+def _tally(
+    speed: np.ndarray,
+    ax: np.ndarray,
+    station: np.ndarray | None,
+    track: Track | None,
+    runs: np.ndarray,
+    dt_s: float,
+    cfg: CoverageConfig,
+) -> _Tally:
+    edges = np.asarray(cfg.speed_bands_mps, dtype=float)
+    n_bands = len(edges) - 1
+    t = _Tally(cell_s=np.zeros((n_bands, len(PHASES))))
+    n = len(speed)
+    t.total_s = n * dt_s
+    if n == 0:
+        return t
+    finite_v = np.isfinite(speed)
+    band = np.searchsorted(edges, np.where(finite_v, speed, 0.0), side="right") - 1
+    t.standstill_s = float(np.count_nonzero(finite_v & (band < 0))) * dt_s
+    t.above_s = float(np.count_nonzero(finite_v & (band >= n_bands))) * dt_s
+    in_band = finite_v & (band >= 0) & (band < n_bands)
+    ok = in_band & np.isfinite(ax)
+    t.unclassified_s = float(np.count_nonzero(~finite_v | (in_band & ~ok))) * dt_s
+    thr = cfg.accel_threshold_mps2
+    phase = np.where(ax > thr, 0, np.where(ax < -thr, 2, 1))
+    counts = np.bincount(band[ok] * len(PHASES) + phase[ok], minlength=n_bands * len(PHASES))
+    t.cell_s = counts.reshape(n_bands, len(PHASES)) * dt_s
+    t.launches = _count_launches(speed, runs, cfg)
+    if station is not None and track is not None:
+        t.curve_approaches = _count_curve_approaches(station, track, runs, dt_s)
+    return t
+
+
+def _finish(tallies: Sequence[_Tally], cfg: CoverageConfig, notes: list[str]) -> Coverage:
+    labels = band_labels(cfg)
+    cell_s = sum((t.cell_s for t in tallies), np.zeros((len(labels), len(PHASES))))
+
+    def total(name: str) -> float:
+        # Rounded: 56 rows of 0.05 s are 2.8 s, not 2.8000000000000003.
+        return round(float(sum(getattr(t, name) for t in tallies)), 6)
+
+    cells = {
+        label: {p: round(float(cell_s[i, j]), 6) for j, p in enumerate(PHASES)}
+        for i, label in enumerate(labels)
+    }
+    launches = sum(t.launches for t in tallies)
+    curves = sum(t.curve_approaches for t in tallies)
+    gaps = [
+        f"{p} at {label} m/s: {_floor_tenth(s)} s of {_num(cfg.min_seconds_per_cell)} s needed"
+        for label, phases in cells.items()
+        for p, s in phases.items()
+        if s < cfg.min_seconds_per_cell
+    ]
+    if launches < cfg.min_launches:
+        gaps.append(f"launches from standstill: {launches} of {cfg.min_launches}")
+    if curves < cfg.min_curve_approaches:
+        gaps.append(f"curve approaches: {curves} of {cfg.min_curve_approaches}")
+    notes = list(notes)
+    above = total("above_s")
+    if above > 0:
+        notes.append(f"{_num(above)} s at or above {_num(cfg.speed_bands_mps[-1])} m/s: no band")
+    unclassified = total("unclassified_s")
+    if unclassified > 0:
+        notes.append(f"{_num(unclassified)} s without a finite speed or ax: in no cell")
+    return Coverage(
+        cells=cells,
+        standstill_s=total("standstill_s"),
+        launches=launches,
+        curve_approaches=curves,
+        total_s=total("total_s"),
+        gaps=gaps,
+        notes=notes,
+        config=cfg,
+    )
+
+
+def _track_notes(track: Track | None, where: str) -> list[str]:
+    if track is None:
+        return [f"{where}: no track, so its curve approaches are not counted"]
+    if not len(_curve_entries(track)):
+        return [f"{where}: track {track.name!r} has no curve entered from a straight"]
+    return []
+
+
+# ----------------------------------------------------------------------------- entry points
+
+
+def coverage_of_arrays(
+    speed_mps: np.ndarray | Sequence[float],
+    ax_mps2: np.ndarray | Sequence[float],
+    station_m: np.ndarray | Sequence[float] | None = None,
+    track: Track | None = None,
+    cfg: CoverageConfig | None = None,
+    segment_ids: np.ndarray | Sequence[Any] | None = None,
+) -> Coverage:
+    """Coverage of one or more drives given as per-row arrays at `cfg.control_hz`.
+
+    Rows whose `segment_ids` differ from the previous row's start a new drive: a launch or a
+    curve approach is never pieced together across drives. Curve approaches need both
+    `station_m` and `track`; without them they are 0 (and a note says so). `cfg` None means
+    the defaults.
+    """
+    cfg = cfg if cfg is not None else CoverageConfig()
+    speed = np.atleast_1d(np.asarray(speed_mps, dtype=float))
+    ax = np.atleast_1d(np.asarray(ax_mps2, dtype=float))
+    if speed.ndim != 1 or ax.shape != speed.shape:
+        raise ValueError(f"speed_mps {speed.shape} and ax_mps2 {ax.shape} must be equal 1-D")
+    station = None
+    if station_m is not None:
+        station = np.atleast_1d(np.asarray(station_m, dtype=float))
+        if station.shape != speed.shape:
+            raise ValueError(f"station_m has shape {station.shape}, expected {speed.shape}")
+    runs = _runs(segment_ids, len(speed))
+    notes = []
+    if station is None or track is None:
+        notes.append("no track or no station given, so curve approaches are not counted")
+    else:
+        notes.extend(_track_notes(track, "the drive"))
+    tally = _tally(speed, ax, station, track, runs, 1.0 / cfg.control_hz, cfg)
+    return _finish([tally], cfg, notes)
+
+
+def coverage_of_sessions(
+    sessions: Sequence[Session],
+    cfg: CoverageConfig | None = None,
+) -> Coverage:
+    """Coverage of the rows of `sessions` that training would use.
+
+    Rows outside `session.training_mask()` do not count, and each unbroken stretch of kept
+    rows is a drive of its own (a launch is not pieced together across an excluded range).
+    Each session's rows last 1 / its meta.control_hz; its track is loaded from meta.track, and
+    a session whose track does not load adds no curve approaches (a note names it). `cfg`
+    None means the defaults (its control_hz is not used here).
+    """
+    cfg = cfg if cfg is not None else CoverageConfig()
+    tracks: dict[str, Track | None] = {}
+    tallies: list[_Tally] = []
+    notes: list[str] = []
+    excluded_all = 0
+    for session in sessions:
+        name = session.meta.track
+        if name not in tracks:
+            tracks[name] = load_session_track(session)
+        track = tracks[name]
+        mask = np.asarray(session.training_mask(), dtype=bool)
+        if len(mask) and not mask.any():
+            excluded_all += 1
+        keep = np.flatnonzero(mask)
+        # A kept row whose predecessor was dropped (or another stretch's) starts a new run.
+        stretch = np.concatenate([[0], np.cumsum(np.diff(keep) != 1)]) if len(keep) else keep
+        speed = np.asarray(session.column("speed_mps"), dtype=float)[keep]
+        ax = np.asarray(session.column("ax_mps2"), dtype=float)[keep]
+        station = np.asarray(session.column("station_m"), dtype=float)[keep]
+        if len(keep):
+            notes.extend(_track_notes(track, f"{session.meta.driver}/{session.meta.session_id}"))
+        dt_s = 1.0 / session.meta.control_hz
+        tallies.append(_tally(speed, ax, station, track, stretch, dt_s, cfg))
+    if excluded_all:
+        notes.append(f"{excluded_all} session(s) wholly excluded from training: not counted")
+    if not sessions:
+        notes.append("no sessions")
+    return _finish(tallies, cfg, notes)
