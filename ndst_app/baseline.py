@@ -12,6 +12,7 @@ most episodes, which is what taught a prototype to recover instead of leaving th
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 from collections.abc import Callable
@@ -33,6 +34,7 @@ from ndst_app.sim.world import World
 from ndst_app.version import code_version
 
 TRAINING_TRACKS = ("ndst-train", "circuit-train")  # never the test tracks
+RECIPE_FILE = "recipe.json"
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,11 @@ class Episode:
     jerk: float
     dart_sigma: float  # 0 = no disturbance
     seed: int  # driver and disturbance seed
+
+
+def read_recipe(path: Path) -> BaselineRecipe:
+    d = json.loads(Path(path).read_text())
+    return BaselineRecipe(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def draw_episodes(recipe: BaselineRecipe) -> list[Episode]:
@@ -138,6 +145,9 @@ def generate_baseline_data(
 ) -> list[tuple[str, int, int]]:
     """Record every episode of the recipe under `out_dir` (skipping ones already complete)."""
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # The recipe travels with the data, so the model card can name it whatever trains later.
+    (out_dir / RECIPE_FILE).write_text(json.dumps(asdict(recipe), indent=1) + "\n")
     todo = []
     done: list[tuple[str, int, int]] = []
     for ep in draw_episodes(recipe):
@@ -194,6 +204,9 @@ def train_baseline(
     log(f"loading {len(sessions)} sessions from {data_dir}")
     arrays = load_drive_arrays([s.path for s in sessions], input_cfg, threads=cfg.num_threads)
     tracks = sorted({s.meta.track for s in sessions})
+    recipe_file = Path(data_dir) / RECIPE_FILE
+    if recipe is None and recipe_file.is_file():
+        recipe = read_recipe(recipe_file)
     log(f"{len(arrays)} samples from tracks {', '.join(tracks)}")
     card_extra = {
         "training_data": {
