@@ -219,7 +219,7 @@ def train_baseline(
         "train_config": asdict(cfg),
         "code_version": code_version(),
     }
-    return train_bdm(
+    result = train_bdm(
         arrays.images,
         arrays.speeds_mps,
         arrays.actions,
@@ -232,3 +232,16 @@ def train_baseline(
         card_extra=card_extra,
         groups=arrays.groups,
     )
+    if result.get("model_path"):
+        add_to_card(Path(out_dir), {"history": result["history"], "wall_s": result["wall_s"]})
+    return result
+
+
+def add_to_card(model_dir: Path, metrics: dict) -> None:
+    """Merge entries into a model card's `metrics` (the weights and their hash are untouched)."""
+    path = Path(model_dir) / "card.json"
+    card = json.loads(path.read_text())
+    card.setdefault("metrics", {}).update(metrics)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)

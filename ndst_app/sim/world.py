@@ -136,10 +136,8 @@ class World:
             ) % self.track.length_m - self.track.length_m / 2
         c.progress_m += delta
         c.station_m, c.road_offset_m = new_station, float(offsets[0])
-        beyond_edge = np.abs(offsets[1:]) > self.track.half_width_m
-        if not self.track.closed:
-            beyond_edge |= (stations[1:] <= 0.0) | (stations[1:] >= self.track.length_m)
-        c.off_road = bool(beyond_edge.any())
+        # Only the edges count: an open track's ends are where a drive starts and stops.
+        c.off_road = bool((np.abs(offsets[1:]) > self.track.half_width_m).any())
 
     # -- queries ------------------------------------------------------------------------------
     def laps(self, car: int = 0) -> int:

@@ -1,0 +1,118 @@
+"""Closed-loop evaluation of the shipped baseline; writes the results into its model card.
+
+Drives, each recorded with `ndst-app drive` under runs/eval-baseline/:
+- the BDM and the standard scripted driver, one lap each of circuit-test and ndst-test
+  (tracks the BDM never saw), from standstill;
+- the BDM on a lap of circuit-test with correlated steering noise (sigma 0.05) injected.
+Then `card.json` gets `metrics.closed_loop` and `models/baseline/MODEL_CARD.md` is rewritten.
+
+Usage: python scripts/evaluate_baseline.py [--models-dir models] [--out runs/eval-baseline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+from pathlib import Path
+
+from ndst_app.cli import main as cli
+
+DRIVES = {
+    "bdm_circuit_test": ["--track", "circuit-test", "--policy", "baseline", "--laps", "1"],
+    "standard_circuit_test": [
+        "--track", "circuit-test", "--policy", "scripted:standard", "--laps", "1",
+    ],
+    "bdm_circuit_test_noise": [
+        "--track", "circuit-test", "--policy", "baseline", "--laps", "1", "--noise", "0.05",
+        "--seed", "3",
+    ],
+    "bdm_ndst_test": ["--track", "ndst-test", "--policy", "baseline", "--laps", "1"],
+    "standard_ndst_test": ["--track", "ndst-test", "--policy", "scripted:standard", "--laps", "1"],
+}
+KEYS = (
+    "distance_m", "laps_completed", "off_road_events", "mean_abs_lateral_offset_m",
+    "max_abs_lateral_offset_m", "mean_speed_mps", "ay_p95_abs_mps2", "ax_p95_mps2",
+    "ax_p05_mps2", "dist_to_target_from_standstill_m", "curve_exit_dist_to_target_m",
+)
+
+
+def drive(name: str, argv: list[str], out: Path, models: Path) -> dict:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = cli(["drive", *argv, "--target-speed", "20", "--out", str(out / name),
+                    "--models-dir", str(models)])
+    if code != 0:
+        raise SystemExit(f"{name}: drive failed ({code})")
+    folder = Path(buf.getvalue().strip().splitlines()[-1])
+    metrics = json.loads((folder / "metrics.json").read_text())
+    print(f"{name}: " + ", ".join(f"{k}={metrics.get(k)}" for k in KEYS[:7]), flush=True)
+    return {k: metrics.get(k) for k in KEYS} | {"session": str(folder)}
+
+
+def _cell(v) -> str:
+    return "null" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v)
+
+
+def card_markdown(card: dict) -> str:
+    data = card.get("training_data", {})
+    recipe = data.get("recipe") or {}
+    hist = card.get("metrics", {}).get("history", [])
+    loop = card.get("metrics", {}).get("closed_loop", {})
+    inp = card["input_config"]
+    lines = [
+        "# Shipped baseline (BDM)",
+        "",
+        "PilotNet-like Baseline Driving Model as the NDST authors structured it: five conv layers "
+        "(24/36/64 5x5 stride 2, 64/64 3x3 same), image path Dense 100, speed/40 -> Dense 50, "
+        "Dense 50 -> 10 -> 3 (steering, throttle, brake).",
+        "",
+        f"- weights: `model.pt` (state_dict, `torch.load(weights_only=True)`), "
+        f"sha256 `{card.get('weights_sha256', '')[:16]}...`",
+        f"- input: rows {inp['crop_top_px']}-{inp['crop_bottom_px']} of the 320x160 camera, "
+        f"resized to {inp['width_px']}x{inp['height_px']}; targets scaled {card['action_scale']}",
+        f"- code version: `{card.get('code_version')}`",
+        f"- data: {data.get('samples')} samples, {data.get('sessions')} episodes on "
+        f"{', '.join(data.get('tracks', []))} (never the test tracks); recipe seed "
+        f"{recipe.get('seed')}, cruise {recipe.get('cruise_mps')} m/s, launches "
+        f"{recipe.get('launch_fraction')}, DART {recipe.get('dart_fraction')} of episodes at "
+        f"sigma {recipe.get('dart_sigma_range')}; regenerate with "
+        "`ndst-app train-baseline --generate 90000 --out DIR`",
+        "",
+        "## Training",
+        "",
+        "| epoch | train loss | val loss |",
+        "| --- | --- | --- |",
+    ]
+    for i, h in enumerate(hist, 1):
+        lines.append(f"| {i} | {h['train_loss']:.5f} | {h['val_loss']:.5f} |")
+    lines += ["", "## Closed loop (from `scripts/evaluate_baseline.py`)", ""]
+    if loop:
+        lines += ["| drive | " + " | ".join(KEYS) + " |", "| --- |" + " --- |" * len(KEYS)]
+        for name, m in loop.items():
+            cells = [_cell(m.get(k)) for k in KEYS]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--models-dir", type=Path, default=Path("models"))
+    ap.add_argument("--out", type=Path, default=Path("runs/eval-baseline"))
+    ap.add_argument("--only", nargs="*", help="a subset of the drives")
+    args = ap.parse_args()
+    results = {
+        name: drive(name, argv, args.out, args.models_dir)
+        for name, argv in DRIVES.items()
+        if not args.only or name in args.only
+    }
+    card_path = args.models_dir / "baseline" / "card.json"
+    card = json.loads(card_path.read_text())
+    card.setdefault("metrics", {}).setdefault("closed_loop", {}).update(results)
+    card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    (args.models_dir / "baseline" / "MODEL_CARD.md").write_text(card_markdown(card))
+
+
+if __name__ == "__main__":
+    main()
