@@ -5,6 +5,8 @@ Figures, not pass/fail: speed targets are checked by reading these, never by tim
 
 from __future__ import annotations
 
+import contextlib
+import io
 import tempfile
 import time
 from collections.abc import Callable
@@ -57,6 +59,49 @@ def bench_recording(track_name: str, seconds: float) -> dict[str, float]:
         "record_steps_per_s": steps_per_s,
         "record_realtime_factor": steps_per_s / config.control_hz,
         "record_ms_per_step": 1000.0 / steps_per_s,
+    }
+
+
+def bench_personalize(models_dir: str, epochs: int = 15) -> dict[str, float]:
+    """Wall time of `personalize` on one 5-minute session (6000 frames), 2 threads."""
+    from pathlib import Path
+
+    from ndst_app.cli import main as cli
+    from ndst_app.personalize import PersonalizeConfig, personalize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = [
+            "record",
+            "--driver",
+            "bench",
+            "--track",
+            "circuit-train",
+            "--autodrive",
+            "style-b",
+            "--duration",
+            "300",
+            "--target-profile",
+            "random:1",
+            "--sessions-dir",
+            tmp,
+        ]
+        with contextlib.redirect_stdout(io.StringIO()):
+            code = cli(argv)
+        if code != 0:
+            raise RuntimeError("bench: recording the 5-minute session failed")
+        t0 = time.perf_counter()
+        result = personalize(
+            "bench",
+            Path(tmp),
+            Path(models_dir),
+            PersonalizeConfig(epochs=epochs, patience_epochs=epochs, threads=2),
+            log=lambda m: None,
+        )
+        wall = time.perf_counter() - t0
+    return {
+        "personalize_6000_frames_s": wall,
+        "personalize_epochs": float(result["epochs_done"]),
+        "personalize_train_samples_per_s": float(result["samples_per_s"]),
     }
 
 

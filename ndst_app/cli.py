@@ -344,6 +344,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from ndst_app.bench import run_bench
 
     results = run_bench(args.track, quick=args.quick)
+    if args.personalize:
+        from ndst_app.bench import bench_personalize
+
+        results |= bench_personalize(str(args.models_dir))
     if args.json:
         print(json.dumps(results, indent=1))
     else:
@@ -530,7 +534,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--track", default="circuit-train", help="track to bench on")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
+    p.add_argument(
+        "--personalize",
+        action="store_true",
+        help="also time personalize on a 5-minute session (needs MODELS/baseline; ~2 min)",
+    )
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    _dirs(p)
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -22,27 +22,58 @@ from ndst_app.cli import main as cli
 DRIVES = {
     "bdm_circuit_test": ["--track", "circuit-test", "--policy", "baseline", "--laps", "1"],
     "standard_circuit_test": [
-        "--track", "circuit-test", "--policy", "scripted:standard", "--laps", "1",
+        "--track",
+        "circuit-test",
+        "--policy",
+        "scripted:standard",
+        "--laps",
+        "1",
     ],
     "bdm_circuit_test_noise": [
-        "--track", "circuit-test", "--policy", "baseline", "--laps", "1", "--noise", "0.05",
-        "--seed", "3",
+        "--track",
+        "circuit-test",
+        "--policy",
+        "baseline",
+        "--laps",
+        "1",
+        "--noise",
+        "0.05",
+        "--seed",
+        "3",
     ],
     "bdm_ndst_test": ["--track", "ndst-test", "--policy", "baseline", "--laps", "1"],
     "standard_ndst_test": ["--track", "ndst-test", "--policy", "scripted:standard", "--laps", "1"],
 }
 KEYS = (
-    "distance_m", "laps_completed", "off_road_events", "mean_abs_lateral_offset_m",
-    "max_abs_lateral_offset_m", "mean_speed_mps", "ay_p95_abs_mps2", "ax_p95_mps2",
-    "ax_p05_mps2", "dist_to_target_from_standstill_m", "curve_exit_dist_to_target_m",
+    "distance_m",
+    "laps_completed",
+    "off_road_events",
+    "mean_abs_lateral_offset_m",
+    "max_abs_lateral_offset_m",
+    "mean_speed_mps",
+    "ay_p95_abs_mps2",
+    "ax_p95_mps2",
+    "ax_p05_mps2",
+    "dist_to_target_from_standstill_m",
+    "curve_exit_dist_to_target_m",
 )
 
 
 def drive(name: str, argv: list[str], out: Path, models: Path) -> dict:
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        code = cli(["drive", *argv, "--target-speed", "20", "--out", str(out / name),
-                    "--models-dir", str(models)])
+        code = cli(
+            [
+                "drive",
+                *argv,
+                "--target-speed",
+                "20",
+                "--out",
+                str(out / name),
+                "--models-dir",
+                str(models),
+            ]
+        )
     if code != 0:
         raise SystemExit(f"{name}: drive failed ({code})")
     folder = Path(buf.getvalue().strip().splitlines()[-1])

@@ -59,8 +59,6 @@ OSCAR_COLUMNS: tuple[str, ...] = (
 _NUMERIC = OSCAR_COLUMNS[1:]
 # Below this speed the velocity direction is noise, not a heading.
 _MOVING_MPS = 0.5
-# Consecutive positions closer than this say nothing about the heading either.
-_MOVED_M = 0.02
 # Half-width of the window of the derivatives we compute (speed -> ax, yaw -> yaw rate).
 _DERIVATIVE_HALF_WINDOW_S = 0.15
 
@@ -133,7 +131,9 @@ def read_oscar_csv(path: Path | str, allow_truncated: bool = False) -> OscarTabl
             except ValueError:
                 v = math.nan
             if not math.isfinite(v):
-                raise InteropError(f"{path}: line {lineno}: column {name}: {cell!r} is not a number")
+                raise InteropError(
+                    f"{path}: line {lineno}: column {name}: {cell!r} is not a number"
+                )
             row.append(v)
         names.append(cells[0])
         rows.append(row)
@@ -203,25 +203,20 @@ def _derivative(v: np.ndarray, t: np.ndarray, half: int) -> np.ndarray:
     return np.where(dt > 0, d, 0.0)
 
 
-def _heading(
-    vx_w: np.ndarray, vy_w: np.ndarray, x: np.ndarray, y: np.ndarray
-) -> tuple[np.ndarray, str]:
-    """Yaw from the velocity direction while moving, else from the step between positions,
-    else the last known one; and a note of where it came from."""
+def _heading(vx_w: np.ndarray, vy_w: np.ndarray) -> tuple[np.ndarray, str]:
+    """Yaw from the velocity direction while moving, else the last known one; and a note.
+
+    Not from position steps: the authors' files start with placeholder (0, 0) positions and
+    their timestamps jitter, so steps between positions point anywhere at low speed.
+    """
     n = len(vx_w)
-    yaw = np.full(n, np.nan)
     moving = np.hypot(vx_w, vy_w) > _MOVING_MPS
-    yaw[moving] = np.arctan2(vy_w[moving], vx_w[moving])
-    if n > 1:
-        dx, dy = np.diff(x), np.diff(y)
-        moved = np.concatenate([[False], np.hypot(dx, dy) > _MOVED_M]) & ~moving
-        step = np.concatenate([[0.0], np.arctan2(dy, dx)])
-        yaw[moved] = step[moved]
-    known = np.flatnonzero(np.isfinite(yaw))
+    known = np.flatnonzero(moving)
     if not known.size:
         return np.zeros(n), "the car never moved: heading set to 0"
+    yaw = np.arctan2(vy_w, vx_w)
     # Hold the last known heading through stops; before the first one, use the first one.
-    idx = np.maximum.accumulate(np.where(np.isfinite(yaw), np.arange(n), -1))
+    idx = np.maximum.accumulate(np.where(moving, np.arange(n), -1))
     yaw = np.where(idx >= 0, yaw[np.maximum(idx, 0)], yaw[known[0]])
     return np.unwrap(yaw), "heading from the velocity direction (held while stopped)"
 
@@ -303,7 +298,7 @@ def import_oscar(
     vx_w, vy_w = table.column("vel_x"), table.column("vel_y")
     x, y = table.column("pos_x"), table.column("pos_y")
     speed = table.column("vel")
-    yaw, yaw_note = _heading(vx_w, vy_w, x, y)
+    yaw, yaw_note = _heading(vx_w, vy_w)
     notes.append(yaw_note)
     c, s = np.cos(yaw), np.sin(yaw)
     vx = c * vx_w + s * vy_w
@@ -337,7 +332,9 @@ def import_oscar(
             image_of_row[i] = exists[name]
         found = sum(1 for v in exists.values() if v is not None)
         if found < len(exists):
-            notes.append(f"{len(exists) - found} of {len(exists)} image name(s) not in {images_dir}")
+            notes.append(
+                f"{len(exists) - found} of {len(exists)} image name(s) not in {images_dir}"
+            )
     else:
         notes.append("no --images folder given: no camera frames")
     unique_names = len(set(table.image_names))

@@ -1,0 +1,50 @@
+"""The app's configuration: where things live, how often the GUI hears from the loop."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ndst_app.app.input import RampConfig
+from ndst_app.personalize import PersonalizeConfig
+
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def app_personalize_config() -> PersonalizeConfig:
+    # One torch thread: the driving loop keeps the other core. 15 epochs fit a short session
+    # budget (a minute or two for a few thousand frames) and early stopping ends most sooner.
+    return PersonalizeConfig(epochs=15, patience_epochs=4, threads=1)
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    """Everything the app needs to start; the CLI fills the first four from its options."""
+
+    sessions_dir: Path = Path("sessions")  # recordings, one folder per driver
+    models_dir: Path = Path("models")  # baseline/ and personal/<driver>/<id>/
+    host: str = "127.0.0.1"  # bind address; anything but loopback must be asked for
+    port: int = 8080  # 0 picks a free port (tests)
+    track: str = "circuit-train"  # the track the app opens with (the training circuit)
+    driver: str = ""  # driver name filled in at start ("" asks the user)
+    panel_image_hz: float = 6.0  # camera image sent to the GUI (JPEG)
+    hud_hz: float = 10.0  # HUD (speed, bars, lap) refresh
+    plot_hz: float = 10.0  # uPlot refresh of the speed and G-G plots
+    scene_hz: float = 20.0  # car poses and the chase camera
+    coverage_hz: float = 1.0  # live coverage table while recording
+    plot_window_s: float = 60.0  # time span of the speed plot
+    gg_quantum_mps2: float = 0.15  # G-G points are kept once per cell of this size
+    input_timeout_s: float = 0.35  # silent input for this long = released (dead-man brake)
+    silent_brake: float = 0.6  # brake applied while the input is silent (about 6 m/s^2)
+    heartbeat_ms: int = 50  # browser input heartbeat period
+    ab_distance_m: float = 0.0  # A/B drive length; 0 means one lap (or the whole open track)
+    ab_timeout_s: float = 600.0  # an A/B drive that has not finished by then ends anyway
+    autopilot_off_road_s: float = 3.0  # off the road this long ends the autopilot
+    ramps: RampConfig = field(default_factory=RampConfig)  # keyboard ramps
+    personalize: PersonalizeConfig = field(default_factory=app_personalize_config)
+    open_browser: bool = True  # open the URL in the default browser once serving
+    warm_up_models: bool = True  # import torch and load the baseline in the background
+
+    @property
+    def loopback(self) -> bool:
+        return self.host in LOOPBACK_HOSTS

@@ -1,0 +1,157 @@
+"""The style-transfer experiment: PBs for style A and B on the frozen BDM, driven closed-loop.
+
+1. personalize `style-a` and `style-b` from SESSIONS (recorded by scripts/record_styles.sh);
+2. drive the source drivers, the BDM alone and BDM + each PB on ndst-test (20 m/s target, the
+   first 6 km: four curve exits) and on straight-10km (30 m/s target from standstill);
+3. print the table with each PB's relative error against its source driver, and write it to
+   OUT/results.json.
+
+Usage: python scripts/evaluate_styles.py [--sessions runs/style-sessions] [--out runs/style-eval]
+       [--skip-train] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from ndst_app.analysis.metrics import relative_error
+from ndst_app.personalize import PersonalizeConfig, personalize
+
+POLICIES = {
+    "A (source)": "scripted:style-a",
+    "B (source)": "scripted:style-b",
+    "BDM": "baseline",
+    "BDM+PB-A": "personal:style-a",
+    "BDM+PB-B": "personal:style-b",
+}
+RUNS = {
+    "ndst_test": [
+        "--track",
+        "ndst-test",
+        "--distance",
+        "6000",
+        "--target-speed",
+        "20",
+        "--start-speed",
+        "20",
+    ],
+    "straight": [
+        "--track",
+        "straight-10km",
+        "--distance",
+        "4000",
+        "--target-speed",
+        "30",
+        "--start-station",
+        "5",
+    ],
+}
+KEYS = {
+    "straight": ("dist_to_target_from_standstill_m", "ax_p95_mps2", "gg_area", "off_road_events"),
+    "ndst_test": (
+        "curve_exit_dist_to_target_m",
+        "ax_p95_mps2",
+        "ax_p05_mps2",
+        "ay_p95_abs_mps2",
+        "gg_area",
+        "mean_abs_lateral_offset_m",
+        "off_road_events",
+        "guard_interventions",
+    ),
+}
+
+
+def run_drive(policy: str, run: str, out: Path, models: Path) -> dict:
+    cmd = [
+        sys.executable,
+        "-m",
+        "ndst_app.cli",
+        "drive",
+        "--policy",
+        policy,
+        *RUNS[run],
+        "--out",
+        str(out / run),
+        "--models-dir",
+        str(models),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"{policy} on {run} failed:\n{proc.stderr[-2000:]}")
+    folder = Path(proc.stdout.strip().splitlines()[-1])
+    return json.loads((folder / "metrics.json").read_text()) | {"session": str(folder)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--sessions", type=Path, default=Path("runs/style-sessions"))
+    ap.add_argument("--models-dir", type=Path, default=Path("models"))
+    ap.add_argument("--out", type=Path, default=Path("runs/style-eval"))
+    ap.add_argument("--skip-train", action="store_true", help="use the newest existing PBs")
+    ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args()
+    training = {}
+    if not args.skip_train:
+        for driver in ("style-a", "style-b"):
+            cfg = PersonalizeConfig(epochs=args.epochs, threads=2)
+            r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
+            training[driver] = {
+                k: r[k]
+                for k in (
+                    "model_dir",
+                    "best_val_loss",
+                    "best_epoch",
+                    "epochs_done",
+                    "wall_s",
+                    "history",
+                )
+            }
+            print(f"{driver}: {r['model_dir']} val {r['best_val_loss']:.5f} {r['wall_s']:.0f} s")
+    jobs = [(name, policy, run) for run in RUNS for name, policy in POLICIES.items()]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = {
+            (name, run): pool.submit(run_drive, policy, run, args.out, args.models_dir)
+            for name, policy, run in jobs
+        }
+        results = {key: f.result() for key, f in futures.items()}
+    table = {}
+    for run, keys in KEYS.items():
+        print(f"\n{run}")
+        print(f"{'drive':<12}" + "".join(f"{k[:26]:>28}" for k in keys))
+        for name in POLICIES:
+            m = results[(name, run)]
+            source = {"BDM+PB-A": "A (source)", "BDM+PB-B": "B (source)"}.get(name)
+            cells = []
+            for k in keys:
+                v = m.get(k)
+                err = relative_error(v, results[(source, run)].get(k)) if source else None
+                text = "null" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v)
+                cells.append(text + (f" ({err:+.0%})" if err is not None else ""))
+            print(f"{name:<12}" + "".join(f"{c:>28}" for c in cells))
+            table[f"{run}/{name}"] = {k: m.get(k) for k in keys} | {"session": m["session"]}
+    bdm = {run: results[("BDM", run)] for run in RUNS}
+    for style in ("A", "B"):
+        for run, key in (
+            ("straight", "dist_to_target_from_standstill_m"),
+            ("ndst_test", "curve_exit_dist_to_target_m"),
+        ):
+            src = results[(f"{style} (source)", run)].get(key)
+            pb = results[(f"BDM+PB-{style}", run)].get(key)
+            print(
+                f"{style} {key}: source {src} PB {pb} rel {relative_error(pb, src)} "
+                f"BDM {bdm[run].get(key)} rel {relative_error(bdm[run].get(key), src)}"
+            )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(
+        json.dumps({"training": training, "table": table}, indent=1) + "\n"
+    )
+
+
+if __name__ == "__main__":
+    main()
