@@ -39,136 +39,115 @@ def _dirs(p: argparse.ArgumentParser) -> None:
     p.add_argument("--models-dir", type=Path, default=Path("models"), help="models (./models)")
 
 
-# -- record -----------------------------------------------------------------------------------
-def cmd_record(args: argparse.Namespace) -> int:
-    from ndst_app.config import WorldConfig
-    from ndst_app.data.names import validate_driver_name
-    from ndst_app.data.session import SessionWriter
-    from ndst_app.drivers.noise import CorrelatedNoise
-    from ndst_app.drivers.scripted import ScriptedDriver, parse_style
-    from ndst_app.progress import ProgressBar
-    from ndst_app.recording import StopRule, describe_world, run_drive
+# -- record and drive -------------------------------------------------------------------------
+def _drive_setup(args: argparse.Namespace):
+    """Track, target profile and stop rule shared by `record` and `drive`."""
+    from ndst_app.recording import StopRule
     from ndst_app.sim.targets import parse_target_profile
     from ndst_app.sim.track import load_track
-    from ndst_app.sim.world import World
 
-    driver_name = validate_driver_name(args.driver)
     track = load_track(args.track)
-    style = parse_style(args.autodrive)
-    profile = parse_target_profile(args.target_profile, track, args.target_speed)
     if args.laps is not None and not track.closed:
         raise UserError(f"track '{track.name}' is open: use --duration or --distance, not --laps")
+    profile = parse_target_profile(args.target_profile, track, args.target_speed)
     stop = StopRule(duration_s=args.duration, laps=args.laps, distance_m=args.distance)
-    config = WorldConfig()
-    with World(track, config, profiles=[profile]) as world:
-        world.reset(0, station_m=args.start_station, speed_mps=args.start_speed)
-        driver = ScriptedDriver(track, style, config.vehicle, config.dt_s, seed=args.seed)
-        dart = None
-        if args.dart > 0:
-            dart = CorrelatedNoise(args.dart, 1.0, config.dt_s, seed=args.seed + 7)
-        extra = {
-            "autodrive": args.autodrive,
-            "driver_model": driver.describe(),
-            "seed": args.seed,
-            "target_profile": args.target_profile
-            or (f"constant:{args.target_speed}" if args.target_speed is not None else "track"),
-            "dart_sigma": args.dart,
-            "start_station_m": args.start_station,
-            "start_speed_mps": args.start_speed,
-        }
-        writer = SessionWriter(
-            args.sessions_dir,
-            driver_name,
-            str(args.track),
-            "scripted",
-            config.control_hz,
-            extra=extra,
-            **describe_world(world),
-        )
-        bar = ProgressBar(1.0 * 100, label=f"record {driver_name}", unit="%")
-        with writer:
-            summary = run_drive(
-                world,
-                driver,
-                stop,
-                writer,
-                steering_noise=dart,
-                progress=lambda f, obs: bar.update(f * 100, f"{obs.speed_mps:4.1f} m/s"),
-            )
-        bar.close(f"{summary.frames} frames, {summary.distance_m:.0f} m")
+    target = args.target_profile or (
+        f"constant:{args.target_speed}" if args.target_speed is not None else "track"
+    )
+    extra = {
+        "seed": args.seed,
+        "target_profile": target,
+        "start_station_m": args.start_station,
+        "start_speed_mps": args.start_speed,
+    }
+    return track, profile, stop, extra
+
+
+def _run_headless(args, out_dir: Path, label: str, source: str, make, extra: dict, noise: float):
+    from ndst_app.progress import ProgressBar
+    from ndst_app.recording import record_headless
+
+    track, profile, stop, common = _drive_setup(args)
+    bar = ProgressBar(100, label=f"{args.command} {label}", unit="%")
+    summary = record_headless(
+        track,
+        str(args.track),
+        profile,
+        stop,
+        make,
+        out_dir,
+        label,
+        source,
+        common | extra,
+        start_station_m=args.start_station,
+        start_speed_mps=args.start_speed,
+        noise_sigma=noise,
+        noise_seed=args.seed + 7,
+        progress=lambda f, obs: bar.update(f * 100, f"{obs.speed_mps:4.1f} m/s"),
+    )
+    bar.close(f"{summary.frames} frames, {summary.distance_m:.0f} m")
     if summary.off_road_events:
         print(f"warning: left the road {summary.off_road_events} time(s)", file=sys.stderr)
+    return summary
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from ndst_app.data.names import validate_driver_name
+    from ndst_app.drivers.scripted import ScriptedDriver, parse_style
+    from ndst_app.sim.track import load_track
+
+    driver_name = validate_driver_name(args.driver)
+    style = parse_style(args.autodrive)
+    track = load_track(args.track)
+    described: dict = {}
+
+    def make(config):
+        driver = ScriptedDriver(track, style, config.vehicle, config.dt_s, seed=args.seed)
+        described.update(driver.describe())
+        return driver, None
+
+    extra = {"autodrive": args.autodrive, "driver_model": described, "dart_sigma": args.dart}
+    summary = _run_headless(
+        args, args.sessions_dir, driver_name, "scripted", make, extra, args.dart
+    )
     print(summary.path)
     return 0
 
 
-# -- drive ------------------------------------------------------------------------------------
 def cmd_drive(args: argparse.Namespace) -> int:
     from ndst_app.analysis.metrics import session_metrics, write_metrics_json
-    from ndst_app.config import WorldConfig
-    from ndst_app.data.session import SessionWriter
-    from ndst_app.drivers.noise import CorrelatedNoise
     from ndst_app.policies import make_driver, parse_policy
-    from ndst_app.progress import ProgressBar
-    from ndst_app.recording import StopRule, describe_world, run_drive
-    from ndst_app.sim.targets import parse_target_profile
     from ndst_app.sim.track import load_track
-    from ndst_app.sim.world import World
 
     spec = parse_policy(args.policy)
     if args.pb is not None and spec.kind != "personal":
         raise UserError("--pb applies to personal policies only")
     track = load_track(args.track)
-    if args.laps is not None and not track.closed:
-        raise UserError(f"track '{track.name}' is open: use --duration or --distance, not --laps")
-    profile = parse_target_profile(args.target_profile, track, args.target_speed)
-    stop = StopRule(duration_s=args.duration, laps=args.laps, distance_m=args.distance)
-    config = WorldConfig()
-    driver, describe = make_driver(spec, args.models_dir, track, config, args.seed)
-    if spec.kind == "personal" and args.pb == "off":
-        driver.set_pb(False)
-    neural = spec.kind != "scripted"
-    with World(track, config, profiles=[profile]) as world:
-        world.reset(0, station_m=args.start_station, speed_mps=args.start_speed)
-        noise = (
-            CorrelatedNoise(args.noise, 1.0, config.dt_s, args.seed + 11) if args.noise else None
-        )
-        writer = SessionWriter(
-            args.out,
-            spec.label,
-            str(args.track),
-            "policy" if neural else "scripted",
-            config.control_hz,
-            extra={
-                "policy": args.policy,
-                "pb": args.pb or ("on" if spec.kind == "personal" else "none"),
-                "driver_model": describe,
-                "noise_sigma": args.noise,
-                "seed": args.seed,
-                "target_profile": args.target_profile
-                or (f"constant:{args.target_speed}" if args.target_speed is not None else "track"),
-                "start_speed_mps": args.start_speed,
-            },
-            policy_columns=neural,
-            **describe_world(world),
-        )
-        bar = ProgressBar(100, label=f"drive {spec.label}", unit="%")
-        with writer:
-            summary = run_drive(
-                world,
-                driver,
-                stop,
-                writer,
-                steering_noise=noise,
-                info=(lambda: driver.last) if neural else None,
-                progress=lambda f, obs: bar.update(f * 100, f"{obs.speed_mps:4.1f} m/s"),
-            )
-        bar.close(f"{summary.frames} frames, {summary.distance_m:.0f} m")
+    described: dict = {}
+
+    def make(config):
+        driver, describe = make_driver(spec, args.models_dir, track, config, args.seed)
+        described.update(describe)
+        if spec.kind == "scripted":
+            return driver, None
+        if args.pb == "off":
+            driver.set_pb(False)
+        return driver, lambda: driver.last
+
+    extra = {
+        "policy": args.policy,
+        "pb": args.pb or ("on" if spec.kind == "personal" else "none"),
+        "driver_model": described,
+        "noise_sigma": args.noise,
+    }
+    source = "scripted" if spec.kind == "scripted" else "policy"
+    summary = _run_headless(args, args.out, spec.label, source, make, extra, args.noise)
     metrics = session_metrics(summary.path)
+    # The world knows laps and off-road events exactly; the session only estimates them.
     metrics["laps_completed"] = summary.laps
     metrics["off_road_events"] = summary.off_road_events
     write_metrics_json(summary.path / "metrics.json", metrics)
-    for key in (
+    keys = (
         "distance_m",
         "off_road_events",
         "mean_abs_lateral_offset_m",
@@ -177,7 +156,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
         "dist_to_target_from_standstill_m",
         "curve_exit_dist_to_target_m",
         "guard_interventions",
-    ):
+    )
+    for key in keys:
         print(f"{key:<36} {metrics.get(key)}")
     print(summary.path)
     return 0
@@ -370,6 +350,25 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return serve(args)
 
 
+def _limit_and_target_args(p: argparse.ArgumentParser) -> None:
+    limit = p.add_mutually_exclusive_group(required=True)
+    limit.add_argument("--duration", type=_positive(float), metavar="S", help="seconds to drive")
+    limit.add_argument("--laps", type=_positive(int), metavar="N", help="laps of a closed track")
+    limit.add_argument("--distance", type=_positive(float), metavar="M", help="metres to drive")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument(
+        "--target-speed",
+        type=float,
+        metavar="V",
+        help="constant target speed, m/s (default: the track's speed zones, else 20)",
+    )
+    target.add_argument(
+        "--target-profile",
+        metavar="random[:SEED]",
+        help="targets of 12-30 m/s varying in 200-450 m zones, with stops and launches",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ndst-app",
@@ -401,22 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="PRESET or PRESET:key=value,... with PRESET standard|style-a|style-b and keys "
         "accel, decel, jerk, curve_ay, noise, ... e.g. style-b:accel=1.4,decel=2.5",
     )
-    limit = p.add_mutually_exclusive_group(required=True)
-    limit.add_argument("--duration", type=_positive(float), metavar="S", help="seconds to drive")
-    limit.add_argument("--laps", type=_positive(int), metavar="N", help="laps of a closed track")
-    limit.add_argument("--distance", type=_positive(float), metavar="M", help="metres to drive")
-    target = p.add_mutually_exclusive_group()
-    target.add_argument(
-        "--target-speed",
-        type=float,
-        metavar="V",
-        help="constant target speed, m/s (default: the track's speed zones, else 20)",
-    )
-    target.add_argument(
-        "--target-profile",
-        metavar="random[:SEED]",
-        help="targets of 12-30 m/s varying in 200-450 m zones, with stops and launches",
-    )
+    _limit_and_target_args(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the driver's noise (0)")
     p.add_argument(
         "--dart",
@@ -466,13 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--track", required=True, help="bundled track name or path to a track file")
     p.add_argument("--policy", required=True, help="baseline | personal:NAME[/ID] | scripted:SPEC")
     p.add_argument("--pb", choices=("on", "off"), help="personal policies: PB on (default) or off")
-    limit = p.add_mutually_exclusive_group(required=True)
-    limit.add_argument("--laps", type=_positive(int), metavar="N", help="laps of a closed track")
-    limit.add_argument("--distance", type=_positive(float), metavar="M", help="metres to drive")
-    limit.add_argument("--duration", type=_positive(float), metavar="S", help="seconds to drive")
-    target = p.add_mutually_exclusive_group()
-    target.add_argument("--target-speed", type=float, metavar="V", help="target speed, m/s")
-    target.add_argument("--target-profile", metavar="random[:SEED]", help="varying targets")
+    _limit_and_target_args(p)
     p.add_argument("--start-speed", type=float, default=0.0, metavar="V", help="m/s (0)")
     p.add_argument("--start-station", type=float, default=0.0, metavar="M", help="start station")
     p.add_argument(

@@ -10,9 +10,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ndst_app.config import WorldConfig
 from ndst_app.data.session import SessionWriter
 from ndst_app.drivers.base import Driver
 from ndst_app.drivers.noise import CorrelatedNoise
+from ndst_app.sim.targets import TargetProfile
+from ndst_app.sim.track import Track
 from ndst_app.sim.world import World
 from ndst_app.types import Control, Observation
 
@@ -128,3 +131,46 @@ def run_drive(
 def describe_world(world: World) -> dict:
     """Camera and vehicle settings for a session's meta.json."""
     return {"camera": asdict(world.config.camera), "vehicle": asdict(world.config.vehicle)}
+
+
+def record_headless(
+    track: Track,
+    track_ref: str,
+    profile: TargetProfile,
+    stop: StopRule,
+    make: Callable[[WorldConfig], tuple[Driver, Callable[[], Mapping[str, float]] | None]],
+    sessions_dir: Path,
+    driver_name: str,
+    source: str,
+    extra: dict,
+    start_station_m: float = 0.0,
+    start_speed_mps: float = 0.0,
+    noise_sigma: float = 0.0,
+    noise_seed: int = 0,
+    progress: Callable[[float, Observation], None] | None = None,
+    config: WorldConfig | None = None,
+) -> DriveSummary:
+    """One car, one driver, one session: the body of `record` and `drive`.
+
+    `track_ref` is what the session names as its track: a bundled name or a path.
+    `make(config)` builds the driver and, for a policy, the callback giving its extra columns.
+    """
+    config = config or WorldConfig()
+    driver, info = make(config)
+    with World(track, config, profiles=[profile]) as world:
+        world.reset(0, station_m=start_station_m, speed_mps=start_speed_mps)
+        noise = None
+        if noise_sigma > 0:
+            noise = CorrelatedNoise(noise_sigma, 1.0, config.dt_s, noise_seed)
+        writer = SessionWriter(
+            sessions_dir,
+            driver_name,
+            track_ref,
+            source,
+            config.control_hz,
+            extra=extra,
+            policy_columns=info is not None,
+            **describe_world(world),
+        )
+        with writer:
+            return run_drive(world, driver, stop, writer, noise, info, progress)
