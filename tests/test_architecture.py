@@ -14,6 +14,7 @@ RULES = {
     "data": {"torch", "viser", "pybullet", "ndst_app.sim", "ndst_app.nn", "ndst_app.app"},
     "analysis": {"torch", "viser", "pybullet", "ndst_app.app"},
     "drivers": {"viser", "ndst_app.app"},
+    "interop": {"torch", "viser", "pybullet", "ndst_app.app", "ndst_app.nn"},
     "": {"viser"},  # top-level modules (cli, config, types, ...) except app
 }
 

@@ -110,11 +110,6 @@ def test_usage_errors_exit_nonzero(capsys):
     assert e.value.code != 0
 
 
-def test_serve_without_gui_does_not_crash(capsys):
-    code, _, err = run(capsys, "serve", "--no-browser")
-    assert code == 0
-
-
 def test_every_subcommand_has_help(capsys):
     from ndst_app.cli import build_parser
 

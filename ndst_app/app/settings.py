@@ -6,15 +6,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ndst_app.app.input import RampConfig
-from ndst_app.personalize import PersonalizeConfig
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
 
-def app_personalize_config() -> PersonalizeConfig:
-    # One torch thread: the driving loop keeps the other core. 15 epochs fit a short session
-    # budget (a minute or two for a few thousand frames) and early stopping ends most sooner.
-    return PersonalizeConfig(epochs=15, patience_epochs=4, threads=1)
+@dataclass(frozen=True)
+class TrainBudget:
+    """The app's Personalize budget, turned into a PersonalizeConfig in the training process
+    (importing ndst_app.personalize here would pull torch into the app's start-up)."""
+
+    epochs: int = 15  # a minute or two for a few thousand frames; early stopping ends sooner
+    patience_epochs: int = 4  # epochs without a better validation loss before stopping
+    chunk_s: float = 10.0  # validation chunk length (a take needs two chunks at least)
+    seed: int = 0  # initialisation, split and shuffling
 
 
 @dataclass(frozen=True)
@@ -41,7 +45,7 @@ class AppConfig:
     ab_timeout_s: float = 600.0  # an A/B drive that has not finished by then ends anyway
     autopilot_off_road_s: float = 3.0  # off the road this long ends the autopilot
     ramps: RampConfig = field(default_factory=RampConfig)  # keyboard ramps
-    personalize: PersonalizeConfig = field(default_factory=app_personalize_config)
+    budget: TrainBudget = field(default_factory=TrainBudget)  # Personalize budget
     open_browser: bool = True  # open the URL in the default browser once serving
     warm_up_models: bool = True  # import torch and load the baseline in the background
 

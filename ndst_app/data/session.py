@@ -681,7 +681,16 @@ class SessionWriter:
         )
 
     def _write_meta(self, complete: bool, final: bool = False) -> None:
-        _atomic_write_json(self.path / META_FILE, self._meta(complete, final).to_dict())
+        meta = self._meta(complete, final).to_dict()
+        # Cleaning marks made while recording (app or `ndst-app exclude`) must survive.
+        try:
+            on_disk = json.loads((self.path / META_FILE).read_text(encoding="utf-8"))
+            for key in ("excluded", "excluded_all"):
+                if key in on_disk:
+                    meta[key] = on_disk[key]
+        except (OSError, ValueError):
+            pass
+        _atomic_write_json(self.path / META_FILE, meta)
         self._meta_frames = self._synced
 
 

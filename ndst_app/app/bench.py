@@ -1,0 +1,305 @@
+"""Speed figures of the app: loop period by mode, with a training job, key latency, plot rate.
+
+    python -m ndst_app.app.bench [--seconds S] [--browser] [--models-dir DIR] [--json]
+
+Runs the real app in this process on a free port, with a throwaway sessions folder (and a
+small untrained baseline when the models folder has none). Each scenario runs the paced 20 Hz
+loop for S seconds and reports the step period (start to start) and the work per step:
+idle, recording a human take, autopilot (baseline), A/B, and autopilot while Personalize
+trains in the background. With --browser a headless Chromium is connected (the GUI's costs
+included), the recording is driven by real key presses, and the key-event-to-applied-command
+latency and the plot refreshes that reach the browser are measured as well.
+Figures, not pass/fail: nothing here asserts a speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from ndst_app.app import state as st
+from ndst_app.app.server import App
+from ndst_app.app.settings import AppConfig, TrainBudget
+from ndst_app.app.state import Mode
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+
+# Counts the uPlot redraws the page receives (viser keeps each chart under __viserTestpoints).
+_COUNT_PLOTS_JS = """() => {
+  window.__ndstPlotSets = window.__ndstPlotSets || 0;
+  const wrap = () => {
+    const reg = (window.__viserTestpoints || {}).uplots || {};
+    for (const k of Object.keys(reg)) {
+      const c = reg[k].chart;
+      if (c && !c.__ndstWrapped) {
+        const orig = c.setData.bind(c);
+        c.setData = (d, r) => { window.__ndstPlotSets++; return orig(d, r); };
+        c.__ndstWrapped = true;
+      }
+    }
+  };
+  wrap();
+  if (!window.__ndstWrapTimer) window.__ndstWrapTimer = setInterval(wrap, 500);
+}"""
+
+
+def ensure_baseline(models_dir: Path) -> None:
+    """An untrained BDM when there is none (the figures are about speed, not driving)."""
+    if (models_dir / "baseline" / "model.pt").is_file():
+        return
+    import torch
+
+    from ndst_app.nn.bdm import BDM
+    from ndst_app.nn.checkpoint import save_model
+    from ndst_app.nn.preprocess import ActionScale
+
+    torch.manual_seed(0)
+    save_model(models_dir / "baseline", BDM(), {"action_scale": ActionScale()})
+
+
+def record_scripted(sessions_dir: Path, driver: str, seconds: float, seed: int) -> None:
+    """A scripted session to personalize from (the trainer needs data to chew on)."""
+    from ndst_app.config import WorldConfig
+    from ndst_app.data.session import SessionWriter
+    from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
+    from ndst_app.recording import StopRule, describe_world, run_drive
+    from ndst_app.sim.targets import RandomZones
+    from ndst_app.sim.track import load_track
+    from ndst_app.sim.world import World
+
+    track = load_track("circuit-train")
+    config = WorldConfig()
+    with World(track, config, profiles=[RandomZones(seed)]) as world:
+        driver_ = ScriptedDriver(track, PRESETS["style-b"], config.vehicle, config.dt_s, seed)
+        writer = SessionWriter(
+            sessions_dir, driver, track.name, "scripted", config.control_hz, **describe_world(world)
+        )
+        run_drive(world, driver_, StopRule(duration_s=seconds), writer)
+
+
+class FakeKeys:
+    """Key states sent to the hub at 20 Hz, as a tab would (for runs without a browser)."""
+
+    def __init__(self, app: App, client_id: int = 1) -> None:
+        self.app, self.cid = app, client_id
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        app.hub.set_controller(client_id)
+
+    def __enter__(self) -> FakeKeys:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        # Keys released, as a tab would say: a held key would take the next autopilot over.
+        msg = {"seq": 10**9, "keys": [], "ev_seq": 0, "ev_ms": 0, "ms": time.time() * 1000}
+        self.app.hub.update(self.cid, json.dumps(msg))
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._stop.is_set():
+            seq += 1
+            phase = seq % 100
+            # Mostly throttle, a steer each way, then a brake: 5 s per cycle.
+            keys = ["KeyW"]
+            if 40 <= phase < 48:
+                keys.append("KeyA")
+            elif 80 <= phase < 88:
+                keys.append("KeyD")
+            elif phase >= 90:
+                keys = ["KeyS"]
+            msg = {"seq": seq, "keys": keys, "ev_seq": 0, "ev_ms": 0, "ms": time.time() * 1000}
+            self.app.hub.update(self.cid, json.dumps(msg))
+            self._stop.wait(0.05)
+
+
+def _wait(pred: Any, timeout_s: float) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _measure(app: App, seconds: float) -> dict[str, float | None]:
+    loop = app.loop
+    loop.stats = st.TickStats()
+    overruns0 = loop.stats.overruns
+    plots0 = loop.h.plots.updates
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    s = loop.stats_dict()
+    return {
+        "period_ms_p50": s["period_ms_p50"],
+        "period_ms_p95": s["period_ms_p95"],
+        "period_ms_max": s["period_ms_max"],
+        "work_ms_p50": s["work_ms_p50"],
+        "work_ms_p95": s["work_ms_p95"],
+        "overruns": s["overruns"] - overruns0,
+        # Two charts are visible at a time (speed and G-G): per chart, half of this.
+        "plot_updates_per_s": (loop.h.plots.updates - plots0) / (time.monotonic() - t0),
+    }
+
+
+def bench_app(
+    seconds: float = 10.0,
+    browser: bool = False,
+    models_dir: Path | None = None,
+    train_seconds_of_data: float = 240.0,
+) -> dict[str, Any]:
+    """All scenarios in one app; returns {scenario: figures}."""
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        sessions = root / "sessions"
+        models = Path(models_dir) if models_dir else root / "models"
+        ensure_baseline(models)
+        record_scripted(sessions, "bench", train_seconds_of_data, seed=1)
+        cfg = AppConfig(
+            sessions_dir=sessions,
+            models_dir=models,
+            port=0,
+            driver="bench",
+            open_browser=False,
+            budget=TrainBudget(epochs=30, patience_epochs=30),
+            # An untrained baseline leaves the road at once; keep it driving for the figures.
+            autopilot_off_road_s=1e9,
+        )
+        app = App(cfg).start()
+        page = pw = chromium = None
+        try:
+            if browser:
+                from playwright.sync_api import sync_playwright
+
+                pw = sync_playwright().start()
+                chromium = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                page = chromium.new_page(viewport={"width": 1280, "height": 800})
+                page.goto(app.url)
+                page.wait_for_function("window.__ndstInput !== undefined", timeout=30000)
+                page.evaluate(_COUNT_PLOTS_JS)
+                time.sleep(2.0)
+            out["idle"] = _measure(app, seconds)
+
+            app.commands.put(st.Record(None))
+            if page is not None:
+                out["recording"] = _drive_with_keys(app, page, seconds)
+            else:
+                with FakeKeys(app):
+                    out["recording"] = _measure(app, seconds)
+            app.commands.put(st.StopRecording(None))
+
+            app.commands.put(st.StartAutopilot(None, "baseline", False, False))
+            _wait(lambda: app.loop.mode is Mode.AUTOPILOT, 60.0)
+            out["autopilot"] = _measure(app, seconds)
+
+            app.commands.put(st.StartPersonalize(None, cfg.budget.epochs))
+            _wait(lambda: app.loop.job is not None and app.loop.job.state.stage == "train", 120.0)
+            out["autopilot_while_training"] = _measure(app, seconds)
+            job = app.loop.job
+            out["training_stage_seen"] = job.state.stage if job else None
+            _wait(lambda: job is not None and job.state.finished, 600.0)
+            out["training"] = {
+                "finished": bool(job and job.state.finished),
+                "error": job.state.error if job else None,
+                "wall_s": round(time.monotonic() - job.started_s, 1) if job else None,
+            }
+            app.commands.put(st.StopDrive(None))
+
+            def listed() -> list[str]:
+                data = app.loop.driver_data
+                return data.models if data is not None else []
+
+            _wait(lambda: bool(listed()), 60.0)
+            if listed():
+                app.commands.put(st.StartAB(None, listed()[0], 0.0, 0.0))
+                _wait(lambda: app.loop.mode is Mode.AB, 60.0)
+                out["ab"] = _measure(app, seconds)
+            if page is not None:
+                out["browser_plot_sets_per_s"] = _browser_plot_rate(page, 5.0)
+            s = app.loop.stats_dict()
+            out["key_to_command_ms_p50"] = s["key_to_command_ms_p50"]
+            out["key_to_command_ms_p95"] = s["key_to_command_ms_p95"]
+            out["key_transit_ms_p50"] = s["key_transit_ms_p50"]
+            out["key_transit_ms_p95"] = s["key_transit_ms_p95"]
+            out["key_samples"] = s["key_samples"]
+        finally:
+            if chromium is not None:
+                chromium.close()
+            if pw is not None:
+                pw.stop()
+            app.stop()
+    return out
+
+
+def _drive_with_keys(app: App, page: Any, seconds: float) -> dict[str, Any]:
+    """Real key presses for `seconds` while the loop is measured."""
+    result: dict[str, Any] = {}
+
+    def measure() -> None:
+        result.update(_measure(app, seconds))
+
+    t = threading.Thread(target=measure)
+    t.start()
+    page.keyboard.down("KeyW")
+    t_end = time.monotonic() + seconds
+    i = 0
+    while time.monotonic() < t_end:
+        key = "KeyA" if i % 2 else "KeyD"
+        page.keyboard.down(key)
+        time.sleep(0.25)
+        page.keyboard.up(key)
+        time.sleep(0.5)
+        i += 1
+    page.keyboard.up("KeyW")
+    t.join()
+    return result
+
+
+def _browser_plot_rate(page: Any, seconds: float) -> float:
+    n0 = page.evaluate("window.__ndstPlotSets || 0")
+    time.sleep(seconds)
+    return (page.evaluate("window.__ndstPlotSets || 0") - n0) / seconds
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=10.0, help="per scenario (10)")
+    p.add_argument("--browser", action="store_true", help="connect a headless Chromium")
+    p.add_argument("--models-dir", type=Path, help="use this baseline (default: an untrained one)")
+    p.add_argument("--json", action="store_true", help="print JSON only")
+    args = p.parse_args(argv)
+    figures = bench_app(args.seconds, args.browser, args.models_dir)
+    if args.json:
+        print(json.dumps(figures, indent=2))
+        return 0
+    for name, v in figures.items():
+        if isinstance(v, dict):
+            parts = ", ".join(
+                f"{k} {x:.1f}" if isinstance(x, float) else f"{k} {x}" for k, x in v.items()
+            )
+            print(f"{name}: {parts}")
+        else:
+            print(f"{name}: {v:.1f}" if isinstance(v, float) else f"{name}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,234 @@
+"""Personalize in the background: a spawned process, progress through a queue, cancel by event.
+
+Training in the app's own process pushed the driving loop's p95 period from 21 to 46 ms, and
+two multi-threaded torch processes on two cores made inference 40x slower; so the trainer is
+a separate process with one torch thread and a lower scheduling priority. It reports
+everything (progress, log lines, the result, an error) as plain tuples on a queue, so nothing
+it does can raise in the server: a crash is seen as a dead process and reported as an error.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import queue
+import shutil
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ndst_app.app.settings import TrainBudget
+from ndst_app.data.names import validate_driver_name
+from ndst_app.data.session import new_session_id
+
+FEATURES_SHARE = 0.1  # share of the progress bar for caching the BDM's features
+
+
+@dataclass(frozen=True)
+class JobEvent:
+    """One message from the training process."""
+
+    kind: str  # "progress", "log", "done", "error" or "cancelled"
+    data: Any = None  # progress: dict of ndst_app.nn.train.Progress; done: the result summary
+
+
+def _worker(
+    driver: str,
+    sessions_dir: str,
+    models_dir: str,
+    budget: TrainBudget,
+    model_id: str,
+    events: Any,
+    stop: Any,
+) -> None:
+    """The training process. Everything it has to say goes on `events`."""
+    with contextlib.suppress(OSError):
+        # The driving loop must win every contest for a core.
+        os.nice(10)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        from ndst_app.personalize import PersonalizeConfig, personalize
+
+        cfg = PersonalizeConfig(
+            epochs=budget.epochs,
+            patience_epochs=budget.patience_epochs,
+            chunk_s=budget.chunk_s,
+            seed=budget.seed,
+            threads=1,
+        )
+        result = personalize(
+            driver,
+            Path(sessions_dir),
+            Path(models_dir),
+            cfg,
+            progress=lambda p: events.put(("progress", asdict(p))),
+            stop=stop,
+            log=lambda m: events.put(("log", str(m))),
+            model_id=model_id,
+        )
+        summary = {
+            "model_dir": result.get("model_dir"),
+            "best_val_loss": result.get("best_val_loss"),
+            "epochs_done": result.get("epochs_done"),
+            "stopped": bool(result.get("stopped")),
+            "early_stopped": bool(result.get("early_stopped")),
+            "n_train": result.get("n_train"),
+            "n_val": result.get("n_val"),
+            "wall_s": result.get("wall_s"),
+            "coverage_ok": (result.get("coverage") or {}).get("ok"),
+        }
+        events.put(("cancelled" if summary["stopped"] else "done", summary))
+    except BaseException as e:  # noqa: BLE001 - every failure must reach the GUI as text
+        events.put(
+            ("error", {"message": f"{type(e).__name__}: {e}", "trace": traceback.format_exc()})
+        )
+
+
+def progress_fraction(p: dict[str, Any]) -> float:
+    """0..1 over the whole run: feature caching first, then the epochs."""
+    if p.get("done"):
+        return 1.0
+    batches = max(1, int(p.get("batches") or 1))
+    if p.get("stage") == "features":
+        return FEATURES_SHARE * min(1.0, p.get("batch", 0) / batches)
+    epochs = max(1, int(p.get("epochs") or 1))
+    done_epochs = max(0, int(p.get("epoch", 1)) - 1) + min(1.0, p.get("batch", 0) / batches)
+    return FEATURES_SHARE + (1.0 - FEATURES_SHARE) * min(1.0, done_epochs / epochs)
+
+
+@dataclass
+class JobState:
+    """What the GUI shows about a run."""
+
+    fraction: float = 0.0
+    stage: str = "starting"
+    eta_s: float | None = None
+    epoch: int = 0
+    epochs: int = 0
+    train_loss: list[tuple[float, float]] = field(default_factory=list)  # (epoch, loss)
+    val_loss: list[tuple[float, float]] = field(default_factory=list)
+    log: list[str] = field(default_factory=list)
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    finished: bool = False
+    cancelled: bool = False
+
+
+class PersonalizeJob:
+    """One background personalization for one driver."""
+
+    def __init__(
+        self, driver: str, sessions_dir: Path, models_dir: Path, budget: TrainBudget
+    ) -> None:
+        self.driver = validate_driver_name(driver)
+        self.sessions_dir = Path(sessions_dir)
+        self.models_dir = Path(models_dir)
+        self.budget = budget
+        self.model_id = new_session_id()
+        self.state = JobState(epochs=budget.epochs)
+        ctx = mp.get_context("spawn")  # fork would copy the server's threads and sockets
+        self._events = ctx.Queue()
+        self._stop = ctx.Event()
+        self._proc = ctx.Process(
+            target=_worker,
+            args=(
+                self.driver,
+                str(self.sessions_dir),
+                str(self.models_dir),
+                budget,
+                self.model_id,
+                self._events,
+                self._stop,
+            ),
+            name=f"ndst-personalize-{self.driver}",
+            daemon=True,
+        )
+        self.started_s = time.monotonic()
+        self.joined = False  # the process is gone and its queue closed
+
+    @property
+    def out_dir(self) -> Path:
+        return self.models_dir / "personal" / self.driver / self.model_id
+
+    def start(self) -> None:
+        self._proc.start()
+
+    def cancel(self) -> None:
+        self._stop.set()
+
+    @property
+    def cancelling(self) -> bool:
+        return self._stop.is_set()
+
+    def poll(self, max_events: int = 200) -> list[JobEvent]:
+        """New events since the last poll (never blocks); updates `state`."""
+        out: list[JobEvent] = []
+        for _ in range(max_events):
+            try:
+                kind, data = self._events.get_nowait()
+            except queue.Empty:
+                break
+            except (EOFError, OSError):
+                break
+            out.append(JobEvent(kind, data))
+            self._apply(kind, data)
+        if not self.state.finished and not self._proc.is_alive() and not out:
+            # Exited without a last word (killed, out of memory): drain once more, then say so.
+            code = self._proc.exitcode
+            self._apply("error", {"message": f"the training process ended (exit code {code})"})
+            out.append(JobEvent("error", {"message": self.state.error}))
+        return out
+
+    def _apply(self, kind: str, data: Any) -> None:
+        s = self.state
+        if kind == "progress":
+            s.fraction = max(s.fraction, progress_fraction(data))
+            s.stage = data.get("stage", s.stage)
+            s.eta_s = data.get("eta_s")
+            s.epoch, s.epochs = int(data.get("epoch") or 0), int(data.get("epochs") or s.epochs)
+            if s.stage == "train" and data.get("train_loss") is not None:
+                x = s.epoch - 1 + min(1.0, data.get("batch", 0) / max(1, data.get("batches", 1)))
+                s.train_loss.append((x, float(data["train_loss"])))
+            # The end-of-epoch report carries that epoch's validation loss.
+            epoch_end = data.get("batch") == data.get("batches")
+            if (
+                data.get("val_loss") is not None
+                and epoch_end
+                and (not s.val_loss or s.val_loss[-1][0] < s.epoch)
+            ):
+                s.val_loss.append((float(s.epoch), float(data["val_loss"])))
+        elif kind == "log":
+            s.log.append(str(data))
+            del s.log[:-50]
+        elif kind == "done":
+            s.result, s.finished, s.fraction, s.stage, s.eta_s = data, True, 1.0, "done", 0.0
+            if not data.get("model_dir"):
+                s.error = "training finished without a model (no epoch completed)"
+        elif kind == "cancelled":
+            s.result, s.finished, s.cancelled, s.stage = data, True, True, "cancelled"
+            # A cancelled run leaves no half-trained model behind in the list.
+            shutil.rmtree(self.out_dir, ignore_errors=True)
+        elif kind == "error":
+            s.error = str(data.get("message")) if isinstance(data, dict) else str(data)
+            s.finished, s.stage = True, "error"
+            shutil.rmtree(self.out_dir, ignore_errors=True)
+
+    def join(self, timeout_s: float = 10.0) -> None:
+        """Wait for the process to end; kill it if it does not. No polling after this."""
+        self.joined = True
+        self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(2.0)
+        with contextlib.suppress(Exception):
+            self._events.close()
+            self._events.join_thread()
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()

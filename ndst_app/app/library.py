@@ -1,0 +1,117 @@
+"""What is on disk for the GUI: a driver's sessions, coverage and models; loading policies.
+
+Runs on the app's background I/O thread (reading sessions and model files must not stall the
+driving loop); results go back to the loop as `Loaded` commands.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ndst_app.analysis.coverage import Coverage, coverage_of_sessions
+from ndst_app.config import VehicleConfig
+from ndst_app.data.session import Session, scan_sessions
+from ndst_app.policies import PolicySpec, baseline_dir, parse_policy, personal_models
+
+# The sources whose rows are a driver's own driving (what Personalize learns from).
+OWN_SOURCES = ("human", "scripted")
+
+
+@dataclass
+class DriverData:
+    """One driver's sessions and models, as listed in the panels."""
+
+    driver: str
+    rows: list[dict[str, Any]] = field(default_factory=list)  # newest first
+    coverage: Coverage | None = None  # of the sessions Personalize would use
+    models: list[str] = field(default_factory=list)  # "personal:<driver>/<id>", newest first
+    own_sessions: list[Session] = field(default_factory=list)  # complete own drives, newest first
+    broken: list[str] = field(default_factory=list)  # sessions that do not open, and why
+
+
+def trainable(s: Session) -> bool:
+    m = s.meta
+    return m.complete and not m.telemetry_only and not m.excluded_all and m.source in OWN_SOURCES
+
+
+def load_driver_data(sessions_dir: Path, models_dir: Path, driver: str) -> DriverData:
+    sessions, broken = scan_sessions(sessions_dir, driver)
+    newest = sorted(sessions, key=lambda s: s.meta.session_id, reverse=True)
+    rows = [
+        {
+            "id": s.meta.session_id,
+            "track": Path(s.meta.track).stem,
+            "source": "autopilot" if s.meta.source == "policy" else s.meta.source,
+            "duration_s": s.meta.duration_s,
+            "frames": s.meta.frame_count,
+            "complete": s.meta.complete,
+        }
+        for s in newest
+    ]
+    own = [s for s in newest if trainable(s)]
+    coverage = coverage_of_sessions(own) if own else None
+    models = [f"personal:{driver}/{p.name}" for p in reversed(personal_models(models_dir, driver))]
+    return DriverData(
+        driver, rows, coverage, models, own, [f"{b.path.name}: {b.error}" for b in broken]
+    )
+
+
+def baseline_status(models_dir: Path) -> tuple[bool, str]:
+    """Whether the shipped baseline is there (without loading torch)."""
+    d = baseline_dir(models_dir)
+    if (d / "model.pt").is_file() and (d / "card.json").is_file():
+        return True, str(d)
+    return False, (
+        f"No baseline model in {d}: the autopilot, A/B and Personalize need one "
+        "(`ndst-app train-baseline --out models/baseline`). Driving and recording work."
+    )
+
+
+@dataclass
+class LoadedPolicy:
+    """A neural driver ready to drive, and what it is."""
+
+    key: str  # the model key it was loaded from
+    label: str  # for the HUD: "baseline", "alice/20250101-..."
+    driver: Any  # ndst_app.drivers.neural.NeuralDriver
+    describe: dict[str, Any]  # for a recorded session's meta
+
+
+def policy_label(spec: PolicySpec) -> str:
+    if spec.kind == "personal":
+        return f"{spec.driver}/{spec.model_id}" if spec.model_id else spec.driver
+    return spec.kind
+
+
+def load_policy(
+    models_dir: Path, key: str, vehicle: VehicleConfig, dt_s: float, pb_on: bool = True
+) -> LoadedPolicy:
+    """A NeuralDriver for 'baseline' or 'personal:<driver>/<id>' (torch, one thread)."""
+    import torch
+
+    from ndst_app.drivers.neural import NeuralDriver
+    from ndst_app.policies import load_ndst
+
+    torch.set_num_threads(1)
+    spec = parse_policy(key)
+    if spec.kind == "scripted":
+        raise ValueError("the app's autopilot drives neural policies only")
+    policy, cards = load_ndst(models_dir, spec)
+    driver = NeuralDriver(policy, vehicle, dt_s, pb_enabled=spec.kind == "personal" and pb_on)
+    describe = {
+        "kind": spec.kind,
+        "bdm_dir": cards["bdm_dir"],
+        "bdm_sha256": cards["bdm"].get("weights_sha256"),
+        "pb_dir": cards.get("pb_dir"),
+        "pb_sha256": cards["pb"].get("weights_sha256") if "pb" in cards else None,
+    }
+    return LoadedPolicy(key, policy_label(spec), driver, describe)
+
+
+def warm_up(models_dir: Path) -> None:
+    """Import torch and read the baseline once, so the first Autopilot click is quick."""
+    ok, _ = baseline_status(models_dir)
+    if ok:
+        load_policy(models_dir, "baseline", VehicleConfig(), 0.05)

@@ -1,0 +1,394 @@
+"""The GUI: every handle in one dataclass, callbacks that only queue commands.
+
+Shared elements (server-scoped) show the same state in every tab. Each tab also gets its own
+few elements: whether it drives or watches, the chase-camera toggle, and the hidden text input
+its injected script sends key states through. Actions that change the drive come only from
+the tab in control; a watcher is told to take control first (and a setting it changed is put
+back), so two people never steer one car.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import viser
+from viser import _messages
+
+from ndst_app.app import state as st
+from ndst_app.app.input import InputHub
+from ndst_app.app.input_js import input_script
+from ndst_app.app.plots import PlotsView
+from ndst_app.app.settings import AppConfig
+from ndst_app.sim.track import bundled_track_names
+
+INPUT_BROWSER = "Browser: keyboard / gamepad"
+INPUT_JOYSTICK = "Local wheel / joystick"
+NO_MODEL = "(no personal model)"
+
+
+@dataclass
+class Handles:
+    """The shared GUI elements."""
+
+    hud: Any
+    camera: Any
+    driver: Any
+    track: Any
+    zones: Any
+    set_speed: Any
+    input_source: Any
+    record: Any
+    stop_recording: Any
+    discard: Any
+    reset_car: Any
+    back_on_road: Any
+    drive_status: Any
+    sessions: Any
+    coverage: Any
+    epochs: Any
+    personalize: Any
+    cancel: Any
+    progress: Any
+    job_status: Any
+    loss_plot: Any
+    models: Any
+    model: Any
+    pb_on: Any
+    record_auto: Any
+    start_auto: Any
+    stop_auto: Any
+    hand_back: Any
+    auto_status: Any
+    ab_model: Any
+    ab_distance: Any
+    ab_start_speed: Any
+    start_ab: Any
+    stop_ab: Any
+    ab_result: Any
+    stats: Any
+    plots: PlotsView
+
+
+@dataclass
+class ClientView:
+    """One tab's own elements."""
+
+    client: Any  # viser ClientHandle
+    input_text: Any
+    status: Any
+    take: Any
+    chase: Any
+    camera_ready: bool = False
+
+
+class Panels:
+    """Builds the GUI and turns its events into commands."""
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        cfg: AppConfig,
+        commands: queue.Queue,
+        hub: InputHub,
+        on_new_client: Callable[[ClientView], None] | None = None,
+    ) -> None:
+        self.server = server
+        self.cfg = cfg
+        self.commands = commands
+        self.hub = hub
+        self._clients: dict[int, ClientView] = {}
+        self._lock = threading.Lock()
+        self._on_new_client = on_new_client
+        # The values the loop accepted, to put back what a watcher changed.
+        self.accepted: dict[str, Any] = {}
+        self.h = self._build()
+        server.on_client_connect(self._client_connected)
+        server.on_client_disconnect(self._client_left)
+
+    # -- building -----------------------------------------------------------------------
+    def _build(self) -> Handles:
+        gui = self.server.gui
+        cfg = self.cfg
+        gui.configure_theme(dark_mode=False, control_width="large", show_share_button=False)
+        gui.set_panel_label("NDST: drive, personalize, compare")
+        hud = gui.add_html("<i>starting...</i>", order=0)
+        camera = gui.add_image(
+            np.zeros((160, 320, 3), np.uint8),
+            label="Car camera (what the network sees)",
+            format="jpeg",
+            jpeg_quality=80,
+            order=1,
+        )
+        tabs = gui.add_tab_group(order=10)
+        with tabs.add_tab("Drive", viser.Icon.STEERING_WHEEL):
+            driver = gui.add_text("Driver", cfg.driver, hint="letters, digits, _ . -")
+            names = bundled_track_names()
+            track = gui.add_dropdown(
+                "Track", names, initial_value=cfg.track if cfg.track in names else names[0]
+            )
+            zones = gui.add_checkbox("Track speed zones", True, hint="where the track has them")
+            set_speed = gui.add_slider("Set speed m/s", 0.0, 40.0, 1.0, 20.0)
+            input_source = gui.add_dropdown(
+                "Input", (INPUT_BROWSER, INPUT_JOYSTICK), initial_value=INPUT_BROWSER
+            )
+            record = gui.add_button("Record", color="red", icon=viser.Icon.PLAYER_RECORD)
+            stop_recording = gui.add_button(
+                "Stop recording", icon=viser.Icon.PLAYER_STOP, disabled=True
+            )
+            discard = gui.add_button("Discard take", icon=viser.Icon.TRASH, disabled=True)
+            reset_car = gui.add_button("Reset to start", icon=viser.Icon.ARROW_BACK_UP)
+            back_on_road = gui.add_button("Back on road", icon=viser.Icon.ROAD)
+            drive_status = gui.add_markdown(
+                "Keys: **W/S** or **Up/Down** throttle and brake, **A/D** or **Left/Right** "
+                "steer, **Space** brake."
+            )
+            sessions = gui.add_markdown("")
+        with tabs.add_tab("Coverage", viser.Icon.CHART_DOTS):
+            coverage = gui.add_html("")
+        with tabs.add_tab("Personalize", viser.Icon.USER):
+            epochs = gui.add_number("Epochs", cfg.budget.epochs, min=1, max=200, step=1)
+            personalize = gui.add_button("Personalize", color="green", icon=viser.Icon.SPARKLES)
+            cancel = gui.add_button("Cancel training", icon=viser.Icon.X, disabled=True)
+            progress = gui.add_progress_bar(0.0, animated=False)
+            job_status = gui.add_markdown("Trains your PB from your sessions in the background.")
+            loss_plot = gui.add_uplot(
+                (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan)),
+                (
+                    {"label": "epoch"},
+                    {"label": "train", "stroke": "#1c7ed6", "width": 2},
+                    {
+                        "label": "validation",
+                        "stroke": "#e8590c",
+                        "width": 2,
+                        "points": {"show": True, "size": 6},
+                    },
+                ),
+                title="Loss (scaled MSE)",
+                scales={"x": {"time": False}},
+                aspect=1.8,
+            )
+            models = gui.add_markdown("")
+        with tabs.add_tab("Autopilot", viser.Icon.ROBOT):
+            model = gui.add_dropdown("Model", ("baseline",), initial_value="baseline")
+            pb_on = gui.add_checkbox("PB on", True, hint="the personalized block (personal models)")
+            record_auto = gui.add_checkbox("Record the drive", False)
+            start_auto = gui.add_button("Start autopilot", color="blue", icon=viser.Icon.ROBOT)
+            stop_auto = gui.add_button("Stop autopilot", icon=viser.Icon.PLAYER_STOP, disabled=True)
+            hand_back = gui.add_button(
+                "Hand back to autopilot", icon=viser.Icon.ARROW_FORWARD, visible=False
+            )
+            auto_status = gui.add_markdown(
+                "The car drives itself from its camera. Any drive key takes over."
+            )
+        with tabs.add_tab("A/B", viser.Icon.ARROWS_SPLIT):
+            ab_model = gui.add_dropdown("B: personal model", (NO_MODEL,), initial_value=NO_MODEL)
+            ab_distance = gui.add_number(
+                "Distance m (0 = one lap)", float(cfg.ab_distance_m), min=0.0, step=100.0
+            )
+            ab_start_speed = gui.add_number("Start speed m/s", 0.0, min=0.0, max=40.0, step=1.0)
+            start_ab = gui.add_button("Start A/B", color="orange", icon=viser.Icon.ARROWS_SPLIT)
+            stop_ab = gui.add_button("Stop A/B", icon=viser.Icon.PLAYER_STOP, disabled=True)
+            ab_result = gui.add_markdown(
+                "A (baseline, translucent) and B (your personal model) drive the same track "
+                "at once; at the end, a style table against your own drive."
+            )
+        with tabs.add_tab("Stats", viser.Icon.GAUGE):
+            stats = gui.add_markdown("")
+        panel = gui.add_panel()
+        with panel.add_tab("Plots", viser.Icon.CHART_LINE):
+            plots = PlotsView(gui)
+        panel.dock_right()
+        panel.set_width(420)
+        gui.main_panel.dock_left()
+
+        h = Handles(
+            hud, camera, driver, track, zones, set_speed, input_source, record, stop_recording,
+            discard, reset_car, back_on_road, drive_status, sessions, coverage, epochs,
+            personalize, cancel, progress, job_status, loss_plot, models, model, pb_on,
+            record_auto, start_auto, stop_auto, hand_back, auto_status, ab_model, ab_distance,
+            ab_start_speed, start_ab, stop_ab, ab_result, stats, plots,
+        )  # fmt: skip
+        self._wire(h)
+        self.accepted = {
+            "driver": driver.value,
+            "track": track.value,
+            "zones": zones.value,
+            "set_speed": set_speed.value,
+            "input_source": input_source.value,
+        }
+        return h
+
+    def _wire(self, h: Handles) -> None:
+        put = self.commands.put
+
+        def action(make: Callable[[Any], st.Command]) -> Callable[[Any], None]:
+            def cb(event: Any) -> None:
+                if self.allowed(event):
+                    put(make(event))
+
+            return cb
+
+        def setting(key: str, make: Callable[[Any], st.Command]) -> Callable[[Any], None]:
+            def cb(event: Any) -> None:
+                if self.allowed(event):
+                    self.accepted[key] = event.target.value
+                    put(make(event))
+                else:
+                    event.target.value = self.accepted[key]  # a watcher's edit is put back
+
+            return cb
+
+        h.driver.on_update(setting("driver", lambda e: st.SetDriver(e.client_id, e.target.value)))
+        h.track.on_update(setting("track", lambda e: st.SetTrack(e.client_id, e.target.value)))
+        target = lambda e: st.SetTarget(e.client_id, h.zones.value, float(h.set_speed.value))  # noqa: E731
+        h.zones.on_update(setting("zones", target))
+        h.set_speed.on_update(setting("set_speed", target))
+        h.input_source.on_update(
+            setting(
+                "input_source",
+                lambda e: st.SetInputSource(
+                    e.client_id, "joystick" if e.target.value == INPUT_JOYSTICK else "browser"
+                ),
+            )
+        )
+        h.record.on_click(action(lambda e: st.Record(e.client_id)))
+        h.stop_recording.on_click(action(lambda e: st.StopRecording(e.client_id)))
+        h.discard.on_click(action(lambda e: st.DiscardTake(e.client_id)))
+        h.reset_car.on_click(action(lambda e: st.ResetCar(e.client_id)))
+        h.back_on_road.on_click(action(lambda e: st.BackOnRoad(e.client_id)))
+        h.personalize.on_click(
+            action(lambda e: st.StartPersonalize(e.client_id, int(h.epochs.value)))
+        )
+        h.cancel.on_click(action(lambda e: st.CancelPersonalize(e.client_id)))
+        h.start_auto.on_click(
+            action(
+                lambda e: st.StartAutopilot(
+                    e.client_id, h.model.value, bool(h.pb_on.value), bool(h.record_auto.value)
+                )
+            )
+        )
+        h.stop_auto.on_click(action(lambda e: st.StopDrive(e.client_id)))
+        h.hand_back.on_click(action(lambda e: st.HandBack(e.client_id)))
+        h.pb_on.on_update(action(lambda e: st.SetPB(e.client_id, bool(e.target.value))))
+        h.start_ab.on_click(
+            action(
+                lambda e: st.StartAB(
+                    e.client_id,
+                    h.ab_model.value,
+                    float(h.ab_distance.value),
+                    float(h.ab_start_speed.value),
+                )
+            )
+        )
+        h.stop_ab.on_click(action(lambda e: st.StopDrive(e.client_id)))
+
+    # -- control between tabs -----------------------------------------------------------
+    def allowed(self, event: Any) -> bool:
+        """Whether this event's tab may change the drive; the first to act takes control."""
+        cid = event.client_id
+        if cid is None:
+            return True
+        controller = self.hub.controller
+        if controller is None:
+            self.hub.set_controller(cid)
+            self.commands.put(st.ControlChanged(cid))
+            return True
+        if controller == cid:
+            return True
+        if event.client is not None:
+            event.client.add_notification(
+                "You are watching",
+                "Another tab drives. Press 'Take control' to drive from this tab.",
+                auto_close_seconds=4.0,
+                color="yellow",
+            )
+        return False
+
+    def _client_connected(self, client: Any) -> None:
+        cfg = self.cfg
+        text = client.gui.add_text("ndst-input", "", visible=False)
+
+        async def on_input(event: Any) -> None:
+            # Inline on viser's event loop (async): no thread-pool hop between key and state.
+            self.hub.update(event.client_id, event.target.value)
+
+        text.on_update(on_input)
+        status = client.gui.add_markdown("", order=2)
+        take = client.gui.add_button("Take control", icon=viser.Icon.HAND_GRAB, order=3)
+        chase = client.gui.add_checkbox("Chase camera", True, order=4, hint="off: orbit freely")
+        view = ClientView(client, text, status, take, chase)
+
+        def take_control(event: Any) -> None:
+            self.hub.set_controller(event.client_id)
+            self.commands.put(st.ControlChanged(event.client_id))
+
+        def release(event: Any) -> None:
+            if self.hub.controller == event.client_id:
+                self.hub.set_controller(None)
+                self.commands.put(st.ControlChanged(event.client_id))
+
+        take.on_click(
+            lambda e: release(e) if self.hub.controller == e.client_id else take_control(e)
+        )
+        chase.on_update(lambda e: self.commands.put(st.ChaseChanged(e.client_id, e.target.value)))
+        with self._lock:
+            self._clients[client.client_id] = view
+        if self.hub.controller is None:
+            self.hub.set_controller(client.client_id)
+        client.camera.near = 0.5
+        client.camera.far = 6000.0
+        client._websock_connection.queue_message(
+            _messages.RunJavascriptMessage(source=input_script(text._impl.uuid, cfg.heartbeat_ms))
+        )
+        view.camera_ready = True
+        self.commands.put(st.ControlChanged(client.client_id))
+        if self._on_new_client is not None:
+            self._on_new_client(view)
+
+    def _client_left(self, client: Any) -> None:
+        with self._lock:
+            self._clients.pop(client.client_id, None)
+        was_controller = self.hub.controller == client.client_id
+        self.hub.forget(client.client_id)
+        if was_controller:
+            self.commands.put(st.ControlChanged(client.client_id))
+
+    def clients(self) -> list[ClientView]:
+        with self._lock:
+            return list(self._clients.values())
+
+    def show_control(self) -> None:
+        """Every tab's 'driving / watching' line and button."""
+        controller = self.hub.controller
+        for v in self.clients():
+            if v.client.client_id == controller:
+                v.status.content = "**You drive** from this tab."
+                v.take.label = "Release control"
+            elif controller is None:
+                v.status.content = "Nobody drives. Take control to drive from this tab."
+                v.take.label = "Take control"
+            else:
+                v.status.content = "Watching: another tab drives."
+                v.take.label = "Take control"
+
+    def notify(self, client_id: int | None, title: str, body: str, color: str = "red") -> None:
+        """A notification to one tab (or every tab when client_id is None)."""
+        for v in self.clients():
+            if client_id is None or v.client.client_id == client_id:
+                v.client.add_notification(title, body, auto_close_seconds=8.0, color=color)
+
+    def set_choices(self, handle: Any, options: list[str], keep: str | None = None) -> None:
+        """Dropdown options, keeping the current choice when it is still offered."""
+        options = options or [NO_MODEL]
+        current = keep if keep is not None else handle.value
+        if tuple(handle.options) != tuple(options):
+            handle.options = options
+        if current in options and handle.value != current:
+            handle.value = current
+        elif current not in options:
+            handle.value = options[0]

@@ -1,0 +1,305 @@
+"""Live plots: speed and target against time (or distance in A/B), and the G-G diagram.
+
+The data side is plain numpy (unit-tested); `PlotsView` owns the viser uPlot handles. uPlot
+wants one shared, ascending x array per chart, so several traces in one chart share the
+union of their x values with NaN where a trace has no point (uPlot skips NaN points and
+ignores them when ranging). A drive's G-G cloud only grows, so points are kept once per small
+cell: a ten-minute drive stays a few hundred points and a 10 Hz refresh stays cheap.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+COLOR_LIVE = "#1c7ed6"
+COLOR_A = "#1c7ed6"  # baseline
+COLOR_B = "#e8590c"  # personalized
+COLOR_HUMAN = "#2f9e44"  # the driver's own recorded drive
+COLOR_TARGET = "#868e96"
+COLOR_NOW = "#e03131"
+GG_RANGE_MPS2 = 10.0  # both G-G axes span +-this (the car's limit is about 8 m/s^2)
+
+
+class TimeWindow:
+    """The last `window_s` of (t, speed, target), appended at the plot rate."""
+
+    def __init__(self, window_s: float, rate_hz: float) -> None:
+        self.window_s = window_s
+        n = max(2, math.ceil(window_s * rate_hz) + 2)
+        self._t: deque[float] = deque(maxlen=n)
+        self._v: deque[float] = deque(maxlen=n)
+        self._target: deque[float] = deque(maxlen=n)
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._v.clear()
+        self._target.clear()
+
+    def append(self, t_s: float, speed_mps: float, target_mps: float) -> None:
+        if self._t and t_s < self._t[-1]:
+            self.clear()  # a reset world restarts its clock
+        self._t.append(t_s)
+        self._v.append(speed_mps)
+        self._target.append(target_mps)
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.fromiter(self._t, float, len(self._t))
+        keep = t >= (t[-1] - self.window_s) if len(t) else np.zeros(0, bool)
+        v = np.fromiter(self._v, float, len(self._v))
+        g = np.fromiter(self._target, float, len(self._target))
+        return t[keep], v[keep], g[keep]
+
+
+class GGCloud:
+    """A drive's (ay, ax) points, one per cell of `quantum_mps2`."""
+
+    def __init__(self, quantum_mps2: float) -> None:
+        if quantum_mps2 <= 0:
+            raise ValueError("quantum_mps2 must be > 0")
+        self.quantum = quantum_mps2
+        self._cells: set[tuple[int, int]] = set()
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+
+    def clear(self) -> None:
+        self._cells.clear()
+        self._cache = None
+
+    def add(self, ay_mps2: float, ax_mps2: float) -> bool:
+        """Add a point; True if it fell in a new cell."""
+        if not (math.isfinite(ay_mps2) and math.isfinite(ax_mps2)):
+            return False
+        cell = (round(ay_mps2 / self.quantum), round(ax_mps2 / self.quantum))
+        if cell in self._cells:
+            return False
+        self._cells.add(cell)
+        self._cache = None
+        return True
+
+    def add_many(self, ay: np.ndarray, ax: np.ndarray) -> None:
+        ok = np.isfinite(ay) & np.isfinite(ax)
+        cells = np.stack([np.round(ay[ok] / self.quantum), np.round(ax[ok] / self.quantum)], 1)
+        self._cells.update(map(tuple, cells.astype(int).tolist()))
+        self._cache = None
+
+    def __len__(self) -> int:
+        return len(self._cells)
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ay, ax) cell centres sorted by ay."""
+        if self._cache is None:
+            if self._cells:
+                arr = np.array(sorted(self._cells), dtype=float) * self.quantum
+                self._cache = (arr[:, 0], arr[:, 1])
+            else:
+                self._cache = (np.zeros(0), np.zeros(0))
+        return self._cache
+
+
+def shared_x_data(series: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, ...]:
+    """uPlot data (x, y1, y2, ...) for scatter series with their own x values.
+
+    x is the sorted union of all series' x; each y is NaN where its series has no point.
+    Series keep their own duplicates (two points at the same ay are two entries).
+    """
+    xs = [np.asarray(x, float) for x, _ in series]
+    total = sum(len(x) for x in xs)
+    if total == 0:
+        # uPlot needs at least one x; one NaN point per series draws nothing.
+        return (np.zeros(1),) + tuple(np.full(1, np.nan) for _ in series)
+    x_all = np.concatenate(xs)
+    owner = np.concatenate([np.full(len(x), i) for i, x in enumerate(xs)])
+    y_all = np.concatenate([np.asarray(y, float) for _, y in series])
+    order = np.argsort(x_all, kind="stable")
+    x_sorted = x_all[order]
+    out = [x_sorted]
+    for i in range(len(series)):
+        y = np.full(total, np.nan)
+        mine = owner[order] == i
+        y[mine] = y_all[order][mine]
+        out.append(y)
+    return tuple(out)
+
+
+class DistanceTrace:
+    """Speed (and target) against distance driven, on a fixed grid (for A/B overlays)."""
+
+    def __init__(self, step_m: float, length_m: float) -> None:
+        self.step_m = step_m
+        self.n = max(2, math.ceil(length_m / step_m) + 1)
+        self.speed = np.full(self.n, np.nan)
+        self.target = np.full(self.n, np.nan)
+
+    def record(self, progress_m: float, speed_mps: float, target_mps: float) -> None:
+        i = round(progress_m / self.step_m)
+        if 0 <= i < self.n:
+            self.speed[i] = speed_mps
+            self.target[i] = target_mps
+
+    def fill_from(self, progress_m: np.ndarray, speed_mps: np.ndarray) -> None:
+        """A whole recorded drive at once (the human reference): the mean speed per bin."""
+        i = np.round(np.asarray(progress_m, float) / self.step_m)
+        ok = np.isfinite(i) & (i >= 0) & (i < self.n) & np.isfinite(speed_mps)
+        idx = i[ok].astype(int)
+        sums = np.bincount(idx, weights=np.asarray(speed_mps, float)[ok], minlength=self.n)
+        counts = np.bincount(idx, minlength=self.n)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.speed = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.step_m * np.arange(self.n)
+
+    def reached(self) -> int:
+        """Number of grid points up to the furthest one with data."""
+        idx = np.flatnonzero(np.isfinite(self.speed))
+        return int(idx[-1]) + 1 if len(idx) else 0
+
+
+# ----------------------------------------------------------------------------- viser side
+
+
+def _line(label: str, color: str, width: float = 2.0, dash: tuple[float, ...] = ()) -> dict:
+    s = {"label": label, "stroke": color, "width": width, "points": {"show": False}}
+    if dash:
+        s["dash"] = dash
+    return s
+
+
+def _dots(label: str, color: str, size: float = 3.0) -> dict:
+    # No line (width 0): G-G points are not a path; x is sorted by ay, not by time.
+    return {
+        "label": label,
+        "stroke": color,
+        "width": 0,
+        "points": {"show": True, "size": size, "stroke": color, "fill": color, "width": 0},
+    }
+
+
+@dataclass
+class _Plot:
+    handle: object
+    n_series: int
+    updates: int = 0
+
+
+class PlotsView:
+    """The four uPlot charts (live speed and G-G; A/B speed and G-G) and their refreshes."""
+
+    def __init__(self, gui) -> None:  # gui: viser GuiApi, inside the container to fill
+        gg_scales = {
+            "x": {"time": False, "range": (-GG_RANGE_MPS2, GG_RANGE_MPS2)},
+            "y": {"range": (-GG_RANGE_MPS2, GG_RANGE_MPS2)},
+        }
+        gg_axes = ({"label": "ay m/s² (left +)"}, {"label": "ax m/s²"})
+        empty3 = (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan))
+        self.live_speed = _Plot(
+            gui.add_uplot(
+                empty3,
+                (
+                    {"label": "t s"},
+                    _line("speed", COLOR_LIVE),
+                    _line("target", COLOR_TARGET, 1.5, (6, 4)),
+                ),
+                title="Speed, last minute (m/s)",
+                scales={"x": {"time": False}, "y": {"range": (0.0, 35.0)}},
+                axes=({"label": "t s"}, {"label": "m/s"}),
+                aspect=1.6,
+            ),
+            3,
+        )
+        self.live_gg = _Plot(
+            gui.add_uplot(
+                empty3,
+                (
+                    {"label": "ay"},
+                    _dots("this drive", COLOR_LIVE, 3.0),
+                    _dots("now", COLOR_NOW, 9.0),
+                ),
+                title="G-G diagram of this drive",
+                scales=gg_scales,
+                axes=gg_axes,
+                aspect=1.0,
+            ),
+            3,
+        )
+        empty5 = (np.zeros(1),) + tuple(np.full(1, np.nan) for _ in range(4))
+        self.ab_speed = _Plot(
+            gui.add_uplot(
+                empty5,
+                (
+                    {"label": "distance m"},
+                    _line("A baseline", COLOR_A),
+                    _line("B personal", COLOR_B),
+                    _line("you", COLOR_HUMAN, 1.5),
+                    _line("target", COLOR_TARGET, 1.5, (6, 4)),
+                ),
+                title="A/B: speed against distance (m/s)",
+                scales={"x": {"time": False}, "y": {"range": (0.0, 35.0)}},
+                axes=({"label": "distance m"}, {"label": "m/s"}),
+                aspect=1.6,
+                visible=False,
+            ),
+            5,
+        )
+        self.ab_gg = _Plot(
+            gui.add_uplot(
+                empty5[:4],
+                (
+                    {"label": "ay"},
+                    _dots("A baseline", COLOR_A),
+                    _dots("B personal", COLOR_B),
+                    _dots("you", COLOR_HUMAN, 2.0),
+                ),
+                title="A/B: G-G diagrams",
+                scales=gg_scales,
+                axes=gg_axes,
+                aspect=1.0,
+                visible=False,
+            ),
+            4,
+        )
+
+    def show_ab(self, ab: bool) -> None:
+        for p in (self.live_speed, self.live_gg):
+            p.handle.visible = not ab
+        for p in (self.ab_speed, self.ab_gg):
+            p.handle.visible = ab
+
+    @staticmethod
+    def _set(plot: _Plot, data: tuple[np.ndarray, ...]) -> None:
+        assert len(data) == plot.n_series
+        plot.handle.data = data
+        plot.updates += 1
+
+    def update_live(self, window: TimeWindow, cloud: GGCloud, now: tuple[float, float]) -> None:
+        if len(window):
+            self._set(self.live_speed, window.data())
+        ay, ax = cloud.points()
+        self._set(self.live_gg, shared_x_data([(ay, ax), (np.array([now[0]]), np.array([now[1]]))]))
+
+    def update_ab(
+        self,
+        a: DistanceTrace,
+        b: DistanceTrace,
+        human: DistanceTrace | None,
+        clouds: Sequence[GGCloud],
+    ) -> None:
+        n = max(a.reached(), b.reached(), 2)
+        target = np.where(np.isfinite(b.target), b.target, a.target)
+        ref = human.speed[:n] if human is not None else np.full(n, np.nan)
+        if len(ref) < n:
+            ref = np.concatenate([ref, np.full(n - len(ref), np.nan)])
+        self._set(self.ab_speed, (a.x[:n], a.speed[:n], b.speed[:n], ref, target[:n]))
+        self._set(self.ab_gg, shared_x_data([c.points() for c in clouds]))
+
+    @property
+    def updates(self) -> int:
+        return sum(p.updates for p in (self.live_speed, self.live_gg, self.ab_speed, self.ab_gg))

@@ -1,0 +1,120 @@
+"""`ndst-app serve`: the viser server, the GUI and the simulation loop, wired together.
+
+`App` is what tests and the bench start in-process (port 0 picks a free port); `serve` is
+the command: it prints the URL, opens the browser and runs until Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import sys
+import threading
+import time
+import webbrowser
+from pathlib import Path
+
+import viser
+
+from ndst_app.app.input import InputHub
+from ndst_app.app.loop import SimLoop
+from ndst_app.app.panels import Panels
+from ndst_app.app.scene import SceneView
+from ndst_app.app.settings import AppConfig
+from ndst_app.config import VehicleConfig
+
+log = logging.getLogger(__name__)
+
+
+class App:
+    """A running app: server, panels, scene and loop. `stop()` ends all of it."""
+
+    def __init__(self, cfg: AppConfig) -> None:
+        self.cfg = cfg
+        self.commands: queue.Queue = queue.Queue()
+        self.hub = InputHub(cfg.input_timeout_s, time.perf_counter)
+        self.server = viser.ViserServer(host=cfg.host, port=cfg.port, verbose=False)
+        try:
+            self.server.scene.configure_default_lights(cast_shadow=False)
+            self.panels = Panels(self.server, cfg, self.commands, self.hub)
+            self.scene = SceneView(self.server.scene, VehicleConfig())
+            self.loop = SimLoop(cfg, self.panels, self.scene, self.hub, self.commands)
+            position, look_at = self.scene.chase_camera(
+                self.loop.obs[0].x_m, self.loop.obs[0].y_m, self.loop.obs[0].yaw_rad
+            )
+            self.server.initial_camera.position = tuple(position)
+            self.server.initial_camera.look_at = tuple(look_at)
+        except BaseException:
+            self.server.stop()
+            raise
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        host = self.cfg.host
+        shown = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        if ":" in shown and not shown.startswith("["):
+            shown = f"[{shown}]"
+        return f"http://{shown}:{self.port}"
+
+    def start(self) -> App:
+        self.loop.start()
+        return self
+
+    def stop(self) -> None:
+        self.loop.stop()
+        self.server.stop()
+
+    def __enter__(self) -> App:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def config_from_args(args: argparse.Namespace) -> AppConfig:
+    return AppConfig(
+        sessions_dir=Path(args.sessions_dir),
+        models_dir=Path(args.models_dir),
+        host=args.host,
+        port=int(args.port),
+        open_browser=not args.no_browser,
+    )
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Run the GUI until interrupted; returns the exit code."""
+    cfg = config_from_args(args)
+    if not cfg.loopback:
+        print(
+            f"warning: serving on {cfg.host}: anyone who can reach this address can drive, "
+            "record and train. Use --host 127.0.0.1 to keep it local.",
+            file=sys.stderr,
+        )
+    t0 = time.perf_counter()
+    try:
+        app = App(cfg)
+    except OSError as e:
+        print(f"ndst-app serve: error: cannot serve on {cfg.host}:{cfg.port}: {e}", file=sys.stderr)
+        return 2
+    app.start()
+    if app.port != cfg.port and cfg.port != 0:
+        print(f"port {cfg.port} is taken; using {app.port}", file=sys.stderr)
+    print(f"ndst-app is ready at {app.url} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    if not app.loop.baseline_ok:
+        print(f"note: {app.loop.baseline_note}", file=sys.stderr)
+    if cfg.open_browser:
+        # In a thread: some platforms' browser launchers block until the browser exits.
+        threading.Thread(target=webbrowser.open, args=(app.url,), daemon=True).start()
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        print("stopping...", file=sys.stderr)
+    finally:
+        app.stop()
+    return 0

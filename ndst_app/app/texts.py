@@ -1,0 +1,246 @@
+"""What the panels say: the HUD, the session and model lists, coverage, the style table.
+
+Pure functions from values to HTML or Markdown, so the wording is tested without a browser.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from ndst_app.analysis.coverage import PHASES
+from ndst_app.app.live_coverage import CoverageView
+
+
+@dataclass(frozen=True)
+class HudState:
+    """One car's instruments."""
+
+    speed_mps: float
+    target_mps: float
+    steering: float
+    throttle: float
+    brake: float
+    lap: int
+    off_road: bool
+    label: str = ""  # "A baseline", "B personal"; "" for the single car
+
+
+@dataclass(frozen=True)
+class HudBanner:
+    """The line above the instruments: who drives, recording state."""
+
+    mode: str  # "Manual", "Autopilot (baseline)", "A/B", ...
+    recording: bool = False
+    paused: bool = False
+    rec_s: float = 0.0
+    rec_frames: int = 0
+    pb_weight: float | None = None  # the autopilot's PB weight, None without a PB
+    note: str = ""  # a warning ("input silent", "takeover")
+
+
+def _bar(value: float, color: str, centred: bool = False) -> str:
+    v = 0.0 if not math.isfinite(value) else value
+    if centred:
+        # Steering: +1 is left, so the bar grows from the middle to the left for positive.
+        w = min(50.0, abs(v) * 50.0)
+        left = 50.0 - w if v > 0 else 50.0
+        inner = f"left:{left:.1f}%;width:{w:.1f}%"
+    else:
+        inner = f"left:0;width:{min(100.0, max(0.0, v) * 100.0):.1f}%"
+    return (
+        '<div style="position:relative;height:9px;background:#e9ecef;border-radius:3px;'
+        'margin:2px 0 5px 0">'
+        f'<div style="position:absolute;top:0;bottom:0;{inner};background:{color};'
+        'border-radius:3px"></div>'
+        + (
+            '<div style="position:absolute;left:50%;top:-1px;bottom:-1px;width:1px;'
+            'background:#495057"></div>'
+            if centred
+            else ""
+        )
+        + "</div>"
+    )
+
+
+def _car_html(c: HudState) -> str:
+    warn = (
+        '<div style="background:#e03131;color:white;font-weight:700;text-align:center;'
+        'border-radius:4px;padding:2px 0;margin:3px 0">OFF ROAD</div>'
+        if c.off_road
+        else ""
+    )
+    title = (
+        f'<div style="font-weight:600;font-size:0.85em">{html.escape(c.label)}</div>'
+        if c.label
+        else ""
+    )
+    return (
+        f'<div style="flex:1;min-width:0">{title}'
+        f'<div style="display:flex;align-items:baseline;gap:8px">'
+        f'<span style="font-size:1.9em;font-weight:700">{c.speed_mps * 3.6:.0f}</span>'
+        f'<span>km/h</span><span style="color:#868e96">({c.speed_mps:.1f} m/s)</span></div>'
+        f'<div style="font-size:0.85em">target {c.target_mps * 3.6:.0f} km/h '
+        f"({c.target_mps:.1f} m/s) &middot; lap {c.lap}</div>"
+        f'<div style="font-size:0.75em;color:#495057">steering {c.steering:+.2f}</div>'
+        f"{_bar(c.steering, '#7048e8', centred=True)}"
+        f'<div style="font-size:0.75em;color:#495057">throttle {c.throttle:.2f}</div>'
+        f"{_bar(c.throttle, '#2f9e44')}"
+        f'<div style="font-size:0.75em;color:#495057">brake {c.brake:.2f}</div>'
+        f"{_bar(c.brake, '#e03131')}{warn}</div>"
+    )
+
+
+def hud_html(banner: HudBanner, cars: Sequence[HudState]) -> str:
+    parts = [f"<b>{html.escape(banner.mode)}</b>"]
+    if banner.pb_weight is not None:
+        parts.append(f"PB {'on' if banner.pb_weight >= 0.5 else 'off'} ({banner.pb_weight:.2f})")
+    if banner.recording:
+        dot = "#868e96" if banner.paused else "#e03131"
+        state = "PAUSED" if banner.paused else "REC"
+        parts.append(
+            f'<span style="color:{dot};font-weight:700">&#9679; {state}</span> '
+            f"{banner.rec_s:.0f} s, {banner.rec_frames} frames"
+        )
+    head = " &middot; ".join(parts)
+    note = (
+        f'<div style="background:#fff3bf;border-radius:4px;padding:2px 6px;margin-top:3px">'
+        f"{html.escape(banner.note)}</div>"
+        if banner.note
+        else ""
+    )
+    body = "".join(_car_html(c) for c in cars)
+    return (
+        f'<div style="font-family:sans-serif;line-height:1.25" data-testid="hud">'
+        f"<div>{head}</div>{note}"
+        f'<div style="display:flex;gap:10px;margin-top:4px">{body}</div></div>'
+    )
+
+
+def sessions_markdown(rows: Sequence[Mapping[str, Any]], driver: str) -> str:
+    """The driver's sessions, newest first."""
+    if not driver:
+        return "Enter a driver name to see and record sessions."
+    if not rows:
+        return f"No sessions of **{driver}** yet: press Record and drive."
+    lines = [
+        f"**{driver}**: {len(rows)} session(s)",
+        "",
+        "| session | track | source | s | frames |  |",
+        "|---|---|---|---:|---:|---|",
+    ]
+    for r in rows:
+        flag = "" if r["complete"] else "incomplete"
+        lines.append(
+            f"| {r['id']} | {r['track']} | {r['source']} | {r['duration_s']:.0f} | "
+            f"{r['frames']} | {flag} |"
+        )
+    return "\n".join(lines)
+
+
+def coverage_html(view: CoverageView | None) -> str:
+    if view is None:
+        return "<i>Enter a driver name: coverage counts that driver's sessions.</i>"
+    cfg = view.config
+    need = cfg.min_seconds_per_cell
+
+    def cell(s: float) -> str:
+        # Green when covered, amber when started, red when empty.
+        color = "#b2f2bb" if s >= need else "#ffec99" if s > 0 else "#ffc9c9"
+        return f'<td style="background:{color};text-align:right;padding:1px 5px">{s:.0f}</td>'
+
+    rows = "".join(
+        f'<tr><td style="padding:1px 5px">{band}</td>'
+        + "".join(cell(phases.get(p, 0.0)) for p in PHASES)
+        + "</tr>"
+        for band, phases in view.cells.items()
+    )
+    head = "".join(f'<th style="padding:1px 5px">{p}</th>' for p in PHASES)
+
+    def count(n: int, k: int, what: str) -> str:
+        color = "#2f9e44" if n >= k else "#e03131"
+        return f'<span style="color:{color};font-weight:600">{what}: {n} of {k}</span>'
+
+    missing = (
+        "<div style='color:#2f9e44;font-weight:600'>Covered: ready to personalize.</div>"
+        if view.ok
+        else "<div><b>Still to drive</b>:<ul style='margin:2px 0;padding-left:18px'>"
+        + "".join(f"<li>{html.escape(m)}</li>" for m in view.missing[:8])
+        + ("<li>...</li>" if len(view.missing) > 8 else "")
+        + "</ul></div>"
+    )
+    return (
+        '<div style="font-size:0.85em" data-testid="coverage">'
+        f"<div>Seconds per speed band (m/s) and phase; {need:g} s needed in each.</div>"
+        '<table style="border-collapse:collapse;margin:3px 0">'
+        f"<tr><th>band</th>{head}</tr>{rows}</table>"
+        f"<div>{count(view.launches, cfg.min_launches, 'launches from standstill')}<br>"
+        f"{count(view.curve_approaches, cfg.min_curve_approaches, 'curve approaches')}<br>"
+        f"total {view.total_s:.0f} s</div>{missing}</div>"
+    )
+
+
+def models_markdown(baseline_ok: bool, baseline_note: str, models: Sequence[str]) -> str:
+    lines = [
+        "**Baseline**: " + ("ready" if baseline_ok else f"missing. {baseline_note}"),
+        "",
+    ]
+    if models:
+        lines.append("**Personal models** (newest first):")
+        lines += [f"- {m}" for m in models]
+    else:
+        lines.append("No personal model for this driver yet.")
+    return "\n".join(lines)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+    return str(v)
+
+
+STYLE_ROWS: tuple[tuple[str, str], ...] = (
+    ("dist_to_target_from_standstill_m", "standstill to target, m"),
+    ("curve_exit_dist_to_target_m", "curve exit to target, m"),
+    ("ax_p95_mps2", "ax p95, m/s²"),
+    ("ax_p05_mps2", "ax p5, m/s²"),
+    ("ay_p95_abs_mps2", "ay p95 (abs), m/s²"),
+    ("gg_area", "G-G area"),
+    ("mean_speed_mps", "mean speed, m/s"),
+    ("distance_m", "distance, m"),
+    ("off_road_events", "off-road events"),
+    ("mean_abs_lateral_offset_m", "mean lane offset (abs), m"),
+)
+
+
+def style_table_markdown(
+    a: Mapping[str, Any],
+    b: Mapping[str, Any],
+    human: Mapping[str, Any] | None,
+    fid_a: Mapping[str, Any] | None,
+    fid_b: Mapping[str, Any] | None,
+) -> str:
+    """Metrics of A, B and the human side by side, and which drive is closer to the human."""
+    lines = ["| metric | A baseline | B personal | you |", "|---|---:|---:|---:|"]
+    for key, label in STYLE_ROWS:
+        h = human.get(key) if human else None
+        lines.append(f"| {label} | {_fmt(a.get(key))} | {_fmt(b.get(key))} | {_fmt(h)} |")
+    if human is None or fid_a is None or fid_b is None:
+        lines += ["", "No recorded drive of yours on this track: nothing to compare with."]
+        return "\n".join(lines)
+    ea, eb = fid_a.get("mean_rel_error"), fid_b.get("mean_rel_error")
+    lines += [
+        "",
+        f"Mean relative error to your drive: A {_fmt(ea)}, B {_fmt(eb)}.",
+    ]
+    if ea is None or eb is None:
+        lines.append("Not enough to say which is closer.")
+    else:
+        closer = "B (personalized)" if eb < ea else "A (baseline)" if ea < eb else "neither"
+        lines.append(f"**Closer to you: {closer}.**")
+    return "\n".join(lines)

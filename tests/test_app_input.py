@@ -1,0 +1,220 @@
+"""Human input without a browser: key ramps, gamepad and wheel mapping, the dead-man brake."""
+
+import json
+
+import pytest
+
+from ndst_app.app.input import (
+    HumanInput,
+    InputHub,
+    KeyRamp,
+    Keys,
+    RampConfig,
+    combine,
+    gamepad_control,
+    keys_from_codes,
+    parse_browser_input,
+    steer_limit,
+)
+from ndst_app.app.joystick import JoystickConfig, axis_to_pedal, joystick_command
+from ndst_app.config import VehicleConfig
+from ndst_app.drivers.human import HumanDriver
+from ndst_app.types import Control, Observation
+
+DT = 0.05
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def message(seq, keys=(), hidden=False, ev_seq=0, ev_ms=0.0, gp=None):
+    return json.dumps(
+        {
+            "seq": seq,
+            "keys": list(keys),
+            "gp": gp,
+            "hidden": hidden,
+            "ev_seq": ev_seq,
+            "ev_ms": ev_ms,
+            "ms": 1000.0 * seq,
+        }
+    )
+
+
+def obs(speed=10.0):
+    return Observation(0, 0.0, None, speed, speed, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 20, 0, False, 0)
+
+
+def test_keys_map_both_layouts():
+    assert keys_from_codes(["KeyW", "KeyA"]) == Keys(throttle=True, left=True)
+    assert keys_from_codes(["ArrowUp", "ArrowRight"]) == Keys(throttle=True, right=True)
+    assert keys_from_codes(["Space"]).brake and keys_from_codes(["KeyS"]).brake
+    assert not keys_from_codes(["KeyQ", "Enter"]).any
+
+
+def test_held_steering_ramps_through_intermediate_values():
+    ramp = KeyRamp()
+    values = [ramp.update(Keys(left=True), DT, 5.0).steering for _ in range(12)]
+    limit = steer_limit(5.0, RampConfig(), VehicleConfig())
+    assert values == sorted(values)  # monotonic toward full left
+    assert len({round(v, 6) for v in values}) >= 8  # analog, not -1/0/+1
+    assert 0 < values[0] < 0.2 * limit
+    assert values[-1] == pytest.approx(limit)
+    back = [ramp.update(Keys(), DT, 5.0).steering for _ in range(10)]
+    assert back == sorted(back, reverse=True) and back[-1] == 0.0
+    assert 0 < back[2] < limit  # returns gradually, not at once
+
+
+def test_counter_steer_is_faster_than_turning_in():
+    cfg = RampConfig()
+    a, b = KeyRamp(cfg), KeyRamp(cfg)
+    for _ in range(10):
+        a.update(Keys(left=True), DT, 5.0)
+    before = a.steer_norm
+    a.update(Keys(right=True), DT, 5.0)
+    b.update(Keys(right=True), DT, 5.0)
+    assert before - a.steer_norm > -b.steer_norm  # a moved further in one step
+
+
+def test_steering_authority_shrinks_with_speed():
+    cfg, v = RampConfig(), VehicleConfig()
+    assert steer_limit(2.0, cfg, v) == 1.0  # full lock when slow (parking, hairpins)
+    assert steer_limit(25.0, cfg, v) < 0.1  # a tap at speed is a lane change, not a spin
+    # Full keyboard steering gives about the configured lateral acceleration.
+    s = steer_limit(20.0, cfg, v)
+    import math
+
+    ay = 20.0**2 * math.tan(s * v.max_steer_rad) / v.wheelbase_m
+    assert ay == pytest.approx(cfg.steer_ay_limit_mps2, rel=0.01)
+
+
+def test_pedals_ramp_and_brake_wins():
+    ramp = KeyRamp()
+    thr = [ramp.update(Keys(throttle=True), DT, 10.0).throttle for _ in range(20)]
+    assert thr[0] == pytest.approx(0.075) and thr[-1] == 1.0
+    assert 5 <= sum(0 < t < 1 for t in thr) <= 15
+    u = ramp.update(Keys(throttle=True, brake=True), DT, 10.0)
+    assert u.brake > 0 and u.throttle < 1.0
+    for _ in range(10):
+        u = ramp.update(Keys(throttle=True, brake=True), DT, 10.0)
+    assert u.throttle == 0.0 and u.brake == 1.0
+
+
+def test_takeover_starts_from_the_command_in_force():
+    cfg = RampConfig()
+    ramp = KeyRamp(cfg)
+    ramp.reset(Control(0.02, 0.4, 0.0), speed_mps=20.0)
+    u = ramp.update(Keys(throttle=True), DT, 20.0)
+    # One return step from the autopilot's steering, not a jump to the centre.
+    limit = steer_limit(20.0, cfg, VehicleConfig())
+    assert u.steering == pytest.approx(0.02 - cfg.steer_return_per_s * DT * limit)
+    assert u.throttle == pytest.approx(0.475)
+
+
+def test_gamepad_mapping_dead_zone_and_sign():
+    cfg, v = RampConfig(), VehicleConfig()
+    still = gamepad_control((0.05, 0.03, 0.0), 5.0, cfg, v)
+    assert still == Control(0.0, 0.0, 0.0)
+    right = gamepad_control((1.0, 0.5, 0.0), 5.0, cfg, v)
+    assert right.steering == pytest.approx(-steer_limit(5.0, cfg, v))  # stick right = steer right
+    assert 0.4 < right.throttle < 0.5
+    assert gamepad_control((0.0, 0.0, 1.0), 5.0, cfg, v).brake == 1.0
+
+
+def test_keys_and_gamepad_combine():
+    keys = Control(0.1, 0.2, 0.0)
+    pad = Control(-0.3, 0.6, 0.1)
+    # Steering keys held: the keys steer; pedals take the larger value.
+    assert combine(keys, pad, Keys(left=True)) == Control(0.1, 0.6, 0.1)
+    assert combine(keys, pad, Keys(throttle=True)).steering == -0.3
+    assert combine(keys, None, Keys()) == keys
+
+
+def test_browser_messages_are_validated():
+    m = parse_browser_input(message(3, ["KeyW", "KeyQ"], gp=[0.1, 0.2, 0.3]))
+    assert m.codes == {"KeyW"} and m.gamepad == (0.1, 0.2, 0.3) and m.seq == 3
+    for bad in ("nope", "[]", json.dumps({"keys": "KeyW"}), json.dumps({"gp": [1, 2]})):
+        with pytest.raises(ValueError):
+            parse_browser_input(bad)
+
+
+def test_hub_reads_only_the_controller_and_goes_silent():
+    clock = Clock()
+    hub = InputHub(timeout_s=0.35, clock=clock)
+    hub.update(1, message(1, ["KeyW"]))
+    hub.update(2, message(1, ["KeyS"]))
+    assert hub.reading() is None  # nobody in control yet
+    hub.set_controller(1)
+    assert hub.reading().keys.throttle
+    hub.set_controller(2)
+    assert hub.reading().keys.brake
+    clock.t += 0.3
+    assert hub.reading() is not None
+    clock.t += 0.1  # 0.4 s without a heartbeat
+    assert hub.reading() is None
+    hub.update(2, message(2, ["KeyS"], hidden=True))
+    assert hub.reading() is None  # a hidden tab cannot drive
+    hub.update(2, message(3, []))
+    assert hub.reading() is not None
+    hub.update(2, "garbage")
+    assert hub.rejected == 1
+    hub.forget(2)
+    assert hub.controller is None and hub.reading() is None
+
+
+def test_hub_ignores_an_older_message():
+    hub = InputHub(0.35, Clock())
+    hub.set_controller(1)
+    hub.update(1, message(5, ["KeyW"]))
+    hub.update(1, message(4, []))
+    assert hub.reading().keys.throttle
+
+
+def test_dead_man_brakes_holds_steering_and_flags_silence():
+    clock = Clock()
+    hub = InputHub(0.35, clock)
+    hub.set_controller(1)
+    human = HumanInput(hub, DT)
+    driver = HumanDriver(lambda o: human.command(o.speed_mps), silent_brake=0.6)
+    for i in range(10):
+        hub.update(1, message(i + 1, ["KeyW", "KeyA"]))
+        clock.t += DT
+        u = driver.act(obs(5.0))
+    assert not driver.silent and u.throttle > 0.5 and u.steering > 0
+    clock.t += 1.0  # the tab went away
+    silent = driver.act(obs(5.0))
+    assert driver.silent
+    assert silent.throttle == 0.0 and silent.brake == 0.6
+    assert silent.steering == pytest.approx(u.steering)
+    # Back: the ramps start from rest, not from the throttle held before the silence.
+    hub.update(1, message(99, ["KeyW"]))
+    back = driver.act(obs(5.0))
+    assert not driver.silent and back.throttle == pytest.approx(0.075)
+
+
+def test_latency_is_measured_from_the_key_event():
+    clock = Clock()
+    hub = InputHub(0.35, clock)
+    hub.set_controller(1)
+    wall = [1000.0]
+    human = HumanInput(hub, DT, wall_clock=lambda: wall[0])
+    hub.update(1, message(1, [], ev_seq=0))
+    human.command(0.0)
+    hub.update(1, message(2, ["KeyW"], ev_seq=1, ev_ms=1000.0 * 1000.0 - 30.0))
+    human.command(0.0)
+    assert list(human.latencies_ms) == [pytest.approx(30.0)]
+
+
+def test_joystick_axes():
+    cfg = JoystickConfig()
+    assert axis_to_pedal(-1.0, -1.0) == 0.0 and axis_to_pedal(1.0, -1.0) == 1.0
+    assert axis_to_pedal(0.0, -1.0) == 0.5 and axis_to_pedal(0.5, 0.0) == 0.5
+    axes = [0.5, 0.0, 0.0, 0.0, -1.0, 1.0]
+    steer, throttle, brake = joystick_command(axes, cfg)
+    assert steer == -0.5 and throttle == 1.0 and brake == 0.0
+    assert joystick_command([0.02], cfg) == (0.0, 0.0, 0.0)  # missing axes read as released

@@ -1,0 +1,332 @@
+"""The app's loop without a browser: sessions recorded, paused, discarded; jobs; drive modes.
+
+The real viser server runs on a free port, but nobody connects: key states go straight into
+the input hub (as the injected script would send them) and the loop is stepped by hand, one
+control step per tick(), so nothing here depends on how fast the machine is.
+"""
+
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from ndst_app.app import state as st
+from ndst_app.app.bench import record_scripted
+from ndst_app.app.server import App
+from ndst_app.app.settings import AppConfig, TrainBudget
+from ndst_app.app.state import Mode
+from ndst_app.data.session import Session, list_sessions
+from ndst_app.nn.bdm import BDM
+from ndst_app.nn.checkpoint import save_model
+from ndst_app.nn.preprocess import ActionScale
+from ndst_app.personalize import PersonalizeConfig, personalize
+
+CID = 7  # the pretend tab
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("app")
+    models, sessions = root / "models", root / "sessions"
+    torch.manual_seed(0)
+    save_model(models / "baseline", BDM(), {"action_scale": ActionScale()})
+    record_scripted(sessions, "carol", 12.0, seed=1)
+    personalize(
+        "carol",
+        sessions,
+        models,
+        PersonalizeConfig(epochs=1, patience_epochs=1, chunk_s=4.0),
+        log=lambda m: None,
+    )
+    return root
+
+
+@pytest.fixture
+def make_app(dirs, tmp_path):
+    apps = []
+
+    def make(**kw):
+        cfg = AppConfig(
+            sessions_dir=kw.pop("sessions_dir", dirs / "sessions"),
+            models_dir=dirs / "models",
+            port=0,
+            open_browser=False,
+            warm_up_models=False,
+            budget=kw.pop("budget", TrainBudget(epochs=1, patience_epochs=1, chunk_s=1.0)),
+            **kw,
+        )
+        app = App(cfg)
+        app.hub.set_controller(CID)
+        apps.append(app)
+        return app
+
+    yield make
+    for app in apps:
+        app.loop.shutdown()
+        app.server.stop()
+
+
+class Tab:
+    """What the injected script would send for one tab."""
+
+    def __init__(self, app):
+        self.app, self.seq, self.ev = app, 0, 0
+        self.keys = ()
+
+    def send(self, keys=(), hidden=False):
+        self.seq += 1
+        if tuple(keys) != self.keys:
+            self.ev += 1
+            self.keys = tuple(keys)
+        msg = {
+            "seq": self.seq,
+            "keys": list(keys),
+            "hidden": hidden,
+            "ev_seq": self.ev,
+            "ev_ms": time.time() * 1000.0,
+            "ms": time.time() * 1000.0,
+        }
+        self.app.hub.update(CID, json.dumps(msg))
+
+
+def drive(app, tab, n, keys=(), hidden=False):
+    for i in range(n):
+        tab.send(keys(i) if callable(keys) else keys, hidden)
+        app.loop.tick()
+
+
+def settle(app, ticks=2):
+    """Let background work (session lists, model loading) land in the loop."""
+    app.loop.io.submit(lambda: None).result(timeout=60)
+    for _ in range(ticks):
+        app.loop.tick()
+
+
+def wait_for(app, pred, timeout_s=120.0):
+    t0 = time.monotonic()
+    while not pred():
+        assert time.monotonic() - t0 < timeout_s, "timed out"
+        app.loop.tick()
+        time.sleep(0.02)
+
+
+def sessions_of(app, driver):
+    return list_sessions(app.cfg.sessions_dir, driver)
+
+
+def test_a_take_is_recorded_live_and_closed_complete(make_app):
+    app = make_app(driver="dana")
+    tab = Tab(app)
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 60, lambda i: ["KeyW", "KeyA"] if 30 <= i < 40 else ["KeyW"])
+    live = sessions_of(app, "dana")
+    assert len(live) == 1 and not live[0].meta.complete  # on disk while driving
+    assert len(live[0]) >= 40  # fsync'ed every second
+    app.commands.put(st.StopRecording(CID))
+    drive(app, tab, 1)
+    (s,) = sessions_of(app, "dana")
+    assert s.meta.complete and s.meta.source == "human" and len(s) == 60
+    assert s.has_images() and s.image(59).shape == (160, 320, 3)
+    speed, steer = s.column("speed_mps"), s.column("steering")
+    assert speed[-1] > 3.0 and np.all(np.diff(speed[:30]) >= -1e-6)
+    # Ramped: the steering passes through many values, not just 0 and full lock.
+    assert len(np.unique(np.round(steer[steer > 0], 5))) >= 5
+    settle(app)
+    assert s.meta.session_id in app.loop.h.sessions.content
+
+
+def test_silent_input_brakes_and_pauses_without_frozen_rows(make_app):
+    app = make_app(driver="erin")
+    tab = Tab(app)
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 40, ["KeyW"])
+    moving = app.loop.obs[0].speed_mps
+    drive(app, tab, 30, ["KeyW"], hidden=True)  # the tab was hidden: silence
+    assert app.loop.rec_paused and app.loop.human_driver.silent
+    assert app.loop.obs[0].speed_mps < moving - 2.0  # it brakes
+    app.loop._show_hud()  # refreshed at its own rate in the loop; now, for the check
+    assert "PAUSED" in app.loop.h.hud.content
+    app.hub.forget(CID)  # ...and then closed
+    app.loop.tick()
+    app.hub.set_controller(CID)
+    drive(app, tab, 20, ["KeyW"])
+    app.commands.put(st.StopRecording(CID))
+    drive(app, tab, 1)
+    (s,) = sessions_of(app, "erin")
+    assert len(s) == 60  # 40 + 20: nothing written while silent
+    t = s.column("t_s")
+    assert np.all(np.diff(t) > 0)  # no repeated (frozen) rows
+    assert np.max(np.diff(t)) > 1.5  # the pause is a gap in time
+    assert np.all(s.column("brake")[:40] == 0.0)
+
+
+def test_discard_deletes_the_take_during_and_after(make_app):
+    app = make_app(driver="finn")
+    tab = Tab(app)
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 25, ["KeyW"])
+    path = app.loop.writer.path
+    assert path.is_dir()
+    app.commands.put(st.DiscardTake(CID))
+    drive(app, tab, 1)
+    assert not path.exists() and app.loop.writer is None
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 25, ["KeyW"])
+    app.commands.put(st.StopRecording(CID))
+    drive(app, tab, 1)
+    (s,) = sessions_of(app, "finn")
+    app.commands.put(st.DiscardTake(CID))
+    drive(app, tab, 1)
+    assert not s.path.exists() and sessions_of(app, "finn") == []
+
+
+def test_an_unsafe_driver_name_writes_nothing(make_app, tmp_path):
+    app = make_app(sessions_dir=tmp_path / "sessions")
+    tab = Tab(app)
+    for bad in ("../evil", "a b", ".hidden", ""):
+        app.loop.h.driver.value = bad
+        app.commands.put(st.SetDriver(CID, bad))
+        app.commands.put(st.Record(CID))
+        drive(app, tab, 3, ["KeyW"])
+        assert app.loop.writer is None
+        assert "Cannot record" in app.loop.h.drive_status.content
+    assert not (tmp_path / "sessions").exists() or not any((tmp_path / "sessions").rglob("*"))
+
+
+def test_reset_ends_the_take_and_back_on_road_keeps_it(make_app):
+    app = make_app(driver="gina")
+    tab = Tab(app)
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 20, ["KeyW"])
+    app.commands.put(st.BackOnRoad(CID))
+    drive(app, tab, 10, ["KeyW"])
+    assert app.loop.writer is not None  # the clock runs on, the take too
+    app.commands.put(st.ResetCar(CID))
+    drive(app, tab, 1)
+    assert app.loop.writer is None
+    (s,) = sessions_of(app, "gina")
+    assert s.meta.complete and len(s) == 30
+
+
+def test_personalize_error_is_shown_and_the_loop_goes_on(make_app):
+    app = make_app(driver="nobody-here")
+    app.commands.put(st.StartPersonalize(CID, 1))
+    wait_for(app, lambda: app.loop.job is not None and app.loop.job.joined)
+    assert "Personalize failed" in app.loop.h.job_status.content
+    assert "no usable session" in app.loop.h.job_status.content
+    ticks = app.loop.ticks
+    app.loop.tick()
+    assert app.loop.ticks == ticks + 1 and app.loop.errors == 0
+
+
+def test_personalize_job_trains_and_lists_the_model(make_app):
+    app = make_app(driver="carol")
+    settle(app)
+    before = set(app.loop.driver_data.models)
+    app.commands.put(st.StartPersonalize(CID, 1))
+    wait_for(app, lambda: app.loop.job is not None and app.loop.job.joined)
+    assert app.loop.job.state.error is None, app.loop.job.state.error
+    assert app.loop.h.progress.value == 100.0
+    assert "**Done**" in app.loop.h.job_status.content
+    settle(app)
+    new = set(app.loop.driver_data.models) - before
+    assert len(new) == 1
+    (key,) = new
+    assert app.loop.h.model.value == key and key in app.loop.h.model.options
+    assert key.split("/")[-1] in app.loop.h.models.content
+
+
+def test_personalize_can_be_cancelled(make_app):
+    app = make_app(driver="carol", budget=TrainBudget(epochs=200, patience_epochs=200, chunk_s=1.0))
+    settle(app)
+    before = set(app.loop.driver_data.models)
+    app.commands.put(st.StartPersonalize(CID, 200))
+    wait_for(app, lambda: app.loop.job is not None and app.loop.job.state.stage == "train")
+    app.commands.put(st.CancelPersonalize(CID))
+    wait_for(app, lambda: app.loop.job.joined)
+    assert app.loop.job.state.cancelled
+    assert "Cancelled" in app.loop.h.job_status.content
+    assert not app.loop.job.out_dir.exists()
+    settle(app)
+    assert set(app.loop.driver_data.models) == before
+
+
+def _personal_model(app):
+    settle(app)
+    return app.loop.driver_data.models[-1]
+
+
+def test_autopilot_records_the_pb_switch(make_app):
+    app = make_app(driver="carol", autopilot_off_road_s=1e9)
+    tab = Tab(app)
+    key = _personal_model(app)
+    app.commands.put(st.StartAutopilot(CID, key, True, True))
+    wait_for(app, lambda: app.loop.mode is Mode.AUTOPILOT)
+    drive(app, tab, 20)
+    app.commands.put(st.SetPB(CID, False))
+    drive(app, tab, 30)
+    app.commands.put(st.SetPB(CID, True))
+    drive(app, tab, 30)
+    app.commands.put(st.StopDrive(CID))
+    drive(app, tab, 1)
+    assert app.loop.mode is Mode.MANUAL
+    (s,) = [s for s in sessions_of(app, "carol") if s.meta.source == "policy"]
+    w = s.column("pb_weight")
+    assert s.meta.complete and s.policy_columns and len(s) == 80
+    assert w[0] == 1.0 and w.min() == 0.0 and w[-1] == 1.0
+    assert 0.0 < w[25] < 1.0  # the switch is blended, not a jump
+    assert s.meta.extra["policy"] == key
+
+
+def test_a_drive_key_takes_over_and_a_button_hands_back(make_app):
+    app = make_app(driver="carol", autopilot_off_road_s=1e9)
+    tab = Tab(app)
+    app.commands.put(st.StartAutopilot(CID, "baseline", False, False))
+    wait_for(app, lambda: app.loop.mode is Mode.AUTOPILOT)
+    drive(app, tab, 5)
+    assert not app.loop.takeover
+    drive(app, tab, 5, ["KeyS"])
+    assert app.loop.takeover and app.loop.h.hand_back.visible
+    assert app.loop.last_controls[0].brake > 0
+    app.commands.put(st.HandBack(CID))
+    drive(app, tab, 2)
+    assert not app.loop.takeover and not app.loop.h.hand_back.visible
+
+
+def test_ab_drives_two_cars_and_ends_with_a_style_table(make_app):
+    app = make_app(driver="carol", autopilot_off_road_s=1e9)
+    tab = Tab(app)
+    key = _personal_model(app)
+    app.commands.put(st.StartAB(CID, key, 40.0, 10.0))
+    wait_for(app, lambda: app.loop.mode is Mode.AB)
+    assert app.loop.world.n_cars == 2
+    start = [o.x_m for o in app.loop.obs]
+    drive(app, tab, 10)
+    assert all(abs(o.x_m - x) > 2.0 for o, x in zip(app.loop.obs, start, strict=True))
+    plots = app.loop.h.plots
+    assert plots.ab_speed.updates > 0 and plots.ab_gg.updates > 0
+    a, b = app.loop.ab.traces[1], app.loop.ab.traces[0]
+    assert a.reached() > 2 and b.reached() > 2
+    assert app.loop.ab.human is not None  # carol's scripted drive on this track
+    wait_for(app, lambda: app.loop.ab.done, timeout_s=60.0)
+    text = app.loop.h.ab_result.content
+    assert "A/B finished" in text and "Closer to you" in text
+    app.commands.put(st.StopDrive(CID))
+    drive(app, tab, 1)
+    assert app.loop.mode is Mode.MANUAL and app.loop.world.n_cars == 1
+
+
+def test_a_watcher_cannot_change_the_drive(make_app):
+    app = make_app(driver="hana")
+
+    class Event:
+        def __init__(self, cid):
+            self.client_id, self.client = cid, None
+
+    assert app.panels.allowed(Event(CID))
+    assert not app.panels.allowed(Event(CID + 1))
+    app.hub.set_controller(None)
+    assert app.panels.allowed(Event(CID + 1))  # nobody drove: the first to act takes control
+    assert app.hub.controller == CID + 1

@@ -1,0 +1,116 @@
+"""Plot data, coverage merging and the panels' texts, without viser."""
+
+import numpy as np
+import pytest
+
+from ndst_app.analysis.coverage import CoverageConfig, coverage_of_arrays
+from ndst_app.app.live_coverage import LiveCoverage, merge
+from ndst_app.app.plots import DistanceTrace, GGCloud, TimeWindow, shared_x_data
+from ndst_app.app.texts import (
+    HudBanner,
+    HudState,
+    coverage_html,
+    hud_html,
+    sessions_markdown,
+    style_table_markdown,
+)
+from ndst_app.sim.track import load_track
+
+
+def test_time_window_keeps_the_last_minute():
+    w = TimeWindow(60.0, 10.0)
+    for i in range(1000):
+        w.append(i * 0.1, float(i), 20.0)
+    t, v, g = w.data()
+    assert t[-1] == pytest.approx(99.9) and t[0] >= 99.9 - 60.0 - 1e-9
+    assert len(t) == len(v) == len(g) and (g == 20.0).all()
+    w.append(0.0, 0.0, 0.0)  # a reset world restarts its clock
+    assert len(w) == 1
+
+
+def test_gg_cloud_keeps_one_point_per_cell():
+    c = GGCloud(0.5)
+    assert c.add(1.0, -2.0) and not c.add(1.1, -2.1)  # same cell
+    assert c.add(3.0, 0.0)
+    assert not c.add(float("nan"), 0.0)
+    c.add_many(np.array([1.0, -4.0, np.nan]), np.array([-2.0, 1.0, 0.0]))
+    ay, ax = c.points()
+    assert len(c) == 3 and list(ay) == sorted(ay)
+    assert (-4.0, 1.0) in set(zip(ay.tolist(), ax.tolist(), strict=True))
+
+
+def test_shared_x_union_for_several_scatters():
+    a = (np.array([2.0, 0.0]), np.array([20.0, 0.0]))
+    b = (np.array([1.0]), np.array([10.0]))
+    x, ya, yb = shared_x_data([a, b])
+    assert list(x) == [0.0, 1.0, 2.0]
+    assert ya[0] == 0.0 and np.isnan(ya[1]) and ya[2] == 20.0
+    assert np.isnan(yb[0]) and yb[1] == 10.0
+    x, y = shared_x_data([(np.zeros(0), np.zeros(0))])
+    assert len(x) == 1 and np.isnan(y).all()  # uPlot needs one x even without points
+
+
+def test_distance_trace_grid_and_reference_fill():
+    d = DistanceTrace(5.0, 100.0)
+    d.record(12.0, 7.0, 20.0)
+    d.record(500.0, 9.0, 20.0)  # beyond the grid: ignored
+    assert d.speed[2] == 7.0 and d.reached() == 3 and len(d.x) == d.n == 21
+    ref = DistanceTrace(5.0, 100.0)
+    ref.fill_from(np.array([0.0, 1.0, 50.0]), np.array([1.0, 3.0, 10.0]))
+    assert ref.speed[0] == 2.0 and ref.speed[10] == 10.0 and np.isnan(ref.speed[5])
+
+
+def test_live_coverage_sums_saved_and_take():
+    track = load_track("circuit-train")
+    cfg = CoverageConfig()
+    # 12 s cruising at 10 m/s saved, 12 s more in the take: 24 s in that cell.
+    saved = coverage_of_arrays(np.full(240, 10.0), np.zeros(240), np.arange(240.0), track, cfg)
+    live = LiveCoverage(cfg)
+    live.saved = saved
+    for i in range(240):
+        live.add_row(10.0, 0.0, 240.0 + i)
+    view = live.view(track)
+    assert view.cells["8-15"]["cruising"] == pytest.approx(24.0)
+    assert not view.ok
+    assert any("launches" in m for m in view.missing)
+    # The emptiest cells are listed first.
+    assert view.missing[2].endswith("0.0 of 10 s")
+    assert merge([], cfg).total_s == 0.0
+
+
+def test_hud_shows_speed_bars_and_warnings():
+    car = HudState(12.5, 20.0, 0.3, 0.6, 0.0, 2, True)
+    text = hud_html(HudBanner("Manual", recording=True, paused=True, rec_frames=40), [car])
+    assert "45</span>" in text  # km/h
+    assert "OFF ROAD" in text and "PAUSED" in text and "lap 2" in text
+    assert "REC" not in hud_html(HudBanner("Manual"), [car])
+
+
+def test_session_list_and_coverage_texts():
+    assert "Enter a driver name" in sessions_markdown([], "")
+    rows = [
+        {
+            "id": "s1",
+            "track": "circuit-train",
+            "source": "human",
+            "duration_s": 61.0,
+            "frames": 1220,
+            "complete": False,
+        }
+    ]
+    md = sessions_markdown(rows, "alice")
+    assert "| s1 | circuit-train | human | 61 | 1220 | incomplete |" in md
+    live = LiveCoverage()
+    html = coverage_html(live.view(None))
+    assert "Still to drive" in html and "launches from standstill: 0 of 3" in html
+
+
+def test_style_table_names_the_closer_drive():
+    a = {"mean_speed_mps": 10.0, "gg_area": 1.0}
+    b = {"mean_speed_mps": 14.0, "gg_area": 3.0}
+    h = {"mean_speed_mps": 15.0, "gg_area": 3.2}
+    md = style_table_markdown(a, b, h, {"mean_rel_error": 0.5}, {"mean_rel_error": 0.1})
+    assert "Closer to you: B (personalized)" in md
+    assert "| mean speed, m/s | 10 | 14 | 15 |" in md
+    alone = style_table_markdown(a, b, None, None, None)
+    assert "nothing to compare with" in alone
