@@ -496,12 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
     _dirs(p)
     p.set_defaults(func=cmd_sessions)
 
-    try:
-        from ndst_app.cli_interop import add_parsers
-    except ImportError:  # the interop commands are optional while they are being built
-        pass
-    else:
-        add_parsers(sub, _dirs)
+    from ndst_app.cli_interop import add_parsers
+
+    add_parsers(sub, _dirs)
 
     p = sub.add_parser("tracks", help="list the bundled tracks")
     p.add_argument("--json", action="store_true", help="machine-readable output")
