@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from ndst_app.cli import main
-from ndst_app.data.session import Session, SessionWriter, update_meta
+from ndst_app.data.session import TELEMETRY_COLUMNS, Session, SessionWriter, update_meta
 from ndst_app.nn.bdm import BDM
 from ndst_app.nn.checkpoint import file_sha256, load_pb, save_model
 from ndst_app.nn.preprocess import ActionScale
@@ -146,27 +146,7 @@ def test_unusable_sessions_are_left_out_with_a_reason(world_dirs, tmp_path):
     models, sessions = world_dirs
     w = SessionWriter(tmp_path, "bob", "circuit-train", "human", 20.0)
     for i in range(5):
-        row = {
-            c: 0.0
-            for c in (
-                "t_s",
-                "steering",
-                "throttle",
-                "brake",
-                "speed_mps",
-                "vx_mps",
-                "vy_mps",
-                "ax_mps2",
-                "ay_mps2",
-                "yaw_rate_rps",
-                "x_m",
-                "y_m",
-                "yaw_rad",
-                "station_m",
-                "lateral_offset_m",
-                "target_speed_mps",
-            )
-        }
+        row = {c: 0.0 for c in TELEMETRY_COLUMNS if c not in ("frame", "image", "source")}
         row["t_s"] = i * 0.05
         w.append(row)
     w.close()
