@@ -46,7 +46,9 @@ class World:
             raise ValueError("a world needs at least one car")
         self.track = track
         self.config = config or WorldConfig()
-        profiles = list(profiles) if profiles is not None else [ConstantTarget()] * n_cars
+        profiles = (
+            list(profiles) if profiles is not None else [ConstantTarget() for _ in range(n_cars)]
+        )
         if len(profiles) != n_cars:
             raise ValueError(f"{n_cars} cars need {n_cars} target profiles, got {len(profiles)}")
         self._renderer = None
