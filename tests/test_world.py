@@ -137,3 +137,18 @@ def test_yaw_is_heading_of_travel():
         obs = w.reset(0, station_m=s)
         heading = float(t.heading_at(s))
         assert math.cos(obs.yaw_rad - heading) == pytest.approx(1.0)
+
+
+def test_random_zones_start_moving_on_every_training_track():
+    # A start on the start line of a closed track once projected a hair behind station 0,
+    # gave negative progress and a zero target forever.
+    from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
+
+    for name in ("circuit-train", "ndst-train", "circuit-test"):
+        t = load_track(name)
+        w = World(t, PHYSICS_ONLY, profiles=[RandomZones(seed=107)])
+        obs = w.reset(0)
+        assert obs.progress_m == 0.0
+        assert obs.target_speed_mps >= 12.0
+        trace = drive(w, ScriptedDriver(t, PRESETS["standard"]), 20.0)
+        assert trace[-1].speed_mps > 5.0

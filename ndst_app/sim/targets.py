@@ -74,10 +74,11 @@ class RandomZones:
 
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.seed)
-        self._zone_end_m = 0.0
         self._speed = 0.0
         self._stopped_since_s: float | None = None
         self._stopping = False
+        # The first zone is drawn now, so the target never depends on where progress starts.
+        self._next_zone(0.0)
 
     def _next_zone(self, progress_m: float) -> None:
         if self._speed > 0 and self._rng.random() < self.stop_probability:

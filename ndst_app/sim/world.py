@@ -91,9 +91,12 @@ class World:
         c.state = vehicle.initial_state(x, y, h, speed_mps)
         c.start_station_m = float(self.track.wrap(station_m))
         c.station_m, c.road_offset_m = c.start_station_m, off
-        c.progress_m, c.frame, c.off_road = 0.0, 0, False
-        c.profile.reset()
+        c.frame = 0
         self._update_road_state(c)
+        # After the projection: at the start line it may land a hair behind station 0, which
+        # must not count as driving backwards.
+        c.progress_m = 0.0
+        c.profile.reset()
         return self.observe(car)
 
     def reset_to_road(self, car: int = 0) -> Observation:
