@@ -497,8 +497,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sessions)
 
     from ndst_app.cli_interop import add_parsers
+    from ndst_app.cli_reproduce import add_parsers as add_reproduce_parsers
 
     add_parsers(sub, _dirs)
+    add_reproduce_parsers(sub, _dirs)
 
     p = sub.add_parser("tracks", help="list the bundled tracks")
     p.add_argument("--json", action="store_true", help="machine-readable output")
