@@ -124,6 +124,9 @@ def card_markdown(card: dict) -> str:
         for name, m in loop.items():
             cells = [_cell(m.get(k)) for k in KEYS]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    notes = card.get("metrics", {}).get("notes", [])
+    if notes:
+        lines += ["", "## Known shortcomings", ""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
 
 
