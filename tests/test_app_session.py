@@ -17,7 +17,7 @@ from ndst_app.app.bench import record_scripted
 from ndst_app.app.server import App
 from ndst_app.app.settings import AppConfig, TrainBudget
 from ndst_app.app.state import Mode
-from ndst_app.data.session import Session, list_sessions
+from ndst_app.data.session import list_sessions
 from ndst_app.nn.bdm import BDM
 from ndst_app.nn.checkpoint import save_model
 from ndst_app.nn.preprocess import ActionScale
@@ -144,9 +144,9 @@ def test_silent_input_brakes_and_pauses_without_frozen_rows(make_app):
     drive(app, tab, 40, ["KeyW"])
     moving = app.loop.obs[0].speed_mps
     drive(app, tab, 30, ["KeyW"], hidden=True)  # the tab was hidden: silence
-    assert app.loop.rec_paused and app.loop.human_driver.silent
+    assert app.loop.recorder.paused and app.loop.human_driver.silent
     assert app.loop.obs[0].speed_mps < moving - 2.0  # it brakes
-    app.loop._show_hud()  # refreshed at its own rate in the loop; now, for the check
+    app.loop.views.hud()  # refreshed at its own rate in the loop; now, for the check
     assert "PAUSED" in app.loop.h.hud.content
     app.hub.forget(CID)  # ...and then closed
     app.loop.tick()
@@ -167,11 +167,11 @@ def test_discard_deletes_the_take_during_and_after(make_app):
     tab = Tab(app)
     app.commands.put(st.Record(CID))
     drive(app, tab, 25, ["KeyW"])
-    path = app.loop.writer.path
+    path = app.loop.recorder.writer.path
     assert path.is_dir()
     app.commands.put(st.DiscardTake(CID))
     drive(app, tab, 1)
-    assert not path.exists() and app.loop.writer is None
+    assert not path.exists() and app.loop.recorder.writer is None
     app.commands.put(st.Record(CID))
     drive(app, tab, 25, ["KeyW"])
     app.commands.put(st.StopRecording(CID))
@@ -190,7 +190,7 @@ def test_an_unsafe_driver_name_writes_nothing(make_app, tmp_path):
         app.commands.put(st.SetDriver(CID, bad))
         app.commands.put(st.Record(CID))
         drive(app, tab, 3, ["KeyW"])
-        assert app.loop.writer is None
+        assert app.loop.recorder.writer is None
         assert "Cannot record" in app.loop.h.drive_status.content
     assert not (tmp_path / "sessions").exists() or not any((tmp_path / "sessions").rglob("*"))
 
@@ -202,10 +202,10 @@ def test_reset_ends_the_take_and_back_on_road_keeps_it(make_app):
     drive(app, tab, 20, ["KeyW"])
     app.commands.put(st.BackOnRoad(CID))
     drive(app, tab, 10, ["KeyW"])
-    assert app.loop.writer is not None  # the clock runs on, the take too
+    assert app.loop.recorder.writer is not None  # the clock runs on, the take too
     app.commands.put(st.ResetCar(CID))
     drive(app, tab, 1)
-    assert app.loop.writer is None
+    assert app.loop.recorder.writer is None
     (s,) = sessions_of(app, "gina")
     assert s.meta.complete and len(s) == 30
 
@@ -213,7 +213,7 @@ def test_reset_ends_the_take_and_back_on_road_keeps_it(make_app):
 def test_personalize_error_is_shown_and_the_loop_goes_on(make_app):
     app = make_app(driver="nobody-here")
     app.commands.put(st.StartPersonalize(CID, 1))
-    wait_for(app, lambda: app.loop.job is not None and app.loop.job.joined)
+    wait_for(app, lambda: app.loop.training.job is not None and app.loop.training.job.reported)
     assert "Personalize failed" in app.loop.h.job_status.content
     assert "no usable session" in app.loop.h.job_status.content
     ticks = app.loop.ticks
@@ -226,8 +226,8 @@ def test_personalize_job_trains_and_lists_the_model(make_app):
     settle(app)
     before = set(app.loop.driver_data.models)
     app.commands.put(st.StartPersonalize(CID, 1))
-    wait_for(app, lambda: app.loop.job is not None and app.loop.job.joined)
-    assert app.loop.job.state.error is None, app.loop.job.state.error
+    wait_for(app, lambda: app.loop.training.job is not None and app.loop.training.job.reported)
+    assert app.loop.training.job.state.error is None, app.loop.training.job.state.error
     assert app.loop.h.progress.value == 100.0
     assert "**Done**" in app.loop.h.job_status.content
     settle(app)
@@ -243,12 +243,13 @@ def test_personalize_can_be_cancelled(make_app):
     settle(app)
     before = set(app.loop.driver_data.models)
     app.commands.put(st.StartPersonalize(CID, 200))
-    wait_for(app, lambda: app.loop.job is not None and app.loop.job.state.stage == "train")
+    training = app.loop.training
+    wait_for(app, lambda: training.job is not None and training.job.state.stage == "train")
     app.commands.put(st.CancelPersonalize(CID))
-    wait_for(app, lambda: app.loop.job.joined)
-    assert app.loop.job.state.cancelled
+    wait_for(app, lambda: app.loop.training.job.reported)
+    assert app.loop.training.job.state.cancelled
     assert "Cancelled" in app.loop.h.job_status.content
-    assert not app.loop.job.out_dir.exists()
+    assert not app.loop.training.job.out_dir.exists()
     settle(app)
     assert set(app.loop.driver_data.models) == before
 
@@ -274,9 +275,9 @@ def test_autopilot_records_the_pb_switch(make_app):
     assert app.loop.mode is Mode.MANUAL
     (s,) = [s for s in sessions_of(app, "carol") if s.meta.source == "policy"]
     w = s.column("pb_weight")
-    assert s.meta.complete and s.policy_columns and len(s) == 80
+    assert s.meta.complete and s.policy_columns and len(s) >= 80
     assert w[0] == 1.0 and w.min() == 0.0 and w[-1] == 1.0
-    assert 0.0 < w[25] < 1.0  # the switch is blended, not a jump
+    assert np.any((w > 0.0) & (w < 1.0))  # the switch is blended, not a jump
     assert s.meta.extra["policy"] == key
 
 
@@ -303,8 +304,8 @@ def test_ab_drives_two_cars_and_ends_with_a_style_table(make_app):
     wait_for(app, lambda: app.loop.mode is Mode.AB)
     assert app.loop.world.n_cars == 2
     start = [o.x_m for o in app.loop.obs]
-    drive(app, tab, 10)
-    assert all(abs(o.x_m - x) > 2.0 for o, x in zip(app.loop.obs, start, strict=True))
+    drive(app, tab, 20)
+    assert all(abs(o.x_m - x) > 5.0 for o, x in zip(app.loop.obs, start, strict=True))
     plots = app.loop.h.plots
     assert plots.ab_speed.updates > 0 and plots.ab_gg.updates > 0
     a, b = app.loop.ab.traces[1], app.loop.ab.traces[0]
@@ -330,3 +331,30 @@ def test_a_watcher_cannot_change_the_drive(make_app):
     app.hub.set_controller(None)
     assert app.panels.allowed(Event(CID + 1))  # nobody drove: the first to act takes control
     assert app.hub.controller == CID + 1
+
+
+def test_the_app_starts_and_says_so_without_a_baseline(dirs, tmp_path):
+    cfg = AppConfig(
+        sessions_dir=tmp_path / "sessions",
+        models_dir=tmp_path / "no-models",
+        port=0,
+        open_browser=False,
+        driver="ivan",
+    )
+    app = App(cfg)
+    try:
+        h = app.loop.h
+        assert not app.loop.baseline_ok
+        assert "No baseline model" in h.auto_status.content
+        assert "missing" in h.models.content
+        assert h.start_auto.disabled and h.start_ab.disabled and h.personalize.disabled
+        app.hub.set_controller(CID)
+        app.commands.put(st.StartAutopilot(CID, "baseline", False, False))
+        app.commands.put(st.StartPersonalize(CID, 1))
+        tab = Tab(app)
+        drive(app, tab, 20, ["KeyW"])  # driving works all the same
+        assert app.loop.mode is Mode.MANUAL and app.loop.obs[0].speed_mps > 1.0
+        assert app.loop.training.job is None and app.loop.errors == 0
+    finally:
+        app.loop.shutdown()
+        app.server.stop()

@@ -114,3 +114,15 @@ def test_style_table_names_the_closer_drive():
     assert "| mean speed, m/s | 10 | 14 | 15 |" in md
     alone = style_table_markdown(a, b, None, None, None)
     assert "nothing to compare with" in alone
+
+
+def test_loss_curve_data_and_axis():
+    from ndst_app.app.jobs import JobState
+    from ndst_app.app.training import loss_plot_data, loss_scales, nice_ceiling
+
+    assert [nice_ceiling(v) for v in (0.0031, 0.02, 0.5, 1.0, 7.0)] == [0.005, 0.02, 0.5, 1.0, 10.0]
+    s = JobState(train_loss=[(0.5, 0.04), (1.0, 0.03)], val_loss=[(1.0, 0.035)])
+    x, train, val = loss_plot_data(s)
+    assert list(x) == [0.5, 1.0, 1.0]
+    assert np.isfinite(train).sum() == 2 and np.isfinite(val).sum() == 1
+    assert loss_scales(s)["y"]["range"] == (0.0, 0.05)

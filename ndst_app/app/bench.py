@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import threading
 import time
@@ -48,7 +49,11 @@ _COUNT_PLOTS_JS = """() => {
       const c = reg[k].chart;
       if (c && !c.__ndstWrapped) {
         const orig = c.setData.bind(c);
-        c.setData = (d, r) => { window.__ndstPlotSets++; return orig(d, r); };
+        // Count new data only (a resize re-sets the same arrays).
+        c.setData = (d, r) => {
+          if (d !== c.__ndstLast) { window.__ndstPlotSets++; c.__ndstLast = d; }
+          return orig(d, r);
+        };
         c.__ndstWrapped = true;
       }
     }
@@ -78,13 +83,15 @@ def record_scripted(sessions_dir: Path, driver: str, seconds: float, seed: int) 
     from ndst_app.data.session import SessionWriter
     from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
     from ndst_app.recording import StopRule, describe_world, run_drive
-    from ndst_app.sim.targets import RandomZones
+    from ndst_app.sim.targets import ConstantTarget
     from ndst_app.sim.track import load_track
     from ndst_app.sim.world import World
 
     track = load_track("circuit-train")
     config = WorldConfig()
-    with World(track, config, profiles=[RandomZones(seed)]) as world:
+    # A constant set speed: RandomZones never starts its first zone from the start line
+    # (the start projects to a progress of -1e-12, short of the zone end at 0).
+    with World(track, config, profiles=[ConstantTarget(18.0)]) as world:
         driver_ = ScriptedDriver(track, PRESETS["style-b"], config.vehicle, config.dt_s, seed)
         writer = SessionWriter(
             sessions_dir, driver, track.name, "scripted", config.control_hz, **describe_world(world)
@@ -164,6 +171,7 @@ def bench_app(
     browser: bool = False,
     models_dir: Path | None = None,
     train_seconds_of_data: float = 240.0,
+    viewport: tuple[int, int] = (1280, 800),
 ) -> dict[str, Any]:
     """All scenarios in one app; returns {scenario: figures}."""
     out: dict[str, Any] = {}
@@ -191,11 +199,12 @@ def bench_app(
 
                 pw = sync_playwright().start()
                 chromium = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-                page = chromium.new_page(viewport={"width": 1280, "height": 800})
+                page = chromium.new_page(viewport={"width": viewport[0], "height": viewport[1]})
                 page.goto(app.url)
                 page.wait_for_function("window.__ndstInput !== undefined", timeout=30000)
                 page.evaluate(_COUNT_PLOTS_JS)
                 time.sleep(2.0)
+            out["load_average_1min_at_start"] = os.getloadavg()[0]
             out["idle"] = _measure(app, seconds)
 
             app.commands.put(st.Record(None))
@@ -211,9 +220,10 @@ def bench_app(
             out["autopilot"] = _measure(app, seconds)
 
             app.commands.put(st.StartPersonalize(None, cfg.budget.epochs))
-            _wait(lambda: app.loop.job is not None and app.loop.job.state.stage == "train", 120.0)
+            training = app.loop.training
+            _wait(lambda: training.job is not None and training.job.state.stage == "train", 120.0)
             out["autopilot_while_training"] = _measure(app, seconds)
-            job = app.loop.job
+            job = training.job
             out["training_stage_seen"] = job.state.stage if job else None
             _wait(lambda: job is not None and job.state.finished, 600.0)
             out["training"] = {
@@ -233,7 +243,8 @@ def bench_app(
                 _wait(lambda: app.loop.mode is Mode.AB, 60.0)
                 out["ab"] = _measure(app, seconds)
             if page is not None:
-                out["browser_plot_sets_per_s"] = _browser_plot_rate(page, 5.0)
+                # Counted over the charts on screen (two: speed and G-G).
+                out["browser_plot_updates_per_s"] = _browser_plot_rate(page, 5.0)
             s = app.loop.stats_dict()
             out["key_to_command_ms_p50"] = s["key_to_command_ms_p50"]
             out["key_to_command_ms_p95"] = s["key_to_command_ms_p95"]
@@ -284,9 +295,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=10.0, help="per scenario (10)")
     p.add_argument("--browser", action="store_true", help="connect a headless Chromium")
     p.add_argument("--models-dir", type=Path, help="use this baseline (default: an untrained one)")
+    p.add_argument(
+        "--viewport",
+        default="1280x800",
+        help="browser window WxH (1280x800); software WebGL costs grow with it",
+    )
     p.add_argument("--json", action="store_true", help="print JSON only")
     args = p.parse_args(argv)
-    figures = bench_app(args.seconds, args.browser, args.models_dir)
+    w, _, h = args.viewport.partition("x")
+    figures = bench_app(args.seconds, args.browser, args.models_dir, viewport=(int(w), int(h)))
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0

@@ -4,7 +4,8 @@ viser 1.1.1 has no key-up events and its camera moves with WASD and the arrow ke
 page needs its own listeners. They sit on `window` in the capture phase, which runs before
 viser's document listeners: `stopImmediatePropagation` keeps the camera still and
 `preventDefault` keeps Space and the arrows from scrolling or pressing a focused button.
-Text fields are left alone, so a driver name can still contain a "w".
+Text fields are left alone, so a driver name can still contain a "w" (a focused checkbox or
+button is not a text field: after a click, the keys drive again).
 
 The state travels as the value of a hidden per-client text input, through viser's own
 websocket (`window.__viserMutable.sendMessage`, a private hook: viser is pinned exactly and a
@@ -26,10 +27,13 @@ _TEMPLATE = r"""
   });
   st.uuid = cfg.uuid;
   const DRIVE = new Set(cfg.codes);
+  // Fields that take typed text keep their keys; a focused checkbox or button does not.
+  const TEXT_TYPES = new Set(["text", "number", "search", "email", "password", "url", "tel"]);
   function isForm(t) {
     if (!t || !t.tagName) return false;
     const n = t.tagName;
-    return n === "INPUT" || n === "TEXTAREA" || n === "SELECT" || t.isContentEditable;
+    if (n === "INPUT") return TEXT_TYPES.has((t.type || "text").toLowerCase());
+    return n === "TEXTAREA" || n === "SELECT" || t.isContentEditable;
   }
   function pad() {
     const pads = navigator.getGamepads ? navigator.getGamepads() : [];

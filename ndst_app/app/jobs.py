@@ -149,7 +149,7 @@ class PersonalizeJob:
             daemon=True,
         )
         self.started_s = time.monotonic()
-        self.joined = False  # the process is gone and its queue closed
+        self.reported = False  # its end has been shown; only reaping is left
 
     @property
     def out_dir(self) -> Path:
@@ -218,13 +218,23 @@ class PersonalizeJob:
             s.finished, s.stage = True, "error"
             shutil.rmtree(self.out_dir, ignore_errors=True)
 
+    def reap(self) -> bool:
+        """Collect the ended process without waiting; True once it is gone."""
+        if self._proc.is_alive():
+            return False
+        self._proc.join(0)
+        self._close_queue()
+        return True
+
     def join(self, timeout_s: float = 10.0) -> None:
-        """Wait for the process to end; kill it if it does not. No polling after this."""
-        self.joined = True
+        """Wait for the process to end (at shutdown); kill it if it does not."""
         self._proc.join(timeout_s)
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(2.0)
+        self._close_queue()
+
+    def _close_queue(self) -> None:
         with contextlib.suppress(Exception):
             self._events.close()
             self._events.join_thread()

@@ -83,7 +83,6 @@ class ClientView:
     status: Any
     take: Any
     chase: Any
-    camera_ready: bool = False
 
 
 class Panels:
@@ -95,7 +94,6 @@ class Panels:
         cfg: AppConfig,
         commands: queue.Queue,
         hub: InputHub,
-        on_new_client: Callable[[ClientView], None] | None = None,
     ) -> None:
         self.server = server
         self.cfg = cfg
@@ -103,7 +101,6 @@ class Panels:
         self.hub = hub
         self._clients: dict[int, ClientView] = {}
         self._lock = threading.Lock()
-        self._on_new_client = on_new_client
         # The values the loop accepted, to put back what a watcher changed.
         self.accepted: dict[str, Any] = {}
         self.h = self._build()
@@ -169,8 +166,9 @@ class Panels:
                     },
                 ),
                 title="Loss (scaled MSE)",
-                scales={"x": {"time": False}},
+                scales={"x": {"time": False}, "y": {"range": (0.0, 1.0)}},
                 aspect=1.8,
+                padding=(12, 16, 0, 0),
             )
             models = gui.add_markdown("")
         with tabs.add_tab("Autopilot", viser.Icon.ROBOT):
@@ -220,6 +218,7 @@ class Panels:
             "zones": zones.value,
             "set_speed": set_speed.value,
             "input_source": input_source.value,
+            "pb_on": pb_on.value,
         }
         return h
 
@@ -274,7 +273,7 @@ class Panels:
         )
         h.stop_auto.on_click(action(lambda e: st.StopDrive(e.client_id)))
         h.hand_back.on_click(action(lambda e: st.HandBack(e.client_id)))
-        h.pb_on.on_update(action(lambda e: st.SetPB(e.client_id, bool(e.target.value))))
+        h.pb_on.on_update(setting("pb_on", lambda e: st.SetPB(e.client_id, bool(e.target.value))))
         h.start_ab.on_click(
             action(
                 lambda e: st.StartAB(
@@ -345,10 +344,7 @@ class Panels:
         client._websock_connection.queue_message(
             _messages.RunJavascriptMessage(source=input_script(text._impl.uuid, cfg.heartbeat_ms))
         )
-        view.camera_ready = True
         self.commands.put(st.ControlChanged(client.client_id))
-        if self._on_new_client is not None:
-            self._on_new_client(view)
 
     def _client_left(self, client: Any) -> None:
         with self._lock:

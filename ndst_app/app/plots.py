@@ -23,6 +23,9 @@ COLOR_HUMAN = "#2f9e44"  # the driver's own recorded drive
 COLOR_TARGET = "#868e96"
 COLOR_NOW = "#e03131"
 GG_RANGE_MPS2 = 10.0  # both G-G axes span +-this (the car's limit is about 8 m/s^2)
+# Speed axes are fixed, not auto-ranged: uPlot cannot auto-range series holding NaN.
+SPEED_RANGE_MPS = (0.0, 40.0)
+PADDING = (12, 16, 0, 0)  # top, right, bottom, left px: room for the top tick label
 
 
 class TimeWindow:
@@ -209,9 +212,10 @@ class PlotsView:
                     _line("target", COLOR_TARGET, 1.5, (6, 4)),
                 ),
                 title="Speed, last minute (m/s)",
-                scales={"x": {"time": False}, "y": {"range": (0.0, 35.0)}},
+                scales={"x": {"time": False}, "y": {"range": SPEED_RANGE_MPS}},
                 axes=({"label": "t s"}, {"label": "m/s"}),
                 aspect=1.6,
+                padding=PADDING,
             ),
             3,
         )
@@ -227,6 +231,7 @@ class PlotsView:
                 scales=gg_scales,
                 axes=gg_axes,
                 aspect=1.0,
+                padding=PADDING,
             ),
             3,
         )
@@ -242,9 +247,10 @@ class PlotsView:
                     _line("target", COLOR_TARGET, 1.5, (6, 4)),
                 ),
                 title="A/B: speed against distance (m/s)",
-                scales={"x": {"time": False}, "y": {"range": (0.0, 35.0)}},
+                scales={"x": {"time": False}, "y": {"range": SPEED_RANGE_MPS}},
                 axes=({"label": "distance m"}, {"label": "m/s"}),
                 aspect=1.6,
+                padding=PADDING,
                 visible=False,
             ),
             5,
@@ -262,6 +268,7 @@ class PlotsView:
                 scales=gg_scales,
                 axes=gg_axes,
                 aspect=1.0,
+                padding=PADDING,
                 visible=False,
             ),
             4,

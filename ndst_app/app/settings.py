@@ -23,7 +23,8 @@ class TrainBudget:
 
 @dataclass(frozen=True)
 class AppConfig:
-    """Everything the app needs to start; the CLI fills the first four from its options."""
+    """Everything the app needs to start; `ndst-app serve` fills the folders, host, port and
+    open_browser from its options, the rest are the defaults below."""
 
     sessions_dir: Path = Path("sessions")  # recordings, one folder per driver
     models_dir: Path = Path("models")  # baseline/ and personal/<driver>/<id>/

@@ -1,0 +1,232 @@
+"""What the loop shows, each at its own rate: scene and chase camera, plots, HUD, camera image.
+
+Every refresh reads the loop's state and writes GUI handles; none of them changes the drive.
+Rates are wall-clock (a refresh is about what the person sees), and a late step skips a
+refresh rather than sending a burst to catch up.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from ndst_app.app import texts
+from ndst_app.app.ab import AB_A, AB_B, LABELS
+from ndst_app.app.state import Mode
+
+if TYPE_CHECKING:
+    from ndst_app.app.loop import SimLoop
+
+log = logging.getLogger(__name__)
+
+
+class Views:
+    """The loop's GUI refreshes."""
+
+    def __init__(self, loop: SimLoop) -> None:
+        self.loop = loop
+        self.h = loop.h
+        self._due: dict[str, float] = {}
+
+    def _due_now(self, key: str, now: float, hz: float) -> bool:
+        due = self._due.get(key, 0.0)
+        if now + 1e-4 < due:
+            return False
+        # Keep the phase (no drift), but never schedule into the past after a stall.
+        self._due[key] = max(due + 1.0 / hz, now)
+        return True
+
+    def refresh(self, now: float) -> None:
+        # One wake-up of viser's event loop for the whole refresh, not one per message
+        # (each costs a socket write on this thread).
+        with self.loop.panels.server.atomic():
+            self._refresh(now)
+
+    def _refresh(self, now: float) -> None:
+        cfg = self.loop.cfg
+        if self._due_now("scene", now, cfg.scene_hz):
+            self.scene()
+        if self._due_now("plot", now, cfg.plot_hz):
+            self.plots()
+        if self._due_now("hud", now, cfg.hud_hz):
+            self.hud()
+        if self._due_now("image", now, cfg.panel_image_hz):
+            self.image()
+        rows = self.loop.recorder.coverage.take_rows
+        if self._due_now("coverage", now, cfg.coverage_hz) and rows:
+            self.coverage()
+        if self._due_now("stats", now, 1.0):
+            self.stats()
+
+    # -- 3D -----------------------------------------------------------------------------
+    def scene(self) -> None:
+        loop = self.loop
+        loop.scene.update_cars([(o.x_m, o.y_m, o.yaw_rad) for o in loop.obs])
+        followed = loop.obs[0]
+        position, look_at = loop.scene.chase_camera(followed.x_m, followed.y_m, followed.yaw_rad)
+        for v in loop.panels.clients():
+            if v.chase.value:
+                self.set_camera(v.client, position, look_at)
+
+    @staticmethod
+    def set_camera(client: Any, position: np.ndarray, look_at: np.ndarray) -> None:
+        # A tab may close between listing the tabs and moving its camera: not an error.
+        try:
+            with warnings.catch_warnings(), client.atomic():
+                warnings.simplefilter("ignore", UserWarning)  # "queued on a closed connection"
+                client.camera.position = position
+                client.camera.look_at = look_at
+        except Exception:  # noqa: BLE001
+            log.debug("camera update failed", exc_info=True)
+
+    def overview_camera(self, client_id: int | None) -> None:
+        position, look_at = self.loop.scene.overview()
+        for v in self.loop.panels.clients():
+            if v.client.client_id == client_id:
+                self.set_camera(v.client, position, look_at)
+
+    # -- panels -------------------------------------------------------------------------
+    def plots(self) -> None:
+        loop = self.loop
+        if loop.mode is Mode.AB and loop.ab is not None:
+            ab = loop.ab
+            self.h.plots.update_ab(ab.traces[AB_A], ab.traces[AB_B], ab.human_trace, ab.clouds)
+            return
+        o = loop.obs[0]
+        self.h.plots.update_live(loop.window, loop.cloud, (o.ay_mps2, o.ax_mps2))
+
+    def image(self) -> None:
+        loop = self.loop
+        if loop.mode is Mode.AB and len(loop.obs) == 2:
+            imgs = []
+            for i in (AB_B, AB_A):
+                img = loop.image(i).copy()
+                cv2.putText(
+                    img, LABELS[i], (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1
+                )
+                imgs.append(img)
+            gap = np.full((3, imgs[0].shape[1], 3), 255, np.uint8)
+            self.h.camera.image = np.vstack([imgs[0], gap, imgs[1]])
+        else:
+            self.h.camera.image = loop.image(0)
+
+    def banner(self) -> texts.HudBanner:
+        loop = self.loop
+        note = ""
+        if loop.mode is Mode.AB:
+            mode = "A/B: finished" if loop.ab and loop.ab.done else "A/B drive"
+        elif loop.mode is Mode.AUTOPILOT and loop.autopilot is not None:
+            mode = f"Autopilot: {loop.autopilot.label}"
+            if loop.takeover:
+                mode += " (you took over)"
+        else:
+            mode = "Manual"
+            if loop.pending:
+                note = "loading the model..."
+        pb = None
+        if loop.mode is Mode.AUTOPILOT and loop.autopilot and loop.autopilot.driver.has_pb:
+            pb = loop.autopilot.driver.pb_weight
+        human_driving = loop.mode is Mode.MANUAL or loop.takeover
+        if human_driving and loop.human_driver.silent:
+            if loop.hub.controller is None and loop.human.source == "browser":
+                note = note or "Nobody drives: press Take control."
+            else:
+                note = note or "Input silent (tab hidden, or no input yet): the car brakes."
+        rec = loop.recorder
+        return texts.HudBanner(
+            mode=mode,
+            recording=rec.recording,
+            paused=rec.paused,
+            rec_s=(loop.obs[0].t_s - (rec.started_t_s or 0.0)) if rec.recording else 0.0,
+            rec_frames=rec.frames,
+            pb_weight=pb,
+            note=note,
+        )
+
+    def hud(self) -> None:
+        loop = self.loop
+        labels = LABELS if loop.mode is Mode.AB else ("",)
+        cars = [
+            texts.HudState(
+                o.speed_mps,
+                o.target_speed_mps,
+                u.steering,
+                u.throttle,
+                u.brake,
+                o.lap,
+                o.off_road,
+                label,
+            )  # fmt: skip
+            for o, u, label in zip(loop.obs, loop.last_controls, labels, strict=False)
+        ]
+        self.h.hud.content = texts.hud_html(self.banner(), cars)
+
+    def sessions(self) -> None:
+        data = self.loop.driver_data
+        self.h.sessions.content = texts.sessions_markdown(
+            data.rows if data else [], self.loop.driver
+        )
+
+    def models(self, select: str | None = None) -> None:
+        loop = self.loop
+        models = loop.driver_data.models if loop.driver_data else []
+        auto = (["baseline"] if loop.baseline_ok else []) + models
+        keep = select if select in models else None
+        loop.panels.set_choices(self.h.model, auto, keep=keep)
+        loop.panels.set_choices(self.h.ab_model, models, keep=keep)
+        self.h.models.content = texts.models_markdown(loop.baseline_ok, loop.baseline_note, models)
+
+    def coverage(self) -> None:
+        loop = self.loop
+        view = loop.recorder.coverage.view(loop.track) if loop.driver else None
+        self.h.coverage.content = texts.coverage_html(view)
+
+    def buttons(self) -> None:
+        loop, h = self.loop, self.h
+        recording = loop.recorder.recording
+        manual = loop.mode is Mode.MANUAL
+        busy = loop.pending is not None
+        no_model = not loop.baseline_ok
+        h.record.disabled = recording or not manual or busy
+        # A take belongs to one driver on one track: neither changes while it records.
+        h.driver.disabled = recording
+        h.track.disabled = recording
+        h.stop_recording.disabled = not recording
+        h.discard.disabled = not (recording or loop.recorder.last_take is not None)
+        h.start_auto.disabled = no_model or busy or loop.mode is Mode.AUTOPILOT
+        h.stop_auto.disabled = loop.mode is not Mode.AUTOPILOT
+        h.start_ab.disabled = no_model or busy or loop.mode is Mode.AB
+        h.stop_ab.disabled = loop.mode is not Mode.AB
+        h.personalize.disabled = loop.training.busy or no_model
+        h.cancel.disabled = not loop.training.busy
+        if loop.mode is Mode.AUTOPILOT and loop.autopilot is not None:
+            h.pb_on.disabled = not loop.autopilot.driver.has_pb
+        else:
+            h.pb_on.disabled = False
+
+    def stats(self) -> None:
+        s = self.loop.stats_dict()
+
+        def f(v: float | None) -> str:
+            return "-" if v is None else f"{v:.1f}"
+
+        training = " *while training*" if self.loop.training.busy else ""
+        self.h.stats.content = "\n".join(
+            [
+                f"**Control loop** (last {len(self.loop.stats.periods_ms)} steps, "
+                f"target 50 ms){training}",
+                "",
+                f"- period p50 {f(s['period_ms_p50'])} ms, p95 {f(s['period_ms_p95'])} ms, "
+                f"max {f(s['period_ms_max'])} ms",
+                f"- work per step p50 {f(s['work_ms_p50'])} ms, p95 {f(s['work_ms_p95'])} ms",
+                f"- steps behind schedule: {s['overruns']}",
+                f"- key event to applied command: p50 {f(s['key_to_command_ms_p50'])} ms, "
+                f"p95 {f(s['key_to_command_ms_p95'])} ms ({s['key_samples']} key events)",
+                f"- of which key event to server: p50 {f(s['key_transit_ms_p50'])} ms",
+                f"- plot updates sent: {s['plot_updates']}",
+            ]
+        )

@@ -1,0 +1,255 @@
+"""End to end in headless Chromium: the real server on a free port, driven like a person would.
+
+The tests run in file order against one app and one page (as a person goes through the app):
+record a take with key presses, personalize on a tiny budget, drive the autopilot with the PB
+toggled, run an A/B, then hand control between two tabs and close the driving tab.
+Waits poll the app's state; nothing asserts how fast anything happened.
+"""
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ndst_app.app.bench import CHROMIUM_ARGS, record_scripted
+from ndst_app.app.server import App
+from ndst_app.app.settings import AppConfig, TrainBudget
+from ndst_app.app.state import Mode
+from ndst_app.data.session import list_sessions
+from ndst_app.nn.bdm import BDM
+from ndst_app.nn.checkpoint import save_model
+from ndst_app.nn.preprocess import ActionScale
+
+pytestmark = pytest.mark.browser
+CHROMIUM = Path("/usr/bin/chromium")
+DRIVER = "e2e-driver"
+
+
+def wait_until(pred, timeout_s=60.0, what="condition"):
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > timeout_s:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    if not CHROMIUM.exists():
+        pytest.skip("Chromium is not installed at /usr/bin/chromium (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    root = tmp_path_factory.mktemp("browser")
+    models, sessions = root / "models", root / "sessions"
+    torch.manual_seed(0)
+    save_model(models / "baseline", BDM(), {"action_scale": ActionScale()})
+    record_scripted(sessions, DRIVER, 12.0, seed=2)  # so that a reference drive exists
+    cfg = AppConfig(
+        sessions_dir=sessions,
+        models_dir=models,
+        port=0,
+        open_browser=False,
+        # Software WebGL on a loaded 2-core machine can hold the page's main thread for a
+        # few hundred ms: a longer dead-man timeout keeps the heartbeat from reading as silence.
+        input_timeout_s=1.0,
+        scene_hz=10.0,
+        budget=TrainBudget(epochs=1, patience_epochs=1, chunk_s=2.0),
+        autopilot_off_road_s=1e9,  # an untrained baseline would leave the road at once
+    )
+    app = App(cfg).start()
+    pw = sync_playwright().start()
+    browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(app.url)
+    page.wait_for_function("window.__ndstInput !== undefined", timeout=60000)
+    yield {"app": app, "browser": browser, "page": page, "sessions": sessions}
+    browser.close()
+    pw.stop()
+    app.stop()
+
+
+def field(page, label):
+    """The input of a labelled viser element (the label sits in a box beside it)."""
+    return page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first
+
+
+def test_record_a_take_with_key_presses(env):
+    app, page = env["app"], env["page"]
+    h = app.loop.h
+    field(page, "Driver").fill(DRIVER)
+    wait_until(lambda: app.loop.driver == DRIVER, what="the driver name")
+    page.get_by_role("button", name="Record", exact=True).click()
+    wait_until(lambda: app.loop.recorder.writer is not None, what="recording")
+    page.keyboard.down("KeyW")
+    time.sleep(2.0)
+    page.keyboard.down("KeyA")
+    time.sleep(0.6)
+    page.keyboard.up("KeyA")
+    time.sleep(1.5)
+    page.keyboard.up("KeyW")
+    assert app.loop.obs[0].speed_mps > 2.0  # the car moves
+    path = app.loop.recorder.writer.path
+    page.get_by_role("button", name="Stop recording").click()
+    wait_until(lambda: app.loop.recorder.writer is None, what="the take to close")
+    (s,) = [s for s in list_sessions(env["sessions"], DRIVER) if s.path == path]
+    assert s.meta.complete and s.meta.source == "human" and len(s) >= 40
+    assert s.has_images() and (path / "frames" / f"{len(s) - 1:06d}.jpg").is_file()
+    assert s.column("speed_mps").max() > 2.0
+    steer = s.column("steering")
+    assert len(np.unique(np.round(steer[steer > 0], 5))) >= 3  # ramped, not on/off
+    wait_until(lambda: s.meta.session_id in h.sessions.content, what="the session list")
+    assert page.get_by_text(s.meta.session_id).first.is_visible()
+    assert app.loop.stats_dict()["key_samples"] >= 2
+
+
+def test_driving_keys_do_not_move_the_camera(env):
+    app, page = env["app"], env["page"]
+    page.get_by_label("Chase camera").uncheck()
+    (view,) = app.panels.clients()
+    wait_until(lambda: not view.chase.value, what="chase off")
+    time.sleep(1.5)  # the overview pose reaches the page and comes back
+    before = np.array(view.client.camera.position)
+    speed = app.loop.obs[0].speed_mps
+    page.keyboard.down("KeyW")
+    page.keyboard.down("KeyD")
+    time.sleep(1.0)
+    page.keyboard.up("KeyD")
+    page.keyboard.up("KeyW")
+    time.sleep(0.5)
+    assert np.allclose(view.client.camera.position, before, atol=1e-3)
+    assert app.loop.obs[0].speed_mps > speed  # the keys went to the car
+    page.get_by_label("Chase camera").check()
+
+
+def test_a_browser_gamepad_drives(env):
+    app, page = env["app"], env["page"]
+    # A standard-mapping pad: stick pushed left, right trigger at 80 %.
+    page.evaluate(
+        """() => {
+      const button = (v) => ({value: v, pressed: v > 0.5});
+      const pad = {connected: true, axes: [-1.0, 0, 0, 0],
+                   buttons: [0, 0, 0, 0, 0, 0, 0, 0.8].map(button)};
+      navigator.getGamepads = () => [pad];
+    }"""
+    )
+    try:
+        wait_until(
+            lambda: (
+                app.loop.last_controls[0].throttle > 0.5
+                and app.loop.last_controls[0].steering > 0.0
+            ),
+            what="the pad's throttle and left steering",
+        )
+    finally:
+        page.evaluate("() => { navigator.getGamepads = () => []; }")
+    wait_until(lambda: app.loop.last_controls[0].throttle < 0.5, what="the pad gone")
+
+
+def test_personalize_on_a_tiny_budget(env):
+    app, page = env["app"], env["page"]
+    page.get_by_role("tab", name="Personalize").click()
+    page.get_by_role("button", name="Personalize", exact=True).click()
+    wait_until(lambda: app.loop.training.job is not None, what="the job")
+    wait_until(lambda: app.loop.training.job.reported, timeout_s=180.0, what="training")
+    assert app.loop.training.job.state.error is None, app.loop.training.job.state.error
+    bar = page.get_by_role("progressbar")
+    wait_until(lambda: bar.get_attribute("aria-valuenow") == "100", what="100 % in the page")
+    page.get_by_text("Done").first.wait_for()
+    model_id = Path(app.loop.training.job.state.result["model_dir"]).name
+    wait_until(lambda: model_id in app.loop.h.models.content, what="the model list")
+    page.get_by_text(model_id).first.wait_for()
+
+
+def test_autopilot_with_the_pb_toggled(env):
+    app, page = env["app"], env["page"]
+    h = app.loop.h
+    page.get_by_role("tab", name="Autopilot").click()
+    assert h.model.value.startswith(f"personal:{DRIVER}/")  # the new model is picked
+    page.get_by_label("Record the drive").check()
+    wait_until(lambda: h.record_auto.value, what="record checkbox")
+    page.get_by_role("button", name="Start autopilot").click()
+    wait_until(lambda: app.loop.recorder.source == "policy", what="the autopilot's take")
+    path = app.loop.recorder.writer.path
+    time.sleep(1.5)
+    page.get_by_label("PB on").uncheck()
+    wait_until(lambda: app.loop.autopilot.driver.pb_weight == 0.0, what="PB off")
+    time.sleep(0.5)
+    page.get_by_label("PB on").check()
+    wait_until(lambda: app.loop.autopilot.driver.pb_weight == 1.0, what="PB on")
+    time.sleep(0.3)
+    page.get_by_role("button", name="Stop autopilot").click()
+    wait_until(lambda: app.loop.mode is Mode.MANUAL, what="manual again")
+    (s,) = [s for s in list_sessions(env["sessions"], DRIVER) if s.path == path]
+    w = s.column("pb_weight")
+    assert s.meta.source == "policy" and s.meta.complete
+    assert w[0] == 1.0 and w.min() == 0.0 and w[-1] == 1.0  # the telemetry shows the switch
+    assert np.any((w > 0) & (w < 1))
+
+
+def test_ab_two_cars_and_both_plots(env):
+    app, page = env["app"], env["page"]
+    page.get_by_role("tab", name="A/B").click()
+    field(page, "Distance m (0 = one lap)").fill("80")
+    field(page, "Start speed m/s").fill("10")
+    wait_until(lambda: app.loop.h.ab_distance.value == 80, what="distance")
+    wait_until(lambda: app.loop.h.ab_start_speed.value == 10, what="start speed")
+    page.get_by_role("button", name="Start A/B").click()
+    wait_until(lambda: app.loop.mode is Mode.AB, what="A/B")
+    wait_until(
+        lambda: app.loop.ab is not None and min(o.progress_m for o in app.loop.obs) > 20.0,
+        what="both cars moving",
+    )
+    page.wait_for_function(
+        "() => { const s = window.__viserSceneTree.getState(); "
+        "return Object.keys(s).some(k => k.startsWith('/cars/1')); }"
+    )
+    counts_js = """() => {
+      const reg = (window.__viserTestpoints || {}).uplots || {};
+      const out = {};
+      for (const k of Object.keys(reg)) {
+        const c = reg[k].chart;
+        const labels = c.series.map(s => s.label);
+        if (!labels.includes("A baseline")) continue;
+        const finite = (i) => Array.from(c.data[i] || []).filter(Number.isFinite).length;
+        out[c.root.querySelector('.u-title').textContent] = [finite(1), finite(2)];
+      }
+      return out;
+    }"""
+
+    def both_plots_have_both_traces():
+        counts = page.evaluate(counts_js)
+        return len(counts) == 2 and all(a > 0 and b > 0 for a, b in counts.values())
+
+    wait_until(both_plots_have_both_traces, what="A and B in both plots")
+    wait_until(lambda: app.loop.ab.done, timeout_s=90.0, what="the end of the A/B drive")
+    page.get_by_text("A/B finished").first.wait_for()
+    page.get_by_text("Closer to you").first.wait_for()
+    page.get_by_role("button", name="Stop A/B").click()
+    wait_until(lambda: app.loop.mode is Mode.MANUAL, what="manual again")
+
+
+def test_control_passes_between_tabs_and_a_closed_tab_brakes(env):
+    app, page, browser = env["app"], env["page"], env["browser"]
+    first = app.hub.controller
+    other = browser.new_page(viewport={"width": 1000, "height": 700})
+    other.goto(app.url)
+    other.wait_for_function("window.__ndstInput !== undefined", timeout=60000)
+    other.get_by_text("Watching").first.wait_for()
+    other.keyboard.down("KeyW")  # a watcher's keys do nothing
+    time.sleep(0.8)
+    other.keyboard.up("KeyW")
+    assert app.hub.controller == first
+    other.get_by_role("button", name="Take control").click()
+    wait_until(lambda: app.hub.controller not in (None, first), what="control to pass")
+    page.get_by_text("Watching").first.wait_for()
+    other.get_by_role("button", name="Release control").wait_for()
+    other.keyboard.down("KeyW")
+    wait_until(lambda: app.loop.obs[0].speed_mps > 4.0, what="the new driver to accelerate")
+    other.close()  # the driving tab goes away with the key held
+    wait_until(lambda: app.loop.human_driver.silent, what="silence")
+    v = app.loop.obs[0].speed_mps
+    wait_until(lambda: app.loop.obs[0].speed_mps < v - 1.0, what="the dead-man brake")
+    page.get_by_role("button", name="Take control").click()
+    wait_until(lambda: app.hub.controller == first, what="control back")
