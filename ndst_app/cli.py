@@ -338,15 +338,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 # -- serve ------------------------------------------------------------------------------------
 def cmd_serve(args: argparse.Namespace) -> int:
-    try:
-        from ndst_app.app.server import serve
-    except ImportError:
-        print(
-            "The browser GUI is not built yet. Meanwhile: `ndst-app record --help` records a "
-            "scripted session, `ndst-app tracks` lists the tracks.",
-            file=sys.stderr,
-        )
-        return 0
+    from ndst_app.app.server import serve
+
     return serve(args)
 
 
