@@ -8,11 +8,11 @@ which `cli.main` prints before exiting with code 2.
 from __future__ import annotations
 
 import argparse
-import textwrap
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ndst_app.helptext import fill_paragraphs as _text
 from ndst_app.interop import EXPORT_FORMATS, IMPORT_FORMATS, InteropError, check_format
 
 __all__ = ["add_parsers"]
@@ -52,19 +52,6 @@ def _bar(label: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
             state["bar"].close()
 
     return update, close
-
-
-def _text(*paragraphs: str) -> str:
-    """Paragraphs filled to 88 columns; lines starting with two spaces are kept as they are
-    (argparse's raw formatter keeps our examples and option tables, so we fill by hand)."""
-    out = []
-    for para in paragraphs:
-        lines = para.split("\n")
-        if all(line.startswith("  ") for line in lines):
-            out.append(para)
-        else:
-            out.append(textwrap.fill(" ".join(lines), 88))
-    return "\n\n".join(out)
 
 
 # -- view ---------------------------------------------------------------------------------------

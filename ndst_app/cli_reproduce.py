@@ -11,25 +11,13 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
-import textwrap
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ndst_app.helptext import fill_paragraphs as _text
+
 __all__ = ["add_parsers", "cmd_compare", "cmd_reproduce"]
-
-
-def _text(*paragraphs: str) -> str:
-    """Paragraphs filled to 88 columns; paragraphs whose lines all start with two spaces are
-    kept as they are (tables and examples)."""
-    out = []
-    for para in paragraphs:
-        lines = para.split("\n")
-        if all(line.startswith("  ") for line in lines):
-            out.append(para)
-        else:
-            out.append(textwrap.fill(" ".join(lines), 88))
-    return "\n\n".join(out)
 
 
 def _jobs(text: str) -> int:
