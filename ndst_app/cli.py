@@ -375,6 +375,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--port", type=int, default=8080, help="port (8080)")
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
+    p.add_argument(
+        "--rerun",
+        choices=("web", "spawn", "save"),
+        default="web",
+        help="where the 'Log to Rerun' switch sends a live drive: Rerun's web viewer on "
+        "--rerun-port (default), the native viewer (spawn), or an .rrd file in runs/rerun (save)",
+    )
+    p.add_argument("--rerun-port", type=int, default=9090, help="Rerun web viewer port (9090)")
     _dirs(p)
     p.set_defaults(func=cmd_serve)
 

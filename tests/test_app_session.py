@@ -358,3 +358,74 @@ def test_the_app_starts_and_says_so_without_a_baseline(dirs, tmp_path):
     finally:
         app.loop.shutdown()
         app.server.stop()
+
+
+def _rrd_rows(rrd):
+    reader = pytest.importorskip("rerun.chunk").RrdReader
+    rows = {}
+    for chunk in reader(rrd).stream().to_chunks():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows
+
+
+def test_log_to_rerun_logs_each_step_while_on(make_app, tmp_path):
+    app = make_app(driver="ivan", rerun_target="save", rerun_dir=tmp_path / "rr")
+    tab = Tab(app)
+    app.loop.h.rerun.value = True  # as a click would: the callback queues SetRerun
+    app.loop.tick()  # takes the command, opens the stream on the I/O thread
+    settle(app)  # the stream lands: logged from that step on (2 steps here)
+    assert app.loop.rerun.logging and ".rrd" in app.loop.h.rerun_status.content
+    drive(app, tab, 20, ["KeyW"])
+    app.loop.h.rerun.value = False
+    drive(app, tab, 10, ["KeyW"])
+    assert "paused" in app.loop.h.rerun_status.content
+    app.loop.rerun.close()
+    (rrd,) = (tmp_path / "rr").glob("live-*.rrd")
+    rows = _rrd_rows(rrd)
+    assert rows["/controls/throttle/applied"] == 22 and rows["/speed/actual"] == 22
+    assert rows["/camera"] == 6  # every 4th step
+    assert "/controls/throttle/bdm" not in rows  # a person drove: no policy outputs
+
+
+def test_log_to_rerun_says_why_it_cannot(make_app, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    app = make_app(driver="ivan", rerun_target="spawn")
+    app.loop.h.rerun.value = True
+    app.loop.tick()
+    settle(app)
+    assert "Cannot log to Rerun" in app.loop.h.rerun_status.content
+    assert "no display" in app.loop.h.rerun_status.content
+    assert "--rerun web" in app.loop.h.rerun_status.content
+    assert app.loop.h.rerun.value is False and not app.loop.rerun.logging
+    drive(app, Tab(app), 3, ["KeyW"])  # the loop drives on
+
+
+def test_the_session_list_excludes_without_deleting(make_app, tmp_path):
+    sessions = tmp_path / "sessions"
+    record_scripted(sessions, "jill", 6.0, seed=2)
+    app = make_app(driver="jill", sessions_dir=sessions)
+    settle(app)
+    h = app.loop.h
+    sid = h.clean_session.value
+    assert sid == app.loop.driver_data.rows[0]["id"] and "| used |" in h.sessions.content
+
+    def clean(action, a=0.0, b=0.0):
+        app.commands.put(st.CleanSession(CID, sid, action, a, b))
+        app.loop.tick()  # the command goes to the I/O thread
+        settle(app)  # the mark is written...
+        settle(app)  # ...and the session list reread
+
+    clean("range", 1.0, 2.0)
+    assert "21 of 120 rows left out" in h.clean_status.content
+    assert "| 1 s excluded |" in h.sessions.content
+    assert len(app.loop.driver_data.own_sessions) == 1  # still used, minus the range
+    clean("session")
+    assert "| excluded |" in h.sessions.content and app.loop.driver_data.own_sessions == []
+    clean("range", 500.0, 600.0)
+    assert "Not changed" in h.clean_status.content and "matches no row" in h.clean_status.content
+    clean("clear")
+    assert "no exclusions" in h.clean_status.content and "| used |" in h.sessions.content
+    (s,) = sessions_of(app, "jill")
+    assert len(s) == 120  # nothing was ever deleted

@@ -36,6 +36,21 @@ def trainable(s: Session) -> bool:
     return m.complete and not m.telemetry_only and not m.excluded_all and m.source in OWN_SOURCES
 
 
+def training_use(s: Session) -> str:
+    """What Personalize takes of a session, for the session list."""
+    m = s.meta
+    if m.source not in OWN_SOURCES:
+        return "not own driving"
+    if m.telemetry_only:
+        return "no images"
+    if m.excluded_all:
+        return "excluded"
+    if m.excluded:
+        gone = sum(max(0.0, min(b, m.duration_s) - max(a, 0.0)) for a, b in m.excluded)
+        return f"{gone:.0f} s excluded"
+    return "used"
+
+
 def load_driver_data(sessions_dir: Path, models_dir: Path, driver: str) -> DriverData:
     sessions, broken = scan_sessions(sessions_dir, driver)
     newest = sorted(sessions, key=lambda s: s.meta.session_id, reverse=True)
@@ -47,6 +62,8 @@ def load_driver_data(sessions_dir: Path, models_dir: Path, driver: str) -> Drive
             "duration_s": s.meta.duration_s,
             "frames": s.meta.frame_count,
             "complete": s.meta.complete,
+            "training": training_use(s),
+            "path": s.path,
         }
         for s in newest
     ]

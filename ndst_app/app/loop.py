@@ -37,9 +37,10 @@ from ndst_app.app.library import (
     load_policy,
     warm_up,
 )
-from ndst_app.app.panels import NO_MODEL, Panels
+from ndst_app.app.panels import NO_MODEL, NO_SESSION, Panels
 from ndst_app.app.plots import GGCloud, TimeWindow
 from ndst_app.app.recorder import Recorder
+from ndst_app.app.rerun_switch import RerunSwitch, open_live
 from ndst_app.app.scene import SceneView
 from ndst_app.app.settings import AppConfig
 from ndst_app.app.state import Mode
@@ -48,6 +49,7 @@ from ndst_app.app.views import Views
 from ndst_app.config import WorldConfig
 from ndst_app.data.names import InvalidNameError, validate_driver_name
 from ndst_app.drivers.human import HumanDriver
+from ndst_app.interop.cleaning import clear_exclusions, exclude_range, exclude_session
 from ndst_app.recording import describe_world
 from ndst_app.sim.render import Renderer
 from ndst_app.sim.track import TrackError, load_track
@@ -102,6 +104,7 @@ class SimLoop:
         self.pending: str | None = None  # "autopilot" or "ab" while its models load
         self.recorder = Recorder(cfg.sessions_dir, self.world_cfg.control_hz)
         self.training = Training(cfg, self.h, panels.notify)
+        self.rerun = RerunSwitch(cfg.rerun_image_every)
         self.driver = ""  # the valid driver name in force ("" when none)
         self.driver_data: DriverData | None = None
         self.baseline_ok, self.baseline_note = baseline_status(cfg.models_dir)
@@ -150,6 +153,7 @@ class SimLoop:
         """Close what the loop owns: the take (complete: every row on disk is good), the job."""
         self.recorder.stop()
         self.training.shutdown()
+        self.rerun.close()
         if self.joystick is not None:
             self.joystick.stop()
         self.io.shutdown(wait=False, cancel_futures=True)
@@ -245,6 +249,9 @@ class SimLoop:
                 self.recorder.write(self._seen(0), u, extra)
             else:
                 self.recorder.pause()
+        if self.rerun.logging:
+            image = self.image(0) if self.rerun.wants_image() else None
+            self.rerun.log(self.obs[0], u, extra, image)
         self.last_controls = [u]
         self.obs = self.world.step([u])
         new = self.obs[0]
@@ -266,6 +273,8 @@ class SimLoop:
             obs = self._seen(i)
             u = driver.act(obs)
             ab.logs[i].add(obs, u, float(driver.last.get("guard", 0.0)))
+            if i == AB_B and self.rerun.logging:
+                self.rerun.log(obs, u, driver.last, obs.image if self.rerun.wants_image() else None)
             controls.append(u)
         self.last_controls = controls
         self.obs = self.world.step(controls)
@@ -346,6 +355,10 @@ class SimLoop:
                     self.scene.reset_camera_smoothing()
                 else:
                     self.views.overview_camera(cmd.client_id)
+            case st.SetRerun(on=on):
+                self._set_rerun(on)
+            case st.CleanSession():
+                self._clean(cmd)
             case st.ControlChanged():
                 self.panels.show_control()
             case st.Refresh():
@@ -386,6 +399,49 @@ class SimLoop:
                 else:
                     self._begin_ab(*cmd.payload)
             self.views.buttons()
+        elif cmd.what == "rerun":
+            if cmd.error:
+                self.rerun.opening = self.rerun.on = False
+                self.panels.accepted["rerun"] = False
+                self.h.rerun.value = False
+                self.h.rerun_status.content = f"**Cannot log to Rerun**: {cmd.error}"
+                self.panels.notify(None, "Cannot log to Rerun", cmd.error)
+                return
+            self.rerun.attach(*cmd.payload)
+            self.h.rerun_status.content = self.rerun.status()
+        elif cmd.what == "clean":
+            self.h.clean_status.content = (
+                f"**Not changed**: {cmd.error}" if cmd.error else cmd.payload.describe()
+            )
+            self._refresh_driver()
+
+    # -- inspection and cleaning --------------------------------------------------------
+    def _set_rerun(self, on: bool) -> None:
+        self.rerun.on = on
+        if on and self.rerun.live is None and not self.rerun.opening:
+            self.rerun.opening = True
+            cfg, track = self.cfg, self.track.name
+            self.io.submit(self._background, "rerun", lambda: open_live(cfg, track))
+        if self.rerun.live is not None or self.rerun.opening:  # else an error may be showing
+            self.h.rerun_status.content = self.rerun.status()
+
+    def _clean(self, cmd: st.CleanSession) -> None:
+        rows = {r["id"]: r for r in self.driver_data.rows} if self.driver_data else {}
+        row = rows.get(cmd.session_id)
+        if row is None or cmd.session_id == NO_SESSION:
+            self.h.clean_status.content = "Pick one of the driver's sessions first."
+            return
+        writer = self.recorder.writer
+        if writer is not None and writer.path == row["path"]:
+            self.h.clean_status.content = "**Not changed**: stop recording that take first."
+            return
+        path = row["path"]
+        work = {
+            "range": lambda: exclude_range(path, cmd.from_s, cmd.to_s),
+            "session": lambda: exclude_session(path),
+            "clear": lambda: clear_exclusions(path),
+        }[cmd.action]
+        self.io.submit(self._background, "clean", work)
 
     # -- driver, track, input -----------------------------------------------------------
     def _set_driver(self, name: str) -> None:
@@ -433,6 +489,8 @@ class SimLoop:
         self.scene.show_track(track)
         self.scene.set_cars(None)
         self._reset_plots()
+        if self.rerun.live is not None:
+            self.rerun.live.log_track(track.name)
         self.h.zones.visible = bool(track.speed_zones)
 
     def _set_input_source(self, source: str, client_id: int | None) -> None:

@@ -29,6 +29,7 @@ from ndst_app.sim.track import bundled_track_names
 INPUT_BROWSER = "Browser: keyboard / gamepad"
 INPUT_JOYSTICK = "Local wheel / joystick"
 NO_MODEL = "(no personal model)"
+NO_SESSION = "(no session)"
 
 
 @dataclass
@@ -49,6 +50,15 @@ class Handles:
     back_on_road: Any
     drive_status: Any
     sessions: Any
+    rerun: Any
+    rerun_status: Any
+    clean_session: Any
+    clean_from: Any
+    clean_to: Any
+    exclude_range: Any
+    exclude_session: Any
+    include_all: Any
+    clean_status: Any
     coverage: Any
     epochs: Any
     personalize: Any
@@ -145,6 +155,20 @@ class Panels:
                 "steer, **Space** brake."
             )
             sessions = gui.add_markdown("")
+            rerun = gui.add_checkbox(
+                "Log to Rerun", False, hint="the live drive, step by step, in Rerun"
+            )
+            rerun_status = gui.add_markdown("")
+            with gui.add_folder("Clean a session", expand_by_default=False):
+                clean_session = gui.add_dropdown("Session", (NO_SESSION,), initial_value=NO_SESSION)
+                clean_from = gui.add_number("From s", 0.0, min=0.0, step=1.0)
+                clean_to = gui.add_number("To s", 10.0, min=0.0, step=1.0)
+                exclude_range = gui.add_button("Exclude the range", icon=viser.Icon.SCISSORS)
+                exclude_session = gui.add_button("Exclude the session", icon=viser.Icon.ERASER)
+                include_all = gui.add_button("Use all of it again", icon=viser.Icon.RESTORE)
+                clean_status = gui.add_markdown(
+                    "Excluded rows stay on disk but are left out of Personalize."
+                )
         with tabs.add_tab("Coverage", viser.Icon.CHART_DOTS):
             coverage = gui.add_html("")
         with tabs.add_tab("Personalize", viser.Icon.USER):
@@ -206,7 +230,9 @@ class Panels:
 
         h = Handles(
             hud, camera, driver, track, zones, set_speed, input_source, record, stop_recording,
-            discard, reset_car, back_on_road, drive_status, sessions, coverage, epochs,
+            discard, reset_car, back_on_road, drive_status, sessions, rerun, rerun_status,
+            clean_session, clean_from, clean_to, exclude_range, exclude_session, include_all,
+            clean_status, coverage, epochs,
             personalize, cancel, progress, job_status, loss_plot, models, model, pb_on,
             record_auto, start_auto, stop_auto, hand_back, auto_status, ab_model, ab_distance,
             ab_start_speed, start_ab, stop_ab, ab_result, stats, plots,
@@ -219,6 +245,7 @@ class Panels:
             "set_speed": set_speed.value,
             "input_source": input_source.value,
             "pb_on": pb_on.value,
+            "rerun": rerun.value,
         }
         return h
 
@@ -285,6 +312,22 @@ class Panels:
             )
         )
         h.stop_ab.on_click(action(lambda e: st.StopDrive(e.client_id)))
+        h.rerun.on_update(
+            setting("rerun", lambda e: st.SetRerun(e.client_id, bool(e.target.value)))
+        )
+
+        def clean(kind: str) -> Callable[[Any], st.Command]:
+            return lambda e: st.CleanSession(
+                e.client_id,
+                h.clean_session.value,
+                kind,
+                float(h.clean_from.value),
+                float(h.clean_to.value),
+            )
+
+        h.exclude_range.on_click(action(clean("range")))
+        h.exclude_session.on_click(action(clean("session")))
+        h.include_all.on_click(action(clean("clear")))
 
     # -- control between tabs -----------------------------------------------------------
     def allowed(self, event: Any) -> bool:
@@ -378,9 +421,11 @@ class Panels:
             if client_id is None or v.client.client_id == client_id:
                 v.client.add_notification(title, body, auto_close_seconds=8.0, color=color)
 
-    def set_choices(self, handle: Any, options: list[str], keep: str | None = None) -> None:
+    def set_choices(
+        self, handle: Any, options: list[str], keep: str | None = None, empty: str = NO_MODEL
+    ) -> None:
         """Dropdown options, keeping the current choice when it is still offered."""
-        options = options or [NO_MODEL]
+        options = options or [empty]
         current = keep if keep is not None else handle.value
         if tuple(handle.options) != tuple(options):
             handle.options = options

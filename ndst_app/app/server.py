@@ -83,6 +83,8 @@ def config_from_args(args: argparse.Namespace) -> AppConfig:
         host=args.host,
         port=int(args.port),
         open_browser=not args.no_browser,
+        rerun_target=args.rerun,
+        rerun_web_port=int(args.rerun_port),
     )
 
 

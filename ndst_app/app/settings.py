@@ -49,6 +49,12 @@ class AppConfig:
     budget: TrainBudget = field(default_factory=TrainBudget)  # Personalize budget
     open_browser: bool = True  # open the URL in the default browser once serving
     warm_up_models: bool = True  # import torch and load the baseline in the background
+    # "Log to Rerun": "web" serves Rerun's web viewer on rerun_web_port (a link in the panel),
+    # "spawn" opens the native viewer (needs a display), "save" writes an .rrd in rerun_dir.
+    rerun_target: str = "web"
+    rerun_web_port: int = 9090  # Rerun's web viewer (its data stream uses gRPC port 9876)
+    rerun_dir: Path = Path("runs/rerun")  # where "save" writes live-<time>.rrd
+    rerun_image_every: int = 4  # camera frames to Rerun every this many steps (5 Hz)
 
     @property
     def loopback(self) -> bool:

@@ -113,6 +113,21 @@ class CancelPersonalize(Command):
 
 
 @dataclass(frozen=True)
+class SetRerun(Command):
+    on: bool = False  # log the live drive to Rerun
+
+
+@dataclass(frozen=True)
+class CleanSession(Command):
+    """A cleaning mark on one of the driver's sessions (ndst_app.interop.cleaning)."""
+
+    session_id: str = ""
+    action: str = "range"  # "range": exclude from_s..to_s; "session": all of it; "clear"
+    from_s: float = 0.0
+    to_s: float = 0.0
+
+
+@dataclass(frozen=True)
 class ControlChanged(Command):
     pass  # the controlling tab changed (took control, released, left)
 

@@ -129,14 +129,14 @@ def sessions_markdown(rows: Sequence[Mapping[str, Any]], driver: str) -> str:
     lines = [
         f"**{driver}**: {len(rows)} session(s)",
         "",
-        "| session | track | source | s | frames |  |",
+        "| session | track | source | s | frames | training |",
         "|---|---|---|---:|---:|---|",
     ]
     for r in rows:
-        flag = "" if r["complete"] else "incomplete"
+        use = r["training"] if r["complete"] else "incomplete"
         lines.append(
             f"| {r['id']} | {r['track']} | {r['source']} | {r['duration_s']:.0f} | "
-            f"{r['frames']} | {flag} |"
+            f"{r['frames']} | {use} |"
         )
     return "\n".join(lines)
 

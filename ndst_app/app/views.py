@@ -16,6 +16,7 @@ import numpy as np
 
 from ndst_app.app import texts
 from ndst_app.app.ab import AB_A, AB_B, LABELS
+from ndst_app.app.panels import NO_SESSION
 from ndst_app.app.state import Mode
 
 if TYPE_CHECKING:
@@ -167,8 +168,10 @@ class Views:
 
     def sessions(self) -> None:
         data = self.loop.driver_data
-        self.h.sessions.content = texts.sessions_markdown(
-            data.rows if data else [], self.loop.driver
+        rows = data.rows if data else []
+        self.h.sessions.content = texts.sessions_markdown(rows, self.loop.driver)
+        self.loop.panels.set_choices(
+            self.h.clean_session, [r["id"] for r in rows], empty=NO_SESSION
         )
 
     def models(self, select: str | None = None) -> None:
