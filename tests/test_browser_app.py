@@ -57,6 +57,8 @@ def env(tmp_path_factory):
         scene_hz=10.0,
         budget=TrainBudget(epochs=1, patience_epochs=1, chunk_s=2.0),
         autopilot_off_road_s=1e9,  # an untrained baseline would leave the road at once
+        rerun_target="save",  # no viewer or web server in a test
+        rerun_dir=root / "rerun",
     )
     app = App(cfg).start()
     pw = sync_playwright().start()
@@ -145,6 +147,30 @@ def test_a_browser_gamepad_drives(env):
     finally:
         page.evaluate("() => { navigator.getGamepads = () => []; }")
     wait_until(lambda: app.loop.last_controls[0].throttle < 0.5, what="the pad gone")
+
+
+def test_log_to_rerun_and_clean_a_session(env):
+    app, page = env["app"], env["page"]
+    h = app.loop.h
+    page.get_by_label("Log to Rerun").check()
+    wait_until(lambda: app.loop.rerun.logging, what="the Rerun stream")
+    page.get_by_text("Logging to Rerun").first.wait_for()
+    time.sleep(1.0)
+    page.get_by_label("Log to Rerun").uncheck()
+    wait_until(lambda: not app.loop.rerun.on, what="the switch off")
+    assert app.loop.rerun.live.errors == 0 and app.loop.rerun._steps >= 5
+    assert list((env["sessions"].parent / "rerun").glob("live-*.rrd"))
+
+    page.get_by_text("Clean a session").click()
+    newest = app.loop.driver_data.rows[0]
+    assert h.clean_session.value == newest["id"]
+    page.get_by_role("button", name="Exclude the range").click()  # 0-10 s: the whole take
+    page.get_by_text("rows left out of training").first.wait_for()
+    wait_until(lambda: "excluded |" in h.sessions.content, what="the list to show it")
+    page.get_by_role("button", name="Use all of it again").click()
+    page.get_by_text("no exclusions").first.wait_for()
+    (s,) = [s for s in list_sessions(env["sessions"], DRIVER) if s.path == newest["path"]]
+    assert s.meta.excluded == () and not s.meta.excluded_all and len(s) == newest["frames"]
 
 
 def test_personalize_on_a_tiny_budget(env):

@@ -32,6 +32,7 @@ class Views:
         self.loop = loop
         self.h = loop.h
         self._due: dict[str, float] = {}
+        self._newest_session: str | None = None
 
     def _due_now(self, key: str, now: float, hz: float) -> bool:
         due = self._due.get(key, 0.0)
@@ -170,9 +171,12 @@ class Views:
         data = self.loop.driver_data
         rows = data.rows if data else []
         self.h.sessions.content = texts.sessions_markdown(rows, self.loop.driver)
-        self.loop.panels.set_choices(
-            self.h.clean_session, [r["id"] for r in rows], empty=NO_SESSION
-        )
+        ids = [r["id"] for r in rows]
+        # A new take is what one most likely wants to clean; otherwise the choice stays.
+        newest = ids[0] if ids else None
+        keep = newest if newest != self._newest_session else None
+        self._newest_session = newest
+        self.loop.panels.set_choices(self.h.clean_session, ids, keep=keep, empty=NO_SESSION)
 
     def models(self, select: str | None = None) -> None:
         loop = self.loop
