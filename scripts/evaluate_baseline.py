@@ -3,8 +3,10 @@
 Drives, each recorded with `ndst-app drive` under runs/eval-baseline/:
 - the BDM and the standard scripted driver, one lap each of circuit-test and ndst-test
   (tracks the BDM never saw), from standstill;
-- the BDM on a lap of circuit-test with correlated steering noise (sigma 0.05) injected.
-Then `card.json` gets `metrics.closed_loop` and `models/baseline/MODEL_CARD.md` is rewritten.
+- the BDM on a lap of circuit-test with correlated steering noise (sigma 0.05) injected,
+  with noise seed 3 (the card's headline drive) and seeds 1, 2, 4, 5 (how often it holds).
+Drives run two at a time (each policy uses one torch thread). Then `card.json` gets
+`metrics.closed_loop` and `models/baseline/MODEL_CARD.md` is rewritten.
 
 Usage: python scripts/evaluate_baseline.py [--models-dir models] [--out runs/eval-baseline]
 """
@@ -15,6 +17,8 @@ import argparse
 import contextlib
 import io
 import json
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 from ndst_app.cli import main as cli
@@ -41,6 +45,21 @@ DRIVES = {
         "--seed",
         "3",
     ],
+    **{
+        f"bdm_circuit_test_noise_seed{seed}": [
+            "--track",
+            "circuit-test",
+            "--policy",
+            "baseline",
+            "--laps",
+            "1",
+            "--noise",
+            "0.05",
+            "--seed",
+            str(seed),
+        ]
+        for seed in (1, 2, 4, 5)
+    },
     "bdm_ndst_test": ["--track", "ndst-test", "--policy", "baseline", "--laps", "1"],
     "standard_ndst_test": ["--track", "ndst-test", "--policy", "scripted:standard", "--laps", "1"],
 }
@@ -60,6 +79,7 @@ KEYS = (
 
 
 def drive(name: str, argv: list[str], out: Path, models: Path) -> dict:
+    """One recorded drive (`ndst-app drive`); returns its metrics and session folder."""
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = cli(
@@ -135,12 +155,12 @@ def main() -> None:
     ap.add_argument("--models-dir", type=Path, default=Path("models"))
     ap.add_argument("--out", type=Path, default=Path("runs/eval-baseline"))
     ap.add_argument("--only", nargs="*", help="a subset of the drives")
+    ap.add_argument("--jobs", type=int, default=2, help="drives at once (2)")
     args = ap.parse_args()
-    results = {
-        name: drive(name, argv, args.out, args.models_dir)
-        for name, argv in DRIVES.items()
-        if not args.only or name in args.only
-    }
+    names = [n for n in DRIVES if not args.only or n in args.only]
+    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
+        futures = {n: pool.submit(drive, n, DRIVES[n], args.out, args.models_dir) for n in names}
+        results = {n: f.result() for n, f in futures.items()}
     card_path = args.models_dir / "baseline" / "card.json"
     card = json.loads(card_path.read_text())
     card.setdefault("metrics", {}).setdefault("closed_loop", {}).update(results)

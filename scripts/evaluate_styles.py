@@ -1,6 +1,6 @@
 """The style-transfer experiment: PBs for style A and B on the frozen BDM, driven closed-loop.
 
-1. personalize `style-a` and `style-b` from SESSIONS (recorded by scripts/record_styles.sh);
+1. personalize `style-a` and `style-b` from SESSIONS (recorded by scripts/record_styles.py);
 2. drive the source drivers, the BDM alone and BDM + each PB on ndst-test (20 m/s target, the
    first 6 km: four curve exits) and on straight-10km (30 m/s target from standstill);
 3. print the table with each PB's relative error against its source driver, and write it to

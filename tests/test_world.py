@@ -113,9 +113,14 @@ def test_random_zones_cover_speeds_stops_and_launches():
     targets = np.array(targets)
     assert (targets == 0).any(), "no stop"
     moving = targets[targets > 0]
-    assert moving.min() >= 12.0 and moving.max() <= 30.0 and moving.max() > 27.0
+    assert moving.min() >= 12.0 and moving.max() <= p.long_max_mps
+    assert np.mean(moving <= 30.0) > 0.5 and moving.max() > 30.0
     # Launch: a zero followed by a non-zero target.
     assert np.any((targets[:-1] == 0) & (targets[1:] > 0))
+    # Long fast zones: a run of >= 2 km at >= 28 m/s (a gentle driver's way to 30 m/s).
+    change = np.flatnonzero(np.diff(targets) != 0) + 1
+    runs = np.split(targets, change)
+    assert any(r[0] >= 28.0 and len(r) * r[0] * 0.05 >= 2000.0 for r in runs)
     # Same seed, same sequence.
     q = RandomZones(seed=3)
     assert q.target(0.0, 0.0, 0.0, 15.0) == targets[0]

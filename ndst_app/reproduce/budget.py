@@ -31,7 +31,7 @@ class Budget:
         return int(self.sessions_per_style * self.session_s * 20)
 
 
-# The lead's recipe (scripts/record_styles.sh, scripts/evaluate_styles.py): 7 x 300 s per
+# The lead's recipe (scripts/record_styles.py, scripts/evaluate_styles.py): 7 x 300 s per
 # style, about 42k samples each (the paper: 41,321 and 37,673); ndst-test's first 6 km holds
 # four curve exits; 4 km of straight is well past style A's 2.25 km to 30 m/s.
 FULL = Budget("full", 7, 300.0, 40, 6, 6000.0, 4000.0)
@@ -65,3 +65,17 @@ TINY = Budget(
     pb_chunk_s=4.0,  # a 10 s session still gives a validation chunk
 )
 BUDGETS = {b.name: b for b in (FULL, QUICK, TINY)}
+
+# Where the style recordings start on ndst-train: before its two 2 km straights, the only
+# stretches where the gentle style A gets near 30 m/s (the arcs cap a style at 0.75 x its
+# target, and style A needs about 2 km from there). A 300 s session from station 0 would
+# end before the first of them.
+NDST_TRAIN_STARTS_M = (4200.0, 7000.0)
+
+
+def style_recording(i: int, tracks: tuple[str, ...]) -> tuple[str, int, float]:
+    """Recording i of a style: (track, seed of driver and random:SEED targets, start station).
+    The same for every style, so A and B see the same roads and target sequences."""
+    track = tracks[i % len(tracks)]
+    start = NDST_TRAIN_STARTS_M[(i // len(tracks)) % 2] if track == "ndst-train" else 0.0
+    return track, 100 * i + 7, start

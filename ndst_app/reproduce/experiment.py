@@ -27,7 +27,7 @@ from typing import Any
 from ndst_app.data.session import Session, SessionError
 from ndst_app.nn.checkpoint import file_sha256
 from ndst_app.progress import ProgressBar
-from ndst_app.reproduce.budget import Budget
+from ndst_app.reproduce.budget import Budget, style_recording
 from ndst_app.reproduce.drives import DriveTask, run_tasks, time_limit_s
 from ndst_app.reproduce.rows import NDST_TEST, STRAIGHT, add_derived
 
@@ -43,6 +43,32 @@ LOOKS = {
     BDM: ("BDM", "#333333", "-"),
 }
 DRIVE_ORDER = (A_SOURCE, PB1, B_SOURCE, PB2, BDM)
+
+
+def style_record_tasks(
+    styles: list[str], budget: Budget, sessions_dir: Path, models_dir: Path
+) -> list[DriveTask]:
+    """Step 1's recordings: budget.sessions_per_style scripted sessions per style, every
+    style on the same roads, starts and random:SEED target sequences."""
+    tasks = []
+    for style in styles:
+        for i in range(budget.sessions_per_style):
+            track, seed, start_m = style_recording(i, budget.training_tracks)
+            tasks.append(
+                DriveTask(
+                    key=f"record|{style}|{track}|{seed}|{start_m:g}|{budget.session_s:g}",
+                    label=style,
+                    track=track,
+                    policy=f"scripted:{style}",
+                    sessions_dir=str(sessions_dir),
+                    models_dir=str(models_dir),
+                    target=f"random:{seed}",
+                    duration_s=budget.session_s,
+                    start_station_m=start_m,
+                    seed=seed,
+                )
+            )
+    return tasks
 
 
 @dataclass(frozen=True)
@@ -227,27 +253,8 @@ class Experiment:
 
     # -- step 1 ------------------------------------------------------------------------------
     def record_tasks(self) -> list[DriveTask]:
-        b = self.cfg.budget
         styles = [STYLE_A] + ([] if self.cfg.driver else [STYLE_B])
-        tasks = []
-        for style in styles:
-            for i in range(b.sessions_per_style):
-                track = b.training_tracks[i % len(b.training_tracks)]
-                seed = 100 * i + 7  # scripts/record_styles.sh's seeds
-                tasks.append(
-                    DriveTask(
-                        key=f"record|{style}|{track}|{seed}|{b.session_s:g}",
-                        label=style,
-                        track=track,
-                        policy=f"scripted:{style}",
-                        sessions_dir=str(self.sessions),
-                        models_dir=str(self.models),
-                        target=f"random:{seed}",
-                        duration_s=b.session_s,
-                        seed=seed,
-                    )
-                )
-        return tasks
+        return style_record_tasks(styles, self.cfg.budget, self.sessions, self.models)
 
     def record(self) -> dict[str, list[str]]:
         """Step 1 -> session folders by style (B: the person's, with --driver)."""

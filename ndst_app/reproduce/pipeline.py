@@ -292,7 +292,8 @@ def _setup(
         f"Step 0: {bdm}.",
         f"Step 1: A = scripted style-a, {b_desc}. The scripted drivers recorded on {tracks} "
         "(the training tracks, alternating; the paper recorded on its training track only) "
-        "with random target zones (12-30 m/s, 200-450 m zones, stops and launches from "
+        "with random target zones (12-30 m/s in 200-450 m zones, a fifth 1.5-3 km at 25-30 m/s, "
+        "stops and launches from "
         f"standstill): A {rec[STYLE_A]['samples']} samples, B {rec[driver_b]['samples']} "
         f"(the paper: {PAPER_SAMPLES['A']} and {PAPER_SAMPLES['B']}).",
     ]

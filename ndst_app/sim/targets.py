@@ -59,6 +59,9 @@ class RandomZones:
     Coverage is what a Personalized Block needs to learn a style: cruising near the top
     speed, launches from standstill, slowing and speeding up at many speeds. A stop holds a
     zero target until the car has stood still for `stop_hold_s`, then a new zone begins.
+    Some zones are long open-road stretches at a high target: a gentle driver (0.5 m/s^2,
+    fading near the target) needs about 2 km to reach 30 m/s, which 200-450 m zones never
+    give, so without them its data never shows the acceleration it keeps up to 30 m/s.
     """
 
     seed: int = 0  # generator seed: the same seed gives the same sequence of zones
@@ -68,6 +71,15 @@ class RandomZones:
     zone_max_m: float = 450.0  # longest zone
     stop_probability: float = 0.12  # chance that a zone is a stop instead of a speed
     stop_hold_s: float = 3.0  # standstill time before the car moves off again
+    long_probability: float = 0.2  # chance that a speed zone is a long, fast one
+    long_min_m: float = 2000.0  # shortest long zone
+    long_max_m: float = 4000.0  # longest long zone
+    long_min_mps: float = 28.0  # lowest target of a long zone
+    # Above max_mps on purpose: a curve caps the speed at 0.75 x target, so at a 30 m/s target
+    # a gentle driver leaves the training track's arcs at 22.5 m/s and never reaches 28.5
+    # on its 2 km straights. Far below its target a style's acceleration depends on its speed
+    # only, so these zones show the 27-30 m/s part of a launch to 30 m/s.
+    long_max_mps: float = 34.0  # highest target of a long zone
 
     def __post_init__(self) -> None:
         self.reset()
@@ -86,8 +98,13 @@ class RandomZones:
             self._stopped_since_s = None
             return
         self._stopping = False
-        self._speed = float(self._rng.uniform(self.min_mps, self.max_mps))
-        self._zone_end_m = progress_m + float(self._rng.uniform(self.zone_min_m, self.zone_max_m))
+        if self._rng.random() < self.long_probability:
+            self._speed = float(self._rng.uniform(self.long_min_mps, self.long_max_mps))
+            length = self._rng.uniform(self.long_min_m, self.long_max_m)
+        else:
+            self._speed = float(self._rng.uniform(self.min_mps, self.max_mps))
+            length = self._rng.uniform(self.zone_min_m, self.zone_max_m)
+        self._zone_end_m = progress_m + float(length)
 
     def target(self, progress_m: float, station_m: float, t_s: float, speed_mps: float) -> float:
         if self._stopping:
