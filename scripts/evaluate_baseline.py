@@ -23,45 +23,22 @@ from pathlib import Path
 
 from ndst_app.cli import main as cli
 
+
+def lap(track: str, policy: str, *extra: str) -> list[str]:
+    return ["--track", track, "--policy", policy, "--laps", "1", *extra]
+
+
+def noisy(seed: int) -> list[str]:
+    return lap("circuit-test", "baseline", "--noise", "0.05", "--seed", str(seed))
+
+
 DRIVES = {
-    "bdm_circuit_test": ["--track", "circuit-test", "--policy", "baseline", "--laps", "1"],
-    "standard_circuit_test": [
-        "--track",
-        "circuit-test",
-        "--policy",
-        "scripted:standard",
-        "--laps",
-        "1",
-    ],
-    "bdm_circuit_test_noise": [
-        "--track",
-        "circuit-test",
-        "--policy",
-        "baseline",
-        "--laps",
-        "1",
-        "--noise",
-        "0.05",
-        "--seed",
-        "3",
-    ],
-    **{
-        f"bdm_circuit_test_noise_seed{seed}": [
-            "--track",
-            "circuit-test",
-            "--policy",
-            "baseline",
-            "--laps",
-            "1",
-            "--noise",
-            "0.05",
-            "--seed",
-            str(seed),
-        ]
-        for seed in (1, 2, 4, 5)
-    },
-    "bdm_ndst_test": ["--track", "ndst-test", "--policy", "baseline", "--laps", "1"],
-    "standard_ndst_test": ["--track", "ndst-test", "--policy", "scripted:standard", "--laps", "1"],
+    "bdm_circuit_test": lap("circuit-test", "baseline"),
+    "standard_circuit_test": lap("circuit-test", "scripted:standard"),
+    "bdm_circuit_test_noise": noisy(3),  # the card's headline noise drive
+    **{f"bdm_circuit_test_noise_seed{seed}": noisy(seed) for seed in (1, 2, 4, 5)},
+    "bdm_ndst_test": lap("ndst-test", "baseline"),
+    "standard_ndst_test": lap("ndst-test", "scripted:standard"),
 }
 KEYS = (
     "distance_m",
