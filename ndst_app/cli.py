@@ -235,6 +235,7 @@ def cmd_personalize(args: argparse.Namespace) -> int:
         lr=args.lr,
         threads=args.threads,
         seed=args.seed,
+        longitudinal_scale=args.longitudinal_scale,
     )
     bars: dict[str, ProgressBar] = {}
 
@@ -489,6 +490,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=_positive(float), default=1e-4, help="learning rate (1e-4)")
     p.add_argument("--threads", type=_positive(int), default=2, help="torch threads (2)")
     p.add_argument("--seed", type=int, default=0, help="seed (0)")
+    p.add_argument(
+        "--longitudinal-scale",
+        type=_positive(float),
+        default=1.0,
+        metavar="K",
+        help="option: weigh the throttle and brake targets K times more in the PB's loss "
+        "(1 = the authors' scaling; see the README for its measured effect)",
+    )
     _dirs(p)
     p.set_defaults(func=cmd_personalize)
 

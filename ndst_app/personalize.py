@@ -8,7 +8,7 @@ cached outputs and road features (computed once per run) reach the PB's training
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,23 @@ class PersonalizeConfig:
     chunk_s: float = 10.0  # length of a validation chunk
     threads: int = 1  # torch threads: 1 beside the app's driving loop
     seed: int = 0  # initialisation, split and shuffling
+    # Option, not the authors' (1 = their scaling): multiplies the throttle and brake targets
+    # of the PB's MSE on top of the BDM's scale. A gentle style's approach to 30 m/s hangs on
+    # throttle differences of 0.01, which at scale 1 are lost next to the x10 steering.
+    longitudinal_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.longitudinal_scale > 0:
+            raise ValueError(f"longitudinal_scale must be > 0, got {self.longitudinal_scale}")
+
+
+def _pb_scale(bdm_scale: ActionScale, longitudinal: float) -> ActionScale:
+    """The PB's target scale (stored in its card; driving unscales with it)."""
+    return replace(
+        bdm_scale,
+        throttle=bdm_scale.throttle * longitudinal,
+        brake=bdm_scale.brake * longitudinal,
+    )
 
 
 def training_sessions(
@@ -159,7 +176,7 @@ def personalize(
         arrays.groups,
         train_cfg,
         out_dir,
-        ActionScale.from_dict(bdm_card["action_scale"]),
+        _pb_scale(ActionScale.from_dict(bdm_card["action_scale"]), cfg.longitudinal_scale),
         bdm_sha,
         progress=progress,
         stop=stop,

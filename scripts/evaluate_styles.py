@@ -95,11 +95,14 @@ def main() -> None:
     ap.add_argument("--skip-train", action="store_true", help="use the newest existing PBs")
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--longitudinal-scale", type=float, default=1.0, help="PersonalizeConfig")
     args = ap.parse_args()
     training = {}
     if not args.skip_train:
         for driver in ("style-a", "style-b"):
-            cfg = PersonalizeConfig(epochs=args.epochs, threads=2)
+            cfg = PersonalizeConfig(
+                epochs=args.epochs, threads=2, longitudinal_scale=args.longitudinal_scale
+            )
             r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
             training[driver] = {
                 k: r[k]

@@ -1,7 +1,9 @@
 """Personalize and drive end to end on tiny budgets, with a small untrained BDM."""
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -190,3 +192,29 @@ def test_personalize_cli_errors(world_dirs, tmp_path, capsys):
         ]
     )
     assert code == 2 and "model" in capsys.readouterr().err.lower()
+
+
+def test_the_longitudinal_scale_option_is_stored_and_undone_when_driving(world_dirs):
+    from ndst_app.policies import load_ndst, parse_policy
+
+    models, sessions = world_dirs
+    result = personalize(
+        "alice",
+        sessions,
+        models,
+        PersonalizeConfig(epochs=1, longitudinal_scale=4.0),
+        log=lambda m: None,
+    )
+    pb, card = load_pb(result["model_dir"])
+    assert card["action_scale"] == {"steering": 10.0, "throttle": 4.0, "brake": 4.0}
+    assert card["personalize_config"]["longitudinal_scale"] == 4.0
+    model_id = Path(result["model_dir"]).name
+    policy, _ = load_ndst(models, parse_policy(f"personal:alice/{model_id}"))
+    image = torch.zeros(1, 3, 66, 200)
+    with torch.inference_mode():
+        _, scaled = policy(image, torch.tensor([10.0]), torch.tensor([15.0]))
+    _, raw = policy.predict_frame(np.zeros((160, 320, 3), np.uint8), 10.0, 15.0)
+    # The raw throttle is the network's scaled output divided by 4, steering by 10.
+    assert raw[1] == pytest.approx(float(scaled[0, 1]) / 4.0, rel=1e-4, abs=1e-6)
+    with pytest.raises(ValueError, match="longitudinal_scale"):
+        PersonalizeConfig(longitudinal_scale=0.0)
