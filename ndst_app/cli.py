@@ -359,7 +359,7 @@ def _limit_and_target_args(p: argparse.ArgumentParser) -> None:
     target.add_argument(
         "--target-profile",
         metavar="random[:SEED]",
-        help="targets of 12-30 m/s in 200-450 m zones (a fifth: 1.5-3 km at 25-30 m/s), with "
+        help="targets of 12-30 m/s in 200-450 m zones (a fifth: 2-4 km at 28-34 m/s), with "
         "stops and launches",
     )
 

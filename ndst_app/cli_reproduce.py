@@ -57,6 +57,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         retrain_baseline=args.retrain_baseline,
         jobs=args.jobs,
         seed=args.seed,
+        longitudinal_scale=args.longitudinal_scale,
     )
     results = reproduce(cfg, _stderr, _command())
     print(results["paths"]["report"])
@@ -132,7 +133,7 @@ def add_parsers(sub: Any, dirs: Callable[[argparse.ArgumentParser], None]) -> No
         "--retrain-baseline",
         action="store_true",
         help="generate data and train a new BDM in DIR/models/baseline (full: 90k samples, "
-        "hours; --quick: 12k samples, 3 epochs) instead of copying the shipped one",
+        "about 40 min; --quick: 12k samples, 3 epochs) instead of copying the shipped one",
     )
     p.add_argument(
         "--jobs",
@@ -142,6 +143,14 @@ def add_parsers(sub: Any, dirs: Callable[[argparse.ArgumentParser], None]) -> No
         help="drives run in parallel, one process each (2)",
     )
     p.add_argument("--seed", type=int, default=0, help="PB training seed (0)")
+    p.add_argument(
+        "--longitudinal-scale",
+        type=float,
+        default=1.0,
+        metavar="K",
+        help="PB option: throttle and brake weighed K times more in its loss (1 = the "
+        "authors' scaling; `personalize --longitudinal-scale`)",
+    )
     dirs(p)
     p.set_defaults(func=cmd_reproduce)
 

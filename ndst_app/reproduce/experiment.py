@@ -104,6 +104,7 @@ class ExperimentConfig:
     jobs: int = 2  # parallel drives (spawned processes)
     seed: int = 0  # PB training seed
     threads: int = 2  # torch threads for PB training
+    longitudinal_scale: float = 1.0  # PersonalizeConfig option (1 = the authors' scaling)
 
 
 def _rel(path: Path | str, root: Path) -> str:
@@ -279,6 +280,7 @@ class Experiment:
             chunk_s=b.pb_chunk_s,
             threads=self.cfg.threads,
             seed=self.cfg.seed,
+            longitudinal_scale=self.cfg.longitudinal_scale,
         )
         slots = {"PB1": STYLE_A, "PB2": self.cfg.driver or STYLE_B}
         out: dict[str, dict[str, Any]] = {}

@@ -292,9 +292,9 @@ def _setup(
         f"Step 0: {bdm}.",
         f"Step 1: A = scripted style-a, {b_desc}. The scripted drivers recorded on {tracks} "
         "(the training tracks, alternating; the paper recorded on its training track only) "
-        "with random target zones (12-30 m/s in 200-450 m zones, a fifth 1.5-3 km at 25-30 m/s, "
-        "stops and launches from "
-        f"standstill): A {rec[STYLE_A]['samples']} samples, B {rec[driver_b]['samples']} "
+        "with random target zones (12-30 m/s in 200-450 m zones, a fifth of them 2-4 km at "
+        "28-34 m/s, stops and launches from standstill; ndst-train recordings start before "
+        f"its 2 km straights): A {rec[STYLE_A]['samples']} samples, B {rec[driver_b]['samples']} "
         f"(the paper: {PAPER_SAMPLES['A']} and {PAPER_SAMPLES['B']}).",
     ]
     for slot, label in (("PB1", "A"), ("PB2", "B")):
@@ -304,6 +304,13 @@ def _setup(
             f"best validation loss {t['best_val_loss']:.5f} at epoch {t['best_epoch']} of "
             f"{t['epochs_done']} ({t['wall_s']:.0f} s, {t['samples_per_s']:.0f} samples/s)."
         )
+    k = cfg.longitudinal_scale
+    lines.append(
+        "PB loss: the authors' target scaling (steering x10)."
+        if k == 1.0
+        else f"PB loss: option --longitudinal-scale {k:g} (throttle and brake weighed {k:g} "
+        "times more than in the authors' scaling; steering x10)."
+    )
     tests = tests_of(b)
     nt, st = tests[NDST_TEST], tests[STRAIGHT]
     lines.append(
