@@ -121,10 +121,51 @@ def card_markdown(card: dict) -> str:
         for name, m in loop.items():
             cells = [_cell(m.get(k)) for k in KEYS]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    style = card.get("metrics", {}).get("style_transfer")
+    if style:
+        lines += style_markdown(style)
     notes = card.get("metrics", {}).get("notes", [])
     if notes:
         lines += ["", "## Known shortcomings", ""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
+
+
+STYLE_HEADLINES = (
+    ("straight", "dist_to_target_from_standstill_m"),
+    ("ndst_test", "curve_exit_dist_to_target_m"),
+)
+
+
+def style_markdown(runs: dict) -> list[str]:
+    """The card's style-transfer section (scripts/style_card.py writes the numbers)."""
+    lines = ["", "## Style transfer on this BDM (from `scripts/evaluate_styles.py`)", ""]
+    lines += [
+        "PBs trained on 42,000 samples each of scripted style-a and style-b (7 x 300 s on the "
+        "training tracks, `scripts/record_styles.py`), driven on straight-10km from standstill "
+        "at a 30 m/s target (distance to 95 % of it) and on the first 6 km of ndst-test at "
+        "20 m/s (median distance from a curve exit back to the target). Relative error "
+        "against the source driver in brackets; null = never reached.",
+        "",
+    ]
+    for label, summary in runs.items():
+        lines += [
+            f"**{label}**",
+            "",
+            "| drive | straight: to 30 m/s (m) | ndst-test: curve exit (m) | off-road |",
+            "| --- | --- | --- | --- |",
+        ]
+        for name in ("A (source)", "BDM+PB-A", "B (source)", "BDM+PB-B", "BDM"):
+            cells, off = [], 0
+            for run, key in STYLE_HEADLINES:
+                c = summary[f"{run}/{name}/{key}"]
+                v = "null" if c["value"] is None else f"{c['value']:.0f}"
+                if c.get("rel_error") is not None:
+                    v += f" ({c['rel_error']:+.0%})"
+                cells.append(v)
+                off += c["off_road_events"] or 0
+            lines.append(f"| {name} | {cells[0]} | {cells[1]} | {off} |")
+        lines.append("")
+    return lines
 
 
 def main() -> None:

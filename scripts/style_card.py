@@ -1,0 +1,63 @@
+"""Put the style-transfer results of scripts/evaluate_styles.py into the baseline's model card.
+
+Each results.json is one run (a PB per style on this BDM, both driven on ndst-test and
+straight-10km); the card keeps the two headline metrics per drive with the relative error
+against the source driver, under `metrics.style_transfer.<label>`.
+
+Usage: python scripts/style_card.py LABEL=runs/style-eval/results.json [...] [--models-dir models]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+from ndst_app.analysis.metrics import relative_error
+
+SOURCES = {"BDM+PB-A": "A (source)", "BDM+PB-B": "B (source)", "BDM": None}
+
+
+def _evaluate_baseline():
+    path = Path(__file__).with_name("evaluate_baseline.py")
+    spec = importlib.util.spec_from_file_location("evaluate_baseline", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ev = _evaluate_baseline()
+
+
+def summarize(table: dict) -> dict:
+    out = {}
+    for run, key in ev.STYLE_HEADLINES:
+        for name in ("A (source)", "B (source)", "BDM", "BDM+PB-A", "BDM+PB-B"):
+            row = table[f"{run}/{name}"]
+            cell = {"value": row.get(key), "off_road_events": row.get("off_road_events")}
+            source = SOURCES.get(name)
+            if source:
+                cell["rel_error"] = relative_error(row.get(key), table[f"{run}/{source}"].get(key))
+            out[f"{run}/{name}/{key}"] = cell
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("runs", nargs="+", metavar="LABEL=RESULTS")
+    ap.add_argument("--models-dir", type=Path, default=Path("models"))
+    args = ap.parse_args()
+    runs = {}
+    for item in args.runs:
+        label, _, path = item.rpartition("=")
+        runs[label] = summarize(json.loads(Path(path).read_text())["table"])
+    card_path = args.models_dir / "baseline" / "card.json"
+    card = json.loads(card_path.read_text())
+    card.setdefault("metrics", {})["style_transfer"] = runs
+    card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    (args.models_dir / "baseline" / "MODEL_CARD.md").write_text(ev.card_markdown(card))
+
+
+if __name__ == "__main__":
+    main()
