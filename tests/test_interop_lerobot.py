@@ -26,6 +26,9 @@ def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def sessions(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     root = tmp_path_factory.mktemp("lerobot-rec")
+    # In recording order (2 s, then 3 s): two ids made in the same second sort by their
+    # random suffix, so sorting the folders would be a coin flip.
+    made: list[Path] = []
     for seed, seconds in ((1, "2"), (2, "3")):
         code = main(
             [
@@ -47,7 +50,9 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
             ]
         )
         assert code == 0
-    return sorted(p.parent for p in root.glob("lr/*/meta.json"))
+        (new,) = {p.parent for p in root.glob("lr/*/meta.json")} - set(made)
+        made.append(new)
+    return made
 
 
 def policy_session(root: Path) -> Path:
