@@ -236,6 +236,7 @@ def cmd_personalize(args: argparse.Namespace) -> int:
         threads=args.threads,
         seed=args.seed,
         longitudinal_scale=args.longitudinal_scale,
+        head_refit=not args.no_head_refit,
     )
     bars: dict[str, ProgressBar] = {}
 
@@ -262,6 +263,12 @@ def cmd_personalize(args: argparse.Namespace) -> int:
         f"best val {result['best_val_loss']:.5f} at epoch {result['best_epoch']}, "
         f"{result['wall_s']:.0f} s"
     )
+    refit = result.get("head_refit")
+    if refit:
+        print(
+            f"head refit (dropout off): val {refit['val_loss_before']:.5f} -> "
+            f"{refit['val_loss_after']:.5f}, " + ("kept" if refit["kept"] else "not kept")
+        )
     print(result["model_dir"])
     return 0
 
@@ -497,6 +504,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="option: weigh the throttle and brake targets K times more in the PB's loss "
         "(1 = the authors' scaling; see the README for its measured effect)",
+    )
+    p.add_argument(
+        "--no-head-refit",
+        action="store_true",
+        help="keep the trained output layer as it is (default: refit it by least squares "
+        "with dropout off, kept if the validation loss improves)",
     )
     _dirs(p)
     p.set_defaults(func=cmd_personalize)

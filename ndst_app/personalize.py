@@ -39,6 +39,10 @@ class PersonalizeConfig:
     # of the PB's MSE on top of the BDM's scale. A gentle style's approach to 30 m/s hangs on
     # throttle differences of 0.01, which at scale 1 are lost next to the x10 steering.
     longitudinal_scale: float = 1.0
+    # After training, refit the PB's linear output layer by least squares with dropout off
+    # (nn/train.refit_pb_head): removes the dropout train/drive shift, kept only if the
+    # validation loss improves.
+    head_refit: bool = True
 
     def __post_init__(self) -> None:
         if not self.longitudinal_scale > 0:
@@ -181,6 +185,7 @@ def personalize(
         progress=progress,
         stop=stop,
         card_extra=card_extra,
+        head_refit=cfg.head_refit,
     )
     result["model_dir"] = str(out_dir) if result.get("model_path") else None
     result["coverage"] = coverage.to_dict()

@@ -27,6 +27,7 @@ from ndst_app.nn import (
     file_sha256,
     load_bdm,
     load_pb,
+    refit_pb_head,
     save_model,
     to_tensor,
     train_bdm,
@@ -240,9 +241,66 @@ def test_train_pb_learns_and_leaves_the_bdm_unchanged(tmp_path):
     assert not (tmp_path / "pb" / "last.pt").exists()
     pb, card = load_pb(tmp_path / "pb", bdm_sha256=sha)
     assert card["parent_bdm_sha256"] == sha
+    refit = result["head_refit"]  # on by default; kept only if validation improved
+    assert card["head_refit"] == refit
+    assert refit["kept"] == (refit["val_loss_after"] < refit["val_loss_before"])
     assert card["training_data"]["split"] == "chunks"
     with pytest.raises(ModelError, match="trained on BDM"):
         load_pb(tmp_path / "pb", bdm_sha256="f" * 64)
+
+
+def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
+    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
+    feats, bdm_actions, speeds, targets, raw, groups, _ = _pb_dataset(bdm)
+    cfg = TrainConfig(epochs=3, patience_epochs=3, lr=1e-3, num_threads=1, resumable=False)
+    out = tmp_path / "pb"
+    result = train_pb(
+        feats,
+        bdm_actions,
+        speeds,
+        targets,
+        raw,
+        groups,
+        cfg,
+        out,
+        SCALE,
+        "0" * 64,
+        head_refit=False,
+    )
+    assert "head_refit" not in result and "head_refit" not in load_pb(out)[1]
+    scaled = SCALE.scale(raw).astype(np.float32)
+
+    def batch(idx, training):
+        inputs = (
+            torch.from_numpy(bdm_actions[idx]),
+            torch.from_numpy(feats[idx].astype(np.float32)),
+            torch.from_numpy(speeds[idx]),
+            torch.from_numpy(targets[idx] - speeds[idx]),
+        )
+        return inputs, torch.from_numpy(scaled[idx])
+
+    def outputs():
+        pb = load_pb(out)[0]
+        with torch.inference_mode():
+            return pb(*batch(idx, False)[0]).numpy()
+
+    idx = np.arange(len(speeds))
+    before = outputs()
+    # Validating on the fitted samples: least squares cannot do worse there, so it is kept.
+    report = refit_pb_head(out, batch, idx, idx, cfg)
+    after = outputs()
+    assert report["kept"] and report["train_loss_after"] <= report["train_loss_before"]
+    assert report["train_loss_after"] == pytest.approx(
+        np.mean((after - scaled[idx]) ** 2), rel=1e-4
+    )
+    assert report["train_loss_before"] == pytest.approx(
+        np.mean((before - scaled[idx]) ** 2), rel=1e-4
+    )
+    # An intercept fitted by least squares leaves no mean residual on the fitted samples.
+    assert np.abs((after - scaled[idx]).mean(axis=0)).max() < 1e-4
+    card = load_pb(out)[1]
+    assert card["head_refit"]["kept"] is True
+    assert card["metrics"]["val_loss_after_head_refit"] == report["val_loss_after"]
 
 
 def test_chunk_split_takes_whole_chunks():

@@ -23,6 +23,7 @@ from ndst_app.nn.train import (
     chunk_split,
     compute_features,
     random_split,
+    refit_pb_head,
     train_bdm,
     train_pb,
 )
@@ -45,6 +46,7 @@ __all__ = [
     "load_bdm",
     "load_pb",
     "random_split",
+    "refit_pb_head",
     "read_card",
     "save_model",
     "to_tensor",

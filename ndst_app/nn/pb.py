@@ -39,6 +39,16 @@ class PB(nn.Module):
         speed: torch.Tensor,
         speed_error: torch.Tensor,
     ) -> torch.Tensor:
+        return self.head(self.hidden(bdm_action, road_features, speed, speed_error))
+
+    def hidden(
+        self,
+        bdm_action: torch.Tensor,
+        road_features: torch.Tensor,
+        speed: torch.Tensor,
+        speed_error: torch.Tensor,
+    ) -> torch.Tensor:
+        """The (N, 100) activations the linear head reads (see `refit_pb_head`)."""
         dtype = self.fc_road.weight.dtype
         z = torch.cat(
             [
@@ -50,8 +60,7 @@ class PB(nn.Module):
             dim=1,
         )
         z = self.dropout(F.relu(self.fc1(z)))
-        z = F.relu(self.fc2(z))
-        return self.head(z)
+        return F.relu(self.fc2(z))
 
 
 class NDST(nn.Module):

@@ -23,7 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ndst_app.nn.bdm import BDM
-from ndst_app.nn.checkpoint import WEIGHTS_NAME, ModelError, save_model
+from ndst_app.nn.checkpoint import WEIGHTS_NAME, ModelError, load_pb, save_model
 from ndst_app.nn.pb import PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig, adjust_brightness, to_tensor
 
@@ -530,6 +530,7 @@ def train_pb(
     stop: StopEvent | None = None,
     card_extra: dict[str, Any] | None = None,
     resume: bool = False,
+    head_refit: bool = True,
 ) -> dict[str, Any]:
     """Train a PB on one driver's data and save the best to out_dir.
 
@@ -538,6 +539,7 @@ def train_pb(
     change. The PB gets the paper's four inputs: the BDM action, the road features, the
     speed, and target speed - speed. actions_raw: the driver's (N, 3) actions, the targets.
     groups: chunk id per sample; validation takes whole chunks (`chunk_split`).
+    head_refit: then refit the output layer with dropout off (`refit_pb_head`).
     """
     n = len(features)
     if features.ndim != 2:
@@ -589,4 +591,71 @@ def train_pb(
             "action_scale": scale.to_dict(),
         },
     )
-    return _fit(task, train_idx, val_idx, cfg, out_dir, progress, stop, resume)
+    result = _fit(task, train_idx, val_idx, cfg, out_dir, progress, stop, resume)
+    if head_refit and result["model_path"] and not result["stopped"]:
+        result["head_refit"] = refit_pb_head(out_dir, batch, train_idx, val_idx, cfg)
+    return result
+
+
+def _hidden_and_targets(
+    pb: PB, batch: Callable[[np.ndarray, bool], Any], idx: np.ndarray, batch_size: int
+) -> tuple[np.ndarray, np.ndarray]:
+    hs, ys = [], []
+    with torch.inference_mode():
+        for start in range(0, len(idx), batch_size):
+            inputs, target = batch(idx[start : start + batch_size], False)
+            hs.append(pb.hidden(*inputs).double().numpy())
+            ys.append(target.double().numpy())
+    return np.concatenate(hs), np.concatenate(ys)
+
+
+def refit_pb_head(
+    out_dir: Path,
+    batch: Callable[[np.ndarray, bool], Any],
+    train_idx: np.ndarray,
+    val_idx: np.ndarray,
+    cfg: TrainConfig,
+    ridge: float = 1e-6,
+) -> dict[str, Any]:
+    """Refit the saved PB's linear head by least squares on its dropout-off activations.
+
+    Why: the PB is trained with dropout after its first dense layer, and the ReLU layer after
+    it makes the network's output with dropout off (driving) differ from its mean output with
+    dropout on (what the MSE fitted). On style A this shift was -0.005 to -0.012 of throttle,
+    and a gentle driver's approach to 30 m/s moves by about 15 % per 0.005 of throttle. The
+    head is linear, so the exact least-squares fit to the training targets is one solve.
+    It is kept only if the validation loss improves; the card records both losses.
+    `ridge` is relative to the mean diagonal of the normal equations (the bias is not
+    regularised). `batch(idx, training)` gives the PB's inputs and scaled targets.
+    """
+    with _torch_threads(cfg.num_threads):
+        pb, card = load_pb(out_dir)
+        h, y = _hidden_and_targets(pb, batch, train_idx, cfg.eval_batch_size)
+        hv, yv = _hidden_and_targets(pb, batch, val_idx, cfg.eval_batch_size)
+    w0 = pb.head.weight.detach().double().numpy().T
+    b0 = pb.head.bias.detach().double().numpy()
+    a = np.hstack([h, np.ones((len(h), 1))])
+    gram = a.T @ a
+    reg = np.eye(len(gram)) * ridge * float(np.mean(np.diag(gram)))
+    reg[-1, -1] = 0.0
+    solution = np.linalg.solve(gram + reg, a.T @ y)
+    w1, b1 = solution[:-1], solution[-1]
+
+    def mse(hh: np.ndarray, yy: np.ndarray, w: np.ndarray, b: np.ndarray) -> float:
+        return float(np.mean((hh @ w + b - yy) ** 2))
+
+    report: dict[str, Any] = {
+        "train_loss_before": mse(h, y, w0, b0),
+        "train_loss_after": mse(h, y, w1, b1),
+        "val_loss_before": mse(hv, yv, w0, b0),
+        "val_loss_after": mse(hv, yv, w1, b1),
+    }
+    report["kept"] = bool(report["val_loss_after"] < report["val_loss_before"])
+    if report["kept"]:
+        with torch.no_grad():
+            pb.head.weight.copy_(torch.from_numpy(w1.T))
+            pb.head.bias.copy_(torch.from_numpy(b1))
+        card["metrics"] = {**card["metrics"], "val_loss_after_head_refit": report["val_loss_after"]}
+    card["head_refit"] = report
+    save_model(out_dir, pb, card)
+    return report
