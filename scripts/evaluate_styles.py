@@ -6,8 +6,11 @@
 3. print the table with each PB's relative error against its source driver, and write it to
    OUT/results.json.
 
+With `--seeds 0,1,2` a PB per style is trained and driven for each seed (rows `BDM+PB-A`,
+`BDM+PB-A seed 1`, ...): how much the result depends on the training run.
+
 Usage: python scripts/evaluate_styles.py [--sessions runs/style-sessions] [--out runs/style-eval]
-       [--skip-train] [--jobs 2]
+       [--skip-train] [--seeds 0] [--longitudinal-scale 1] [--no-head-refit] [--jobs 2]
 """
 
 from __future__ import annotations
@@ -22,13 +25,23 @@ from pathlib import Path
 from ndst_app.analysis.metrics import relative_error
 from ndst_app.personalize import PersonalizeConfig, personalize
 
-POLICIES = {
+FIXED_POLICIES = {
     "A (source)": "scripted:style-a",
     "B (source)": "scripted:style-b",
     "BDM": "baseline",
-    "BDM+PB-A": "personal:style-a",
-    "BDM+PB-B": "personal:style-b",
 }
+SOURCES = {"BDM+PB-A": "A (source)", "BDM+PB-B": "B (source)"}
+
+
+def pb_row(style: str, seed: int, first_seed: int) -> str:
+    """Table row of a PB: `BDM+PB-A` for the first seed, `BDM+PB-A seed 1` for others."""
+    return f"BDM+PB-{style}" + ("" if seed == first_seed else f" seed {seed}")
+
+
+def source_of(row: str) -> str | None:
+    return SOURCES.get(row.split(" ")[0]) if row.startswith("BDM+PB-") else None
+
+
 RUNS = {
     "ndst_test": [
         "--track",
@@ -96,27 +109,44 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--longitudinal-scale", type=float, default=1.0, help="PersonalizeConfig")
+    ap.add_argument("--no-head-refit", action="store_true", help="PersonalizeConfig")
+    ap.add_argument("--seeds", default="0", help="PB training seeds, comma-separated (0)")
     args = ap.parse_args()
+    seeds = [int(x) for x in args.seeds.split(",")]
+    if args.skip_train and len(seeds) > 1:
+        raise SystemExit("--skip-train drives the newest PB per style: give one seed")
+    policies = dict(FIXED_POLICIES)
     training = {}
-    if not args.skip_train:
-        for driver in ("style-a", "style-b"):
-            cfg = PersonalizeConfig(
-                epochs=args.epochs, threads=2, longitudinal_scale=args.longitudinal_scale
+    for seed, style in ((seed, style) for seed in seeds for style in "AB"):
+        driver = f"style-{style.lower()}"
+        row = pb_row(style, seed, seeds[0])
+        if args.skip_train:
+            policies[row] = f"personal:{driver}"
+            continue
+        cfg = PersonalizeConfig(
+            epochs=args.epochs,
+            threads=2,
+            seed=seed,
+            longitudinal_scale=args.longitudinal_scale,
+            head_refit=not args.no_head_refit,
+        )
+        r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
+        policies[row] = f"personal:{driver}/{Path(r['model_dir']).name}"
+        training[row] = {
+            k: r[k]
+            for k in (
+                "model_dir",
+                "best_val_loss",
+                "best_epoch",
+                "epochs_done",
+                "wall_s",
+                "history",
+                "head_refit",
             )
-            r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
-            training[driver] = {
-                k: r[k]
-                for k in (
-                    "model_dir",
-                    "best_val_loss",
-                    "best_epoch",
-                    "epochs_done",
-                    "wall_s",
-                    "history",
-                )
-            }
-            print(f"{driver}: {r['model_dir']} val {r['best_val_loss']:.5f} {r['wall_s']:.0f} s")
-    jobs = [(name, policy, run) for run in RUNS for name, policy in POLICIES.items()]
+            if k in r
+        }
+        print(f"{row}: {r['model_dir']} val {r['best_val_loss']:.5f} {r['wall_s']:.0f} s")
+    jobs = [(name, policy, run) for run in RUNS for name, policy in policies.items()]
     with ThreadPoolExecutor(args.jobs) as pool:
         futures = {
             (name, run): pool.submit(run_drive, policy, run, args.out, args.models_dir)
@@ -127,9 +157,9 @@ def main() -> None:
     for run, keys in KEYS.items():
         print(f"\n{run}")
         print(f"{'drive':<12}" + "".join(f"{k[:26]:>28}" for k in keys))
-        for name in POLICIES:
+        for name in policies:
             m = results[(name, run)]
-            source = {"BDM+PB-A": "A (source)", "BDM+PB-B": "B (source)"}.get(name)
+            source = source_of(name)
             cells = []
             for k in keys:
                 v = m.get(k)
@@ -139,20 +169,30 @@ def main() -> None:
             print(f"{name:<12}" + "".join(f"{c:>28}" for c in cells))
             table[f"{run}/{name}"] = {k: m.get(k) for k in keys} | {"session": m["session"]}
     bdm = {run: results[("BDM", run)] for run in RUNS}
-    for style in ("A", "B"):
+    for name in (n for n in policies if source_of(n)):
         for run, key in (
             ("straight", "dist_to_target_from_standstill_m"),
             ("ndst_test", "curve_exit_dist_to_target_m"),
         ):
-            src = results[(f"{style} (source)", run)].get(key)
-            pb = results[(f"BDM+PB-{style}", run)].get(key)
+            src = results[(source_of(name), run)].get(key)
+            pb = results[(name, run)].get(key)
             print(
-                f"{style} {key}: source {src} PB {pb} rel {relative_error(pb, src)} "
+                f"{name} {key}: source {src} PB {pb} rel {relative_error(pb, src)} "
                 f"BDM {bdm[run].get(key)} rel {relative_error(bdm[run].get(key), src)}"
             )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(
-        json.dumps({"training": training, "table": table}, indent=1) + "\n"
+        json.dumps(
+            {
+                "training": training,
+                "seeds": seeds,
+                "longitudinal_scale": args.longitudinal_scale,
+                "head_refit": not args.no_head_refit,
+                "table": table,
+            },
+            indent=1,
+        )
+        + "\n"
     )
 
 
