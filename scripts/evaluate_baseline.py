@@ -154,7 +154,9 @@ def style_markdown(runs: dict) -> list[str]:
             "| drive | straight: to 30 m/s (m) | ndst-test: curve exit (m) | off-road |",
             "| --- | --- | --- | --- |",
         ]
-        for name in ("A (source)", "BDM+PB-A", "B (source)", "BDM+PB-B", "BDM"):
+        names = list(dict.fromkeys(k.split("/")[1] for k in summary))
+        order = [n for s in "AB" for n in names if n.startswith(f"{s} ") or f"PB-{s}" in n]
+        for name in order + ["BDM"]:
             cells, off = [], 0
             for run, key in STYLE_HEADLINES:
                 c = summary[f"{run}/{name}/{key}"]

@@ -16,7 +16,12 @@ from pathlib import Path
 
 from ndst_app.analysis.metrics import relative_error
 
-SOURCES = {"BDM+PB-A": "A (source)", "BDM+PB-B": "B (source)", "BDM": None}
+
+def _source(name: str) -> str | None:
+    """The source driver a row is compared with: `BDM+PB-A seed 1` -> `A (source)`."""
+    if name.startswith("BDM+PB-"):
+        return f"{name.split(' ')[0][-1]} (source)"
+    return None
 
 
 def _evaluate_baseline():
@@ -31,12 +36,14 @@ ev = _evaluate_baseline()
 
 
 def summarize(table: dict) -> dict:
+    """Every drive of the run (sources, the BDM, each PB and seed) for the headline metrics."""
+    names = list(dict.fromkeys(key.split("/", 1)[1] for key in table))
     out = {}
     for run, key in ev.STYLE_HEADLINES:
-        for name in ("A (source)", "B (source)", "BDM", "BDM+PB-A", "BDM+PB-B"):
+        for name in names:
             row = table[f"{run}/{name}"]
             cell = {"value": row.get(key), "off_road_events": row.get("off_road_events")}
-            source = SOURCES.get(name)
+            source = _source(name)
             if source:
                 cell["rel_error"] = relative_error(row.get(key), table[f"{run}/{source}"].get(key))
             out[f"{run}/{name}/{key}"] = cell

@@ -80,6 +80,7 @@ def _worker(
             "n_train": result.get("n_train"),
             "n_val": result.get("n_val"),
             "wall_s": result.get("wall_s"),
+            "head_refit": result.get("head_refit"),
             "coverage_ok": (result.get("coverage") or {}).get("ok"),
         }
         events.put(("cancelled" if summary["stopped"] else "done", summary))

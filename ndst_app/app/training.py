@@ -118,10 +118,17 @@ class Training:
             r = s.result or {}
             name = Path(r["model_dir"]).name
             best = r.get("best_val_loss")
+            refit = r.get("head_refit") or {}
             self.h.job_status.content = (
                 f"**Done**: model `{name}`, best validation loss "
                 f"{best if best is None else round(best, 4)} after {r.get('epochs_done')} "
-                f"epoch(s), {r.get('n_train')} training samples."
+                f"epoch(s)"
+                + (
+                    f" ({refit['val_loss_after']:.4f} after the output-layer refit)"
+                    if refit.get("kept")
+                    else ""
+                )
+                + f", {r.get('n_train')} training samples."
                 + ("" if r.get("coverage_ok") else " Coverage had gaps (see Coverage).")
             )
             self.notify(None, "Personal model ready", f"{job.driver}/{name}", "green")

@@ -326,6 +326,7 @@ class Experiment:
                 "samples_per_s": result["samples_per_s"],
                 "wall_s": result["wall_s"],
                 "history": result["history"],
+                "head_refit": result.get("head_refit"),
                 "coverage_gaps": result.get("coverage", {}).get("gaps", []),
             }
             self._save_state(slot, state)

@@ -259,6 +259,16 @@ def _notes(drives: dict[str, dict[str, Any]], names: dict[str, str], tests: dict
     return notes
 
 
+def _refit_text(refit: dict[str, Any] | None) -> str:
+    if not refit:
+        return " Output layer not refit."
+    verdict = "kept" if refit["kept"] else "not kept"
+    return (
+        f" Output layer refit by least squares with dropout off: validation loss "
+        f"{refit['val_loss_before']:.5f} -> {refit['val_loss_after']:.5f} ({verdict})."
+    )
+
+
 def _setup(
     cfg: ExperimentConfig,
     baseline: dict[str, Any],
@@ -303,6 +313,7 @@ def _setup(
             f"Step 2: {slot} on {label}'s data over the frozen BDM: {t['samples']} samples, "
             f"best validation loss {t['best_val_loss']:.5f} at epoch {t['best_epoch']} of "
             f"{t['epochs_done']} ({t['wall_s']:.0f} s, {t['samples_per_s']:.0f} samples/s)."
+            + _refit_text(t.get("head_refit"))
         )
     k = cfg.longitudinal_scale
     lines.append(
