@@ -75,6 +75,9 @@ def hand_trace() -> tuple[np.ndarray, np.ndarray]:
     return join(ramp(0.0, 25.0, 2.5), hold(25.0, 20.0), ramp(25.0, 0.0, 5.0), hold(0.0, 1.0))
 
 
+# Each row judged by its own ax: the hand-made traces' counts below are row counts.
+ROWWISE = CoverageConfig(phase_window_s=0.0)
+
 HAND_CELLS = {
     "0.5-8": {"accelerating": 3.0, "cruising": 0.0, "braking": 1.5},
     "8-15": {"accelerating": 2.8, "cruising": 0.0, "braking": 1.4},
@@ -94,7 +97,7 @@ def assert_cells(got: dict[str, dict[str, float]], want: dict[str, dict[str, flo
 
 def test_hand_trace_cells_and_launch():
     v, ax = hand_trace()
-    cov = coverage_of_arrays(v, ax)
+    cov = coverage_of_arrays(v, ax, cfg=ROWWISE)
     assert_cells(cov.cells, HAND_CELLS)
     assert cov.standstill_s == pytest.approx((4 + 2 + 20) * DT)
     assert cov.total_s == pytest.approx(36.0)
@@ -166,19 +169,20 @@ def test_curve_approaches_forward_only_and_not_by_jumps():
 
 
 def rich_trace() -> tuple[np.ndarray, np.ndarray]:
-    """Three launches to 30 m/s at 0.5 m/s^2, cruising in every band, braking back to 0."""
+    """Three launches to 30 m/s at 0.5 m/s^2, cruising in every band (6 s: the
+    averaging window takes about 1 s of each end), braking back to 0."""
     rep = join(
         hold(0.0, 2.0),
         ramp(0.0, 5.0, 0.5),
-        hold(5.0, 5.0),
+        hold(5.0, 6.0),
         ramp(5.0, 12.0, 0.5),
-        hold(12.0, 5.0),
+        hold(12.0, 6.0),
         ramp(12.0, 18.0, 0.5),
-        hold(18.0, 5.0),
+        hold(18.0, 6.0),
         ramp(18.0, 25.0, 0.5),
-        hold(25.0, 5.0),
+        hold(25.0, 6.0),
         ramp(25.0, 30.0, 0.5),
-        hold(30.0, 5.0),
+        hold(30.0, 6.0),
         ramp(30.0, 0.0, 0.5),
     )
     return join(rep, rep, rep, hold(0.0, 2.0))
@@ -222,6 +226,34 @@ def test_gaps_name_the_missing_situations():
     # Minimums of 0 ask for nothing.
     none_needed = CoverageConfig(min_seconds_per_cell=0, min_launches=0, min_curve_approaches=0)
     assert coverage_of_arrays(v, ax, cfg=none_needed).ok()
+
+
+def test_phase_is_read_from_the_averaged_ax():
+    # A gentle driver near its top speed: 0.05 m/s^2 for 60 s is acceleration.
+    v, ax = ramp(25.0, 28.0, 0.05)
+    cov = coverage_of_arrays(v, ax)
+    assert cov.cells["22-28"]["accelerating"] == pytest.approx(60.0)
+    # Keyboard pulses around a held speed (+-0.6 m/s^2 every 0.5 s) are cruising (but for
+    # the drive's first and last second, where the window is cut short) ...
+    pulses = np.where((np.arange(600) // 10) % 2 == 0, 0.6, -0.6)
+    held = np.full(600, 25.0)
+    assert coverage_of_arrays(held, pulses).cells["22-28"]["cruising"] >= 28.0
+    # ... where each row's own ax would call half of them accelerating, half braking.
+    rowwise = coverage_of_arrays(held, pulses, cfg=ROWWISE).cells["22-28"]
+    assert rowwise == {"accelerating": 15.0, "cruising": 0.0, "braking": 15.0}
+    # The window never reaches into another drive, and a NaN row is in no mean.
+    ax = np.concatenate([np.zeros(200), np.ones(200)])
+    ids = np.repeat([0, 1], 200)
+    split = coverage_of_arrays(np.full(400, 25.0), ax, segment_ids=ids).cells["22-28"]
+    assert split["cruising"] == pytest.approx(10.0) and split["accelerating"] == pytest.approx(10.0)
+    joined = coverage_of_arrays(np.full(400, 25.0), ax).cells["22-28"]
+    assert joined["accelerating"] > 10.0
+    ax[100] = np.nan
+    assert coverage_of_arrays(np.full(400, 25.0), ax, segment_ids=ids).cells["22-28"][
+        "cruising"
+    ] == pytest.approx(9.95)
+    with pytest.raises(ValueError, match="phase_window_s"):
+        CoverageConfig(phase_window_s=-1.0)
 
 
 def test_gap_seconds_round_down():
@@ -309,7 +341,7 @@ def test_coverage_of_sessions_honours_exclusions(tmp_path):
     station = track.wrap(integrate(v))
     path = write_session(tmp_path, str(track_file), v, ax, station)
 
-    whole = coverage_of_sessions([Session.open(path)])
+    whole = coverage_of_sessions([Session.open(path)], ROWWISE)
     assert_cells(whole.cells, HAND_CELLS)
     assert whole.total_s == pytest.approx(36.0)
     assert whole.launches == 1
@@ -320,7 +352,7 @@ def test_coverage_of_sessions_honours_exclusions(tmp_path):
     # The first 10 s of cruising (rows 200..399, ends included) are left out of training.
     meta = update_meta(path, excluded=((10.0, 19.975),))
     assert meta.excluded == ((10.0, 19.975),)
-    cut = coverage_of_sessions([Session.open(path)])
+    cut = coverage_of_sessions([Session.open(path)], ROWWISE)
     assert cut.total_s == pytest.approx(26.0)
     assert cut.cells["22-28"]["cruising"] == pytest.approx(10.0)
     assert cut.cells["22-28"]["braking"] == pytest.approx(0.6)
@@ -343,7 +375,7 @@ def test_coverage_of_sessions_with_an_unknown_track(tmp_path):
     v, ax = hand_trace()
     a = write_session(tmp_path, "no-such-track", v, ax, integrate(v))
     b = write_session(tmp_path, "no-such-track", v, ax, integrate(v))
-    cov = coverage_of_sessions([Session.open(a), Session.open(b)])
+    cov = coverage_of_sessions([Session.open(a), Session.open(b)], ROWWISE)
     assert cov.curve_approaches == 0
     assert cov.launches == 2
     assert cov.total_s == pytest.approx(72.0)

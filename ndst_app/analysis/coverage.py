@@ -50,8 +50,14 @@ class CoverageConfig:
     # Band edges, increasing; below the first is standstill (not a band), at or above the
     # last falls in no band.
     speed_bands_mps: tuple[float, ...] = (0.5, 8.0, 15.0, 22.0, 28.0, 60.0)
-    # ax above this is accelerating, below its negative braking, in between cruising.
-    accel_threshold_mps2: float = 0.25
+    # The phase is read from ax averaged over this centred window (within one drive; 0 = each
+    # row's own ax): a keyboard driver's throttle pulses around a held speed are cruising,
+    # while a gentle driver's steady 0.05 m/s^2 near 30 m/s stays acceleration.
+    phase_window_s: float = 2.0
+    # Averaged ax above this is accelerating, below its negative braking, in between
+    # cruising. Low on purpose: style A accelerates at 0.04-0.08 m/s^2 from 25 to 30 m/s, and
+    # a scripted cruise's averaged ax stays near 0.02.
+    accel_threshold_mps2: float = 0.03
     # A (band, phase) cell with less time than this is a gap.
     min_seconds_per_cell: float = 10.0
     # Launches needed: a standstill followed, in the same drive, by reaching launch_speed_mps.
@@ -71,9 +77,15 @@ class CoverageConfig:
             raise ValueError(
                 f"CoverageConfig: speed_bands_mps must be positive and increasing: {edges}"
             )
-        if not self.accel_threshold_mps2 >= 0 or not self.min_seconds_per_cell >= 0:
+        if not (
+            self.accel_threshold_mps2 >= 0
+            and self.min_seconds_per_cell >= 0
+            and math.isfinite(self.phase_window_s)
+            and self.phase_window_s >= 0
+        ):
             raise ValueError(
-                "CoverageConfig: accel_threshold_mps2 and min_seconds_per_cell must be >= 0"
+                "CoverageConfig: accel_threshold_mps2, min_seconds_per_cell and "
+                "phase_window_s must be finite and >= 0"
             )
         if self.min_launches < 0 or self.min_curve_approaches < 0:
             raise ValueError("CoverageConfig: min_launches and min_curve_approaches must be >= 0")
@@ -203,6 +215,29 @@ def _runs(segment_ids: np.ndarray | None, n: int) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(ids[1:] != ids[:-1])])
 
 
+def _window_mean(ax: np.ndarray, runs: np.ndarray, half_rows: int) -> np.ndarray:
+    """ax averaged over the rows within half_rows of each row, in the same run.
+
+    Non-finite rows stay NaN and are left out of their neighbours' means; near a run's ends
+    the window holds only the rows that exist.
+    """
+    n = len(ax)
+    if half_rows <= 0 or not n:
+        return ax
+    finite = np.isfinite(ax)
+    sums = np.concatenate([[0.0], np.cumsum(np.where(finite, ax, 0.0))])
+    counts = np.concatenate([[0], np.cumsum(finite)])
+    # Each row's window, clipped to its own run.
+    bounds = np.concatenate([[0], np.flatnonzero(runs[1:] != runs[:-1]) + 1, [n]])
+    run_of = np.searchsorted(bounds, np.arange(n), side="right") - 1
+    i = np.arange(n)
+    lo = np.maximum(i - half_rows, bounds[run_of])
+    hi = np.minimum(i + half_rows + 1, bounds[run_of + 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (sums[hi] - sums[lo]) / (counts[hi] - counts[lo])
+    return np.where(finite, mean, np.nan)
+
+
 def _count_launches(speed: np.ndarray, runs: np.ndarray, cfg: CoverageConfig) -> int:
     # Only standstill (-1) and launched (+1) rows matter; a launch is a -1 whose next such
     # row is a +1 of the same run. Mid speeds and NaN between them neither end nor break it.
@@ -289,7 +324,8 @@ def _tally(
     ok = in_band & np.isfinite(ax)
     t.unclassified_s = float(np.count_nonzero(~finite_v | (in_band & ~ok))) * dt_s
     thr = cfg.accel_threshold_mps2
-    phase = np.where(ax > thr, 0, np.where(ax < -thr, 2, 1))
+    mean_ax = _window_mean(ax, runs, round(cfg.phase_window_s / dt_s / 2))
+    phase = np.where(mean_ax > thr, 0, np.where(mean_ax < -thr, 2, 1))
     counts = np.bincount(band[ok] * len(PHASES) + phase[ok], minlength=n_bands * len(PHASES))
     t.cell_s = counts.reshape(n_bands, len(PHASES)) * dt_s
     t.launches = _count_launches(speed, runs, cfg)
