@@ -237,6 +237,7 @@ def cmd_personalize(args: argparse.Namespace) -> int:
         seed=args.seed,
         longitudinal_scale=args.longitudinal_scale,
         head_refit=not args.no_head_refit,
+        lookahead=args.lookahead,
     )
     bars: dict[str, ProgressBar] = {}
 
@@ -510,6 +511,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="keep the trained output layer as it is (default: refit it by least squares "
         "with dropout off, kept if the validation loss improves)",
+    )
+    p.add_argument(
+        "--lookahead",
+        action="store_true",
+        help="option, not the paper's: give the PB a fifth input, the road's curvature "
+        "400 m ahead from the track map (see the README for its measured effect)",
     )
     _dirs(p)
     p.set_defaults(func=cmd_personalize)

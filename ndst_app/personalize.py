@@ -12,7 +12,10 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ndst_app.analysis.coverage import coverage_of_sessions
+from ndst_app.analysis.metrics import load_session_track
 from ndst_app.data.names import validate_driver_name
 from ndst_app.data.session import Session, SessionError, list_sessions, new_session_id
 from ndst_app.nn.checkpoint import file_sha256, load_bdm
@@ -20,6 +23,7 @@ from ndst_app.nn.dataset import load_drive_arrays
 from ndst_app.nn.preprocess import ActionScale
 from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
 from ndst_app.policies import baseline_dir
+from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.version import code_version
 
 
@@ -43,6 +47,10 @@ class PersonalizeConfig:
     # (nn/train.refit_pb_head): removes the dropout train/drive shift, kept only if the
     # validation loss improves.
     head_refit: bool = True
+    # Option, not the authors': a fifth PB input, the road's curvature ahead from the track
+    # map (sim/lookahead.py). Sessions must be on tracks that load; driving then needs the
+    # track too (the CLI and the app give it).
+    lookahead: bool = False
 
     def __post_init__(self) -> None:
         if not self.longitudinal_scale > 0:
@@ -56,6 +64,29 @@ def _pb_scale(bdm_scale: ActionScale, longitudinal: float) -> ActionScale:
         throttle=bdm_scale.throttle * longitudinal,
         brake=bdm_scale.brake * longitudinal,
     )
+
+
+def lookahead_inputs(
+    sessions: Sequence[Session], rows: Sequence[int], stations_m: np.ndarray, cfg: LookaheadConfig
+) -> np.ndarray:
+    """The look-ahead input of every training row, from each session's track and stations.
+
+    `rows[i]` consecutive rows of `stations_m` belong to `sessions[i]` (DriveArrays order).
+    A session whose track does not load is an error: its rows would have no road ahead.
+    """
+    out = np.empty((len(stations_m), cfg.size), dtype=np.float32)
+    start = 0
+    for session, n in zip(sessions, rows, strict=True):
+        track = load_session_track(session)
+        if track is None and n:
+            raise SessionError(
+                f"session {session.meta.session_id}: its track {session.meta.track!r} does not "
+                "load, so the look-ahead input cannot be computed (personalize without it)"
+            )
+        if n:
+            out[start : start + n] = curvature_lookahead(track, stations_m[start : start + n], cfg)
+        start += n
+    return out
 
 
 def training_sessions(
@@ -140,6 +171,11 @@ def personalize(
     finally:
         torch.set_num_threads(previous_threads)
     del arrays.images  # 40 KB a frame; the features are all the PB needs from here on
+    ahead_cfg = LookaheadConfig() if cfg.lookahead else None
+    ahead = None
+    if ahead_cfg is not None:
+        ahead = lookahead_inputs(sessions, arrays.session_rows, arrays.stations_m, ahead_cfg)
+        log(f"look-ahead input: {ahead_cfg.size} bins of {ahead_cfg.bin_m:g} m (an option)")
 
     out_dir = (
         Path(models_dir)
@@ -169,6 +205,7 @@ def personalize(
         },
         "coverage": coverage.to_dict(),
         "personalize_config": asdict(cfg),
+        "lookahead": ahead_cfg.to_dict() if ahead_cfg is not None else None,
         "code_version": code_version(),
     }
     result = train_pb(
@@ -186,6 +223,7 @@ def personalize(
         stop=stop,
         card_extra=card_extra,
         head_refit=cfg.head_refit,
+        lookahead=ahead,
     )
     result["model_dir"] = str(out_dir) if result.get("model_path") else None
     result["coverage"] = coverage.to_dict()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from ndst_app.config import WorldConfig
 from ndst_app.data.names import validate_driver_name, validate_session_id
@@ -104,6 +105,20 @@ def load_ndst(models_dir: Path, spec: PolicySpec):
     return policy, cards
 
 
+def lookahead_of(cards: dict[str, Any]):
+    """The look-ahead config of the loaded PB (`sim.lookahead`), None for the paper's PB."""
+    from ndst_app.sim.lookahead import LookaheadConfig
+
+    pb_card = cards.get("pb") or {}
+    if not pb_card.get("lookahead_size"):
+        return None
+    if not isinstance(pb_card.get("lookahead"), dict):
+        from ndst_app.nn.checkpoint import ModelError
+
+        raise ModelError(f"{cards.get('pb_dir')}: a look-ahead PB whose card has no lookahead")
+    return LookaheadConfig.from_dict(pb_card["lookahead"])
+
+
 def make_driver(spec: PolicySpec, models_dir: Path, track: Track, config: WorldConfig, seed=0):
     """A driver for the spec, and a description for the session's metadata."""
     if spec.kind == "scripted":
@@ -118,7 +133,14 @@ def make_driver(spec: PolicySpec, models_dir: Path, track: Track, config: WorldC
     # One thread: two multi-threaded torch processes on two cores made inference 40x slower.
     torch.set_num_threads(1)
     policy, cards = load_ndst(models_dir, spec)
-    driver = NeuralDriver(policy, config.vehicle, config.dt_s, pb_enabled=spec.kind == "personal")
+    driver = NeuralDriver(
+        policy,
+        config.vehicle,
+        config.dt_s,
+        pb_enabled=spec.kind == "personal",
+        lookahead=lookahead_of(cards),
+        track=track,
+    )
     describe = {
         "kind": spec.kind,
         "bdm_dir": cards["bdm_dir"],

@@ -10,7 +10,8 @@ With `--seeds 0,1,2` a PB per style is trained and driven for each seed (rows `B
 `BDM+PB-A seed 1`, ...): how much the result depends on the training run.
 
 Usage: python scripts/evaluate_styles.py [--sessions runs/style-sessions] [--out runs/style-eval]
-       [--skip-train] [--seeds 0] [--longitudinal-scale 1] [--no-head-refit] [--jobs 2]
+       [--skip-train] [--seeds 0] [--longitudinal-scale 1] [--no-head-refit] [--lookahead]
+       [--jobs 2]
 """
 
 from __future__ import annotations
@@ -110,6 +111,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--longitudinal-scale", type=float, default=1.0, help="PersonalizeConfig")
     ap.add_argument("--no-head-refit", action="store_true", help="PersonalizeConfig")
+    ap.add_argument("--lookahead", action="store_true", help="PersonalizeConfig (an option)")
     ap.add_argument("--seeds", default="0", help="PB training seeds, comma-separated (0)")
     args = ap.parse_args()
     seeds = [int(x) for x in args.seeds.split(",")]
@@ -129,6 +131,7 @@ def main() -> None:
             seed=seed,
             longitudinal_scale=args.longitudinal_scale,
             head_refit=not args.no_head_refit,
+            lookahead=args.lookahead,
         )
         r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
         policies[row] = f"personal:{driver}/{Path(r['model_dir']).name}"
@@ -188,6 +191,7 @@ def main() -> None:
                 "seeds": seeds,
                 "longitudinal_scale": args.longitudinal_scale,
                 "head_refit": not args.no_head_refit,
+                "lookahead": args.lookahead,
                 "table": table,
             },
             indent=1,

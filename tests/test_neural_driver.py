@@ -34,11 +34,14 @@ OBS = Observation(
 class FakePolicy:
     """Stands in for NDST: fixed raw BDM and PB actions."""
 
-    def __init__(self, bdm, pb):
+    def __init__(self, bdm, pb, lookahead_size=0):
         self.bdm_action, self.pb_action = np.array(bdm, float), pb
         self.pb = None if pb is None else object()
+        self.lookahead_size = lookahead_size
+        self.seen_lookahead = []
 
-    def predict_frame(self, image, speed, target):
+    def predict_frame(self, image, speed, target, lookahead=None):
+        self.seen_lookahead.append(lookahead)
         pb = None if self.pb_action is None else np.array(self.pb_action, float)
         return self.bdm_action.copy(), pb
 
@@ -113,3 +116,29 @@ def test_needs_images():
     d = NeuralDriver(FakePolicy([0.0, 0.0, 0.0], None))
     with pytest.raises(ValueError, match="images"):
         d.act(replace(OBS, image=None))
+
+
+def test_a_lookahead_pb_gets_the_road_ahead_of_the_car():
+    from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
+    from ndst_app.sim.track import load_track
+
+    cfg = LookaheadConfig()
+    policy = FakePolicy([0.0, 0.3, 0.0], [0.0, 0.3, 0.0], lookahead_size=cfg.size)
+    with pytest.raises(ValueError, match="look-ahead"):
+        NeuralDriver(policy)  # the PB's card gave no config
+    with pytest.raises(ValueError, match="look-ahead"):
+        NeuralDriver(policy, lookahead=LookaheadConfig(horizon_m=200.0))  # 4 bins, not 8
+    d = NeuralDriver(policy, lookahead=cfg)
+    with pytest.raises(ValueError, match="needs the track"):
+        d.act(OBS)
+    track = load_track("ndst-train")
+    d.track = track
+    obs = replace(OBS, station_m=2100.0)  # the arc at 2364 m is 264 m ahead
+    d.act(obs)
+    got = policy.seen_lookahead[-1]
+    np.testing.assert_array_equal(got, curvature_lookahead(track, 2100.0, cfg)[0])
+    assert got[:5].max() == 0.0 and got[6:].min() > 0.0
+    # The paper's PB gets no look-ahead, whatever the driver was given.
+    plain = FakePolicy([0.0, 0.3, 0.0], [0.0, 0.3, 0.0])
+    NeuralDriver(plain, lookahead=cfg, track=track).act(obs)
+    assert plain.seen_lookahead == [None]

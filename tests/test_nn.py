@@ -412,6 +412,69 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path):
     assert bdm_raw.shape == (3,) and pb_raw is not None and pb_raw.shape == (3,)
 
 
+def test_a_lookahead_pb_trains_saves_and_needs_its_input(tmp_path):
+    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
+    feats, bdm_actions, speeds, targets, raw, groups, _ = _pb_dataset(bdm)
+    rng = np.random.default_rng(3)
+    ahead = rng.uniform(0.0, 1.0, (len(speeds), 8)).astype(np.float32)
+    # The label's throttle depends on the road ahead only: the fifth input has to carry it.
+    raw = raw.copy()
+    raw[:, 1] = 0.4 - 0.3 * ahead[:, 5]
+    cfg = TrainConfig(epochs=20, patience_epochs=20, lr=1e-3, num_threads=1, resumable=False)
+    sha = "a" * 64
+    result = train_pb(
+        feats,
+        bdm_actions,
+        speeds,
+        targets,
+        raw,
+        groups,
+        cfg,
+        tmp_path / "pb",
+        SCALE,
+        sha,
+        lookahead=ahead,
+    )
+    pb, card = load_pb(tmp_path / "pb")
+    assert card["lookahead_size"] == 8 and pb.lookahead_size == 8
+    scaled = SCALE.scale(raw)
+    assert result["best_val_loss"] < 0.3 * float(np.mean((scaled - scaled.mean(axis=0)) ** 2))
+    a = torch.from_numpy(bdm_actions[:4])
+    r = torch.from_numpy(feats[:4].astype(np.float32))
+    s = torch.from_numpy(speeds[:4])
+    with torch.inference_mode():
+        out = pb(a, r, s, 20 - s, torch.from_numpy(ahead[:4]))
+        assert out.shape == (4, 3)
+        with pytest.raises(ValueError, match="look-ahead"):
+            pb(a, r, s, 20 - s)
+    policy = NDST(bdm, pb, SCALE)
+    assert policy.lookahead_size == 8
+    _, pb_raw = policy.predict_frame(_frames(1)[0], 12.0, 20.0, ahead[0])
+    assert pb_raw.shape == (3,)
+    # A paper PB's card (no lookahead_size) still loads as one.
+    plain = tmp_path / "plain"
+    save_model(plain, PB(bdm.road_features_size), {"action_scale": SCALE, "parent_bdm_sha256": sha})
+    card_path = plain / "card.json"
+    card = json.loads(card_path.read_text())
+    del card["lookahead_size"]
+    card_path.write_text(json.dumps(card))
+    assert load_pb(plain)[0].lookahead_size == 0
+    with pytest.raises(ValueError, match="lookahead"):
+        train_pb(
+            feats,
+            bdm_actions,
+            speeds,
+            targets,
+            raw,
+            groups,
+            cfg,
+            tmp_path / "x",
+            SCALE,
+            sha,
+            lookahead=ahead[:-1],
+        )
+
+
 def test_bad_model_folders_raise_model_error_naming_the_file(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT))
     good = tmp_path / "bdm"

@@ -2,16 +2,23 @@
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 from ndst_app.cli import main
-from ndst_app.data.session import TELEMETRY_COLUMNS, Session, SessionWriter, update_meta
+from ndst_app.data.session import (
+    TELEMETRY_COLUMNS,
+    Session,
+    SessionError,
+    SessionWriter,
+    update_meta,
+)
 from ndst_app.nn.bdm import BDM
-from ndst_app.nn.checkpoint import file_sha256, load_pb, save_model
-from ndst_app.nn.preprocess import ActionScale
+from ndst_app.nn.checkpoint import file_sha256, load_bdm, load_pb, save_model
+from ndst_app.nn.preprocess import ActionScale, InputConfig
 from ndst_app.personalize import PersonalizeConfig, personalize, training_sessions
 
 
@@ -218,3 +225,50 @@ def test_the_longitudinal_scale_option_is_stored_and_undone_when_driving(world_d
     assert raw[1] == pytest.approx(float(scaled[0, 1]) / 4.0, rel=1e-4, abs=1e-6)
     with pytest.raises(ValueError, match="longitudinal_scale"):
         PersonalizeConfig(longitudinal_scale=0.0)
+
+
+def test_the_lookahead_option_is_computed_stored_and_driven(world_dirs, tmp_path, capsys):
+    from ndst_app.nn.dataset import load_drive_arrays
+    from ndst_app.personalize import lookahead_inputs
+    from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
+    from ndst_app.sim.track import load_track
+
+    models, sessions = world_dirs
+    result = personalize(
+        "alice", sessions, models, PersonalizeConfig(epochs=1, lookahead=True), log=lambda m: None
+    )
+    pb, card = load_pb(result["model_dir"])
+    assert pb.lookahead_size == 8
+    assert card["lookahead"] == LookaheadConfig().to_dict()
+    assert card["personalize_config"]["lookahead"] is True
+    # Training rows get the road ahead of their own recorded station.
+    chosen, _ = training_sessions(sessions, "alice")
+    input_cfg = InputConfig.from_dict(load_bdm(models / "baseline")[1]["input_config"])
+    arrays = load_drive_arrays([c.path for c in chosen], input_cfg, threads=1)
+    ahead = lookahead_inputs(chosen, arrays.session_rows, arrays.stations_m, LookaheadConfig())
+    track = load_track("circuit-train")
+    np.testing.assert_array_equal(
+        ahead[:5], curvature_lookahead(track, arrays.stations_m[:5], LookaheadConfig())
+    )
+    # The CLI drives it, the track giving the road ahead.
+    model_id = Path(result["model_dir"]).name
+    code = main(
+        [
+            "drive",
+            "--track",
+            "circuit-test",
+            "--policy",
+            f"personal:alice/{model_id}",
+            "--duration",
+            "1",
+            "--models-dir",
+            str(models),
+            "--out",
+            str(tmp_path / "drive"),
+        ]
+    )
+    assert code == 0
+    # A session on a track that does not load cannot give the look-ahead: a clear error.
+    lost = SimpleNamespace(meta=SimpleNamespace(track="no-such-track", session_id="x"))
+    with pytest.raises(SessionError, match="look-ahead"):
+        lookahead_inputs([lost], [3], np.zeros(3), LookaheadConfig())

@@ -109,14 +109,21 @@ def load_policy(
     import torch
 
     from ndst_app.drivers.neural import NeuralDriver
-    from ndst_app.policies import load_ndst
+    from ndst_app.policies import load_ndst, lookahead_of
 
     torch.set_num_threads(1)
     spec = parse_policy(key)
     if spec.kind == "scripted":
         raise ValueError("the app's autopilot drives neural policies only")
     policy, cards = load_ndst(models_dir, spec)
-    driver = NeuralDriver(policy, vehicle, dt_s, pb_enabled=spec.kind == "personal" and pb_on)
+    # The track is set by the loop before each drive (a look-ahead PB reads it).
+    driver = NeuralDriver(
+        policy,
+        vehicle,
+        dt_s,
+        pb_enabled=spec.kind == "personal" and pb_on,
+        lookahead=lookahead_of(cards),
+    )
     describe = {
         "kind": spec.kind,
         "bdm_dir": cards["bdm_dir"],

@@ -237,6 +237,7 @@ class SimLoop:
             self._take_over()
         extra = None
         if autopiloting and not self.takeover:
+            self.autopilot.driver.track = self.track  # a look-ahead PB reads the road ahead
             u = self.autopilot.driver.act(self._seen(0))
             extra = self.autopilot.driver.last
             writing = True
@@ -270,6 +271,7 @@ class SimLoop:
                 controls.append(BRAKE)
                 continue
             driver = ab.policy(i).driver
+            driver.track = self.track
             obs = self._seen(i)
             u = driver.act(obs)
             ab.logs[i].add(obs, u, float(driver.last.get("guard", 0.0)))

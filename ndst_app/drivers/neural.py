@@ -26,6 +26,8 @@ import numpy as np
 
 from ndst_app.config import VehicleConfig
 from ndst_app.nn.pb import NDST
+from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
+from ndst_app.sim.track import Track
 from ndst_app.types import Control, Observation
 
 
@@ -71,7 +73,12 @@ class GuardConfig:
 
 
 class NeuralDriver:
-    """Drives from the camera. `pb_enabled` may be flipped at any step."""
+    """Drives from the camera. `pb_enabled` may be flipped at any step.
+
+    A PB trained with the look-ahead option also reads the road's curvature ahead of the
+    car: `lookahead` is its config (from the PB's card) and `track` the road being driven
+    (an attribute, so the app can change it between drives).
+    """
 
     def __init__(
         self,
@@ -81,8 +88,16 @@ class NeuralDriver:
         pb_enabled: bool = True,
         guard: GuardConfig | None = None,
         post: PostProcess | None = None,
+        lookahead: LookaheadConfig | None = None,
+        track: Track | None = None,
     ) -> None:
+        need = policy.lookahead_size
+        if need and (lookahead is None or lookahead.size != need):
+            have = "none" if lookahead is None else f"{lookahead.size} values"
+            raise ValueError(f"this PB reads {need} look-ahead values, its config gives {have}")
         self.policy = policy
+        self.lookahead = lookahead if need else None
+        self.track = track
         self.vehicle = vehicle or VehicleConfig()
         self.dt_s = dt_s
         self.guard = guard or GuardConfig()
@@ -126,7 +141,12 @@ class NeuralDriver:
     def act(self, obs: Observation) -> Control:
         if obs.image is None:
             raise ValueError("the neural driver needs camera images (world rendering is off)")
-        bdm, pb = self.policy.predict_frame(obs.image, obs.speed_mps, obs.target_speed_mps)
+        ahead = None
+        if self.lookahead is not None:
+            if self.track is None:
+                raise ValueError("this PB reads the road ahead: the driver needs the track")
+            ahead = curvature_lookahead(self.track, obs.station_m, self.lookahead)[0]
+        bdm, pb = self.policy.predict_frame(obs.image, obs.speed_mps, obs.target_speed_mps, ahead)
         step = self.guard.pb_switch_per_s * self.dt_s
         goal = 1.0 if self.pb_enabled else 0.0
         self.pb_weight += min(step, max(-step, goal - self.pb_weight))

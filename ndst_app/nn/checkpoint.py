@@ -122,6 +122,8 @@ def save_model(directory: str | os.PathLike[str], model: nn.Module, card: dict[s
     full["format_version"] = CARD_FORMAT_VERSION
     full["architecture"] = arch
     full["road_features_size"] = model.road_features_size
+    if isinstance(model, PB):
+        full["lookahead_size"] = model.lookahead_size
     if isinstance(model, BDM):
         full["input_config"] = model.input_cfg.to_dict()
     else:
@@ -243,6 +245,7 @@ def load_pb(
             f"{directory / CARD_NAME}: this PB was trained on BDM {card['parent_bdm_sha256'][:12]}"
             f", not on the loaded BDM {bdm_sha256[:12]}"
         )
-    model = PB(card["road_features_size"])
+    # Cards written before the look-ahead option have no lookahead_size: the paper's PB.
+    model = PB(card["road_features_size"], lookahead_size=int(card.get("lookahead_size", 0)))
     _load_weights(directory, card, model)
     return model, card

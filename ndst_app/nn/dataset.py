@@ -28,7 +28,9 @@ class DriveArrays:
     target_speeds_mps: np.ndarray  # (N,) float32
     actions: np.ndarray  # (N, 3) float32 raw steering, throttle, brake labels
     groups: np.ndarray  # (N,) int64 chunk ids: validation takes whole chunks of driving
+    stations_m: np.ndarray  # (N,) float64 station along the session's track
     sessions: list[str]  # the sessions used, in order
+    session_rows: list[int]  # rows taken from each session, in order (they sum to N)
     left_out: dict[str, int]  # per session, rows left out (excluded or without an image)
 
     def __len__(self) -> int:
@@ -87,6 +89,8 @@ def load_drive_arrays(
         target_speeds_mps=col("target_speed_mps").astype(np.float32),
         actions=np.stack([col("steering"), col("throttle"), col("brake")], 1).astype(np.float32),
         groups=np.concatenate(chunk),
+        stations_m=col("station_m").astype(np.float64),
         sessions=[str(s.path) for s in sessions],
+        session_rows=[len(r) for r in rows],
         left_out={str(s.path): len(s) - len(r) for s, r in zip(sessions, rows, strict=True)},
     )

@@ -531,6 +531,7 @@ def train_pb(
     card_extra: dict[str, Any] | None = None,
     resume: bool = False,
     head_refit: bool = True,
+    lookahead: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Train a PB on one driver's data and save the best to out_dir.
 
@@ -540,6 +541,7 @@ def train_pb(
     speed, and target speed - speed. actions_raw: the driver's (N, 3) actions, the targets.
     groups: chunk id per sample; validation takes whole chunks (`chunk_split`).
     head_refit: then refit the output layer with dropout off (`refit_pb_head`).
+    lookahead: optional (N, K) fifth input (`sim.lookahead`, an option, not the paper's).
     """
     n = len(features)
     if features.ndim != 2:
@@ -553,6 +555,13 @@ def train_pb(
     _check_len("target_speeds_mps", speed_err, n)
     _check_len("actions_raw", raw, n, (3,))
     _check_len("groups", np.asarray(groups), n)
+    ahead = None
+    if lookahead is not None:
+        ahead = np.asarray(lookahead, dtype=np.float32)
+        if ahead.ndim != 2 or ahead.shape[1] < 1:
+            raise ValueError(f"train_pb: lookahead must be (N, K) with K >= 1, got {ahead.shape}")
+        _check_len("lookahead", ahead, n, ahead.shape[1:])
+    ahead_size = 0 if ahead is None else ahead.shape[1]
     targets = np.asarray(scale.scale(raw), dtype=np.float32)
     train_idx, val_idx = chunk_split(groups, cfg.val_fraction, cfg.seed)
     size = features.shape[1]
@@ -565,6 +574,8 @@ def train_pb(
             torch.from_numpy(speeds[idx]),
             torch.from_numpy(speed_err[idx]),
         )
+        if ahead is not None:
+            inputs += (torch.from_numpy(ahead[idx]),)
         return inputs, torch.from_numpy(targets[idx])
 
     data = {
@@ -578,7 +589,7 @@ def train_pb(
     extra = {"parent_bdm_sha256": bdm_sha256, **(card_extra or {})}
     task = _Task(
         kind="PB",
-        model=_seeded_model(cfg.seed, lambda: PB(size)),
+        model=_seeded_model(cfg.seed, lambda: PB(size, lookahead_size=ahead_size)),
         batch=batch,
         card=_card(scale, cfg, data, extra),
         fingerprint={
@@ -587,6 +598,7 @@ def train_pb(
             "n_val": len(val_idx),
             "seed": cfg.seed,
             "road_features_size": size,
+            "lookahead_size": ahead_size,
             "bdm_sha256": bdm_sha256,
             "action_scale": scale.to_dict(),
         },
