@@ -58,6 +58,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         seed=args.seed,
         longitudinal_scale=args.longitudinal_scale,
+        lookahead=args.lookahead,
     )
     results = reproduce(cfg, _stderr, _command())
     print(results["paths"]["report"])
@@ -150,6 +151,11 @@ def add_parsers(sub: Any, dirs: Callable[[argparse.ArgumentParser], None]) -> No
         metavar="K",
         help="PB option: throttle and brake weighed K times more in its loss (1 = the "
         "authors' scaling; `personalize --longitudinal-scale`)",
+    )
+    p.add_argument(
+        "--lookahead",
+        action="store_true",
+        help="PB option: the road's curvature ahead as a fifth input (`personalize --lookahead`)",
     )
     dirs(p)
     p.set_defaults(func=cmd_reproduce)

@@ -238,6 +238,29 @@ def test_personalize_job_trains_and_lists_the_model(make_app):
     assert key.split("/")[-1] in app.loop.h.models.content
 
 
+def test_a_lookahead_pb_is_trained_and_driven_by_the_app(make_app):
+    app = make_app(driver="carol", autopilot_off_road_s=1e9)
+    tab = Tab(app)
+    settle(app)
+    before = set(app.loop.driver_data.models)
+    app.commands.put(st.StartPersonalize(CID, 1, lookahead=True))
+    wait_for(app, lambda: app.loop.training.job is not None and app.loop.training.job.reported)
+    assert app.loop.training.job.state.error is None, app.loop.training.job.state.error
+    settle(app)
+    (key,) = set(app.loop.driver_data.models) - before
+    card = json.loads((app.loop.training.job.out_dir / "card.json").read_text())
+    assert card["lookahead_size"] == 8 and card["personalize_config"]["lookahead"] is True
+    # The autopilot gives it the road ahead of the car on the app's track.
+    app.commands.put(st.StartAutopilot(CID, key, True, False))
+    wait_for(app, lambda: app.loop.mode is Mode.AUTOPILOT)
+    drive(app, tab, 10)
+    assert app.loop.autopilot.driver.track is app.loop.track
+    assert app.loop.errors == 0
+    app.commands.put(st.StopDrive(CID))
+    drive(app, tab, 1)
+    assert app.loop.mode is Mode.MANUAL
+
+
 def test_personalize_can_be_cancelled(make_app):
     app = make_app(driver="carol", budget=TrainBudget(epochs=200, patience_epochs=200, chunk_s=1.0))
     settle(app)

@@ -60,6 +60,7 @@ def _worker(
             chunk_s=budget.chunk_s,
             seed=budget.seed,
             threads=1,
+            lookahead=budget.lookahead,
         )
         result = personalize(
             driver,

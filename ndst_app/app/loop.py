@@ -348,8 +348,8 @@ class SimLoop:
                     self.autopilot.driver.set_pb(on)
             case st.StartAB():
                 self._start_ab(cmd)
-            case st.StartPersonalize(epochs=epochs):
-                self._start_personalize(cmd.client_id, epochs)
+            case st.StartPersonalize(epochs=epochs, lookahead=lookahead):
+                self._start_personalize(cmd.client_id, epochs, lookahead)
             case st.CancelPersonalize():
                 self.training.cancel()
             case st.ChaseChanged(on=on):
@@ -716,7 +716,9 @@ class SimLoop:
         self.views.buttons()
 
     # -- personalize --------------------------------------------------------------------
-    def _start_personalize(self, client_id: int | None, epochs: int) -> None:
+    def _start_personalize(
+        self, client_id: int | None, epochs: int, lookahead: bool = False
+    ) -> None:
         if self.training.busy:
             self.panels.notify(client_id, "Already training", "Wait for it, or cancel it.")
             return
@@ -730,7 +732,7 @@ class SimLoop:
             return
         if self.recorder.source == "human":
             self._stop_recording()  # the take being recorded is part of the data
-        self.training.start(driver, epochs)
+        self.training.start(driver, epochs, lookahead)
         self.views.buttons()
 
     # -- figures ------------------------------------------------------------------------

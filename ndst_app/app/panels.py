@@ -61,6 +61,7 @@ class Handles:
     clean_status: Any
     coverage: Any
     epochs: Any
+    lookahead: Any
     personalize: Any
     cancel: Any
     progress: Any
@@ -173,6 +174,12 @@ class Panels:
             coverage = gui.add_html("")
         with tabs.add_tab("Personalize", viser.Icon.USER):
             epochs = gui.add_number("Epochs", cfg.budget.epochs, min=1, max=200, step=1)
+            lookahead = gui.add_checkbox(
+                "Road look-ahead",
+                cfg.budget.lookahead,
+                hint="option, not the paper's: the PB also reads the road's curvature 400 m "
+                "ahead from the track map (steadier for gentle styles, see the README)",
+            )
             personalize = gui.add_button("Personalize", color="green", icon=viser.Icon.SPARKLES)
             cancel = gui.add_button("Cancel training", icon=viser.Icon.X, disabled=True)
             progress = gui.add_progress_bar(0.0, animated=False)
@@ -232,7 +239,7 @@ class Panels:
             hud, camera, driver, track, zones, set_speed, input_source, record, stop_recording,
             discard, reset_car, back_on_road, drive_status, sessions, rerun, rerun_status,
             clean_session, clean_from, clean_to, exclude_range, exclude_session, include_all,
-            clean_status, coverage, epochs,
+            clean_status, coverage, epochs, lookahead,
             personalize, cancel, progress, job_status, loss_plot, models, model, pb_on,
             record_auto, start_auto, stop_auto, hand_back, auto_status, ab_model, ab_distance,
             ab_start_speed, start_ab, stop_ab, ab_result, stats, plots,
@@ -288,7 +295,11 @@ class Panels:
         h.reset_car.on_click(action(lambda e: st.ResetCar(e.client_id)))
         h.back_on_road.on_click(action(lambda e: st.BackOnRoad(e.client_id)))
         h.personalize.on_click(
-            action(lambda e: st.StartPersonalize(e.client_id, int(h.epochs.value)))
+            action(
+                lambda e: st.StartPersonalize(
+                    e.client_id, int(h.epochs.value), bool(h.lookahead.value)
+                )
+            )
         )
         h.cancel.on_click(action(lambda e: st.CancelPersonalize(e.client_id)))
         h.start_auto.on_click(

@@ -105,6 +105,7 @@ class SetPB(Command):
 @dataclass(frozen=True)
 class StartPersonalize(Command):
     epochs: int = 15
+    lookahead: bool = False  # the PB option (personalize --lookahead)
 
 
 @dataclass(frozen=True)

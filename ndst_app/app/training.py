@@ -71,8 +71,10 @@ class Training:
     def busy(self) -> bool:
         return self.job is not None and not self.job.state.finished
 
-    def start(self, driver: str, epochs: int) -> None:
-        budget = dataclasses.replace(self.cfg.budget, epochs=max(1, int(epochs)))
+    def start(self, driver: str, epochs: int, lookahead: bool = False) -> None:
+        budget = dataclasses.replace(
+            self.cfg.budget, epochs=max(1, int(epochs)), lookahead=bool(lookahead)
+        )
         self._reaped = False
         self.job = PersonalizeJob(driver, self.cfg.sessions_dir, self.cfg.models_dir, budget)
         self.job.start()

@@ -105,6 +105,7 @@ class ExperimentConfig:
     seed: int = 0  # PB training seed
     threads: int = 2  # torch threads for PB training
     longitudinal_scale: float = 1.0  # PersonalizeConfig option (1 = the authors' scaling)
+    lookahead: bool = False  # PersonalizeConfig option: the road-ahead fifth PB input
 
 
 def _rel(path: Path | str, root: Path) -> str:
@@ -281,6 +282,7 @@ class Experiment:
             threads=self.cfg.threads,
             seed=self.cfg.seed,
             longitudinal_scale=self.cfg.longitudinal_scale,
+            lookahead=self.cfg.lookahead,
         )
         slots = {"PB1": STYLE_A, "PB2": self.cfg.driver or STYLE_B}
         out: dict[str, dict[str, Any]] = {}

@@ -322,6 +322,11 @@ def _setup(
         else f"PB loss: option --longitudinal-scale {k:g} (throttle and brake weighed {k:g} "
         "times more than in the authors' scaling; steering x10)."
     )
+    if cfg.lookahead:
+        lines.append(
+            "PB inputs: the paper's four and, as an option, the road's curvature 400 m ahead "
+            "from the track map (--lookahead)."
+        )
     tests = tests_of(b)
     nt, st = tests[NDST_TEST], tests[STRAIGHT]
     lines.append(
