@@ -38,6 +38,18 @@ def bench_physics(n: int = 20000) -> dict[str, float]:
     return {"physics_step_us": _time_us(one, n)}
 
 
+def bench_lookahead(track_name: str, n: int = 2000) -> dict[str, float]:
+    """The look-ahead PB option's extra work per control step (its input from the map)."""
+    from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
+    from ndst_app.sim.track import load_track
+
+    track, cfg = load_track(track_name), LookaheadConfig()
+    station = iter(range(10**9))
+    return {
+        "lookahead_input_us": _time_us(lambda: curvature_lookahead(track, next(station), cfg), n)
+    }
+
+
 def bench_recording(track_name: str, seconds: float) -> dict[str, float]:
     """The `record` loop: physics, 320x160 render, scripted driver, JPEG + CSV writes."""
     from ndst_app.data.session import SessionWriter
@@ -109,6 +121,7 @@ def run_bench(track_name: str = "circuit-train", quick: bool = False) -> dict[st
     """All figures, one process, one thread for torch (like the app's driving loop)."""
     results: dict[str, float | str] = {"track": track_name}
     results |= bench_physics(5000 if quick else 20000)
+    results |= bench_lookahead(track_name, 500 if quick else 2000)
     from ndst_app.sim.render import bench_render
 
     results |= {f"render_{k}": v for k, v in bench_render(track_name).items()}
