@@ -143,6 +143,13 @@ def personalize(
             f"driver '{driver}' has no usable session in {sessions_dir} "
             "(record one first; telemetry-only, incomplete and excluded sessions do not count)"
         )
+    if cfg.lookahead:
+        # Checked before the minute of feature caching, which would otherwise be lost.
+        lost = [s.meta.session_id for s in sessions if load_session_track(s) is None]
+        if lost:
+            raise SessionError(
+                f"--lookahead needs each session's track, and these do not load: {', '.join(lost)}"
+            )
     coverage = coverage_of_sessions(sessions)
     log(coverage.table())
     if not coverage.ok():
