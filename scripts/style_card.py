@@ -2,9 +2,11 @@
 
 Each results.json is one run (a PB per style on this BDM, both driven on ndst-test and
 straight-10km); the card keeps the two headline metrics per drive with the relative error
-against the source driver, under `metrics.style_transfer.<label>`.
+against the source driver, under `metrics.style_transfer.<label>`. Labels already in the card
+and not given here are kept (their runs/ folders need not exist any more); `--replace` drops them.
 
-Usage: python scripts/style_card.py LABEL=runs/style-eval/results.json [...] [--models-dir models]
+Usage: python scripts/style_card.py LABEL=runs/style-eval/results.json [...] [--replace]
+       [--models-dir models]
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("runs", nargs="+", metavar="LABEL=RESULTS")
     ap.add_argument("--models-dir", type=Path, default=Path("models"))
+    ap.add_argument("--replace", action="store_true", help="drop the labels not given here")
     args = ap.parse_args()
     runs = {}
     for item in args.runs:
@@ -61,7 +64,9 @@ def main() -> None:
         runs[label] = summarize(json.loads(Path(path).read_text())["table"])
     card_path = args.models_dir / "baseline" / "card.json"
     card = json.loads(card_path.read_text())
-    card.setdefault("metrics", {})["style_transfer"] = runs
+    metrics = card.setdefault("metrics", {})
+    kept = {} if args.replace else metrics.get("style_transfer", {})
+    metrics["style_transfer"] = {**kept, **runs}
     card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
     (args.models_dir / "baseline" / "MODEL_CARD.md").write_text(ev.card_markdown(card))
 
