@@ -226,12 +226,11 @@ def test_train_pb_learns_and_leaves_the_bdm_unchanged(tmp_path):
     bdm_dir = tmp_path / "bdm"
     save_model(bdm_dir, bdm, {"action_scale": SCALE})
     before = {k: v.clone() for k, v in bdm.state_dict().items()}
-    feats, bdm_actions, speeds, targets, raw, groups, _ = _pb_dataset(bdm)
+    data = _pb_dataset(bdm)
+    feats, bdm_actions, speeds, targets, raw, groups, _ = data
     cfg = TrainConfig(epochs=20, patience_epochs=20, lr=1e-3, num_threads=1, resumable=False)
     sha = file_sha256(bdm_dir / "model.pt")
-    result = train_pb(
-        feats, bdm_actions, speeds, targets, raw, groups, cfg, tmp_path / "pb", SCALE, sha
-    )
+    result = train_pb(*data[:6], cfg, tmp_path / "pb", SCALE, sha)
     scaled = SCALE.scale(raw)
     baseline = float(np.mean((scaled - scaled.mean(axis=0)) ** 2))  # predict-the-mean loss
     assert result["best_val_loss"] < 0.3 * baseline
@@ -251,22 +250,11 @@ def test_train_pb_learns_and_leaves_the_bdm_unchanged(tmp_path):
 
 def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
-    feats, bdm_actions, speeds, targets, raw, groups, _ = _pb_dataset(bdm)
+    data = _pb_dataset(bdm)
+    feats, bdm_actions, speeds, targets, raw, groups, _ = data
     cfg = TrainConfig(epochs=3, patience_epochs=3, lr=1e-3, num_threads=1, resumable=False)
     out = tmp_path / "pb"
-    result = train_pb(
-        feats,
-        bdm_actions,
-        speeds,
-        targets,
-        raw,
-        groups,
-        cfg,
-        out,
-        SCALE,
-        "0" * 64,
-        head_refit=False,
-    )
+    result = train_pb(*data[:6], cfg, out, SCALE, "0" * 64, head_refit=False)
     assert "head_refit" not in result and "head_refit" not in load_pb(out)[1]
     scaled = SCALE.scale(raw).astype(np.float32)
 
@@ -414,7 +402,8 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path):
 
 def test_a_lookahead_pb_trains_saves_and_needs_its_input(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
-    feats, bdm_actions, speeds, targets, raw, groups, _ = _pb_dataset(bdm)
+    data = _pb_dataset(bdm)
+    feats, bdm_actions, speeds, targets, raw, groups, _ = data
     rng = np.random.default_rng(3)
     ahead = rng.uniform(0.0, 1.0, (len(speeds), 8)).astype(np.float32)
     # The label's throttle depends on the road ahead only: the fifth input has to carry it.
@@ -422,19 +411,7 @@ def test_a_lookahead_pb_trains_saves_and_needs_its_input(tmp_path):
     raw[:, 1] = 0.4 - 0.3 * ahead[:, 5]
     cfg = TrainConfig(epochs=20, patience_epochs=20, lr=1e-3, num_threads=1, resumable=False)
     sha = "a" * 64
-    result = train_pb(
-        feats,
-        bdm_actions,
-        speeds,
-        targets,
-        raw,
-        groups,
-        cfg,
-        tmp_path / "pb",
-        SCALE,
-        sha,
-        lookahead=ahead,
-    )
+    result = train_pb(*data[:4], raw, groups, cfg, tmp_path / "pb", SCALE, sha, lookahead=ahead)
     pb, card = load_pb(tmp_path / "pb")
     assert card["lookahead_size"] == 8 and pb.lookahead_size == 8
     scaled = SCALE.scale(raw)
@@ -460,19 +437,7 @@ def test_a_lookahead_pb_trains_saves_and_needs_its_input(tmp_path):
     card_path.write_text(json.dumps(card))
     assert load_pb(plain)[0].lookahead_size == 0
     with pytest.raises(ValueError, match="lookahead"):
-        train_pb(
-            feats,
-            bdm_actions,
-            speeds,
-            targets,
-            raw,
-            groups,
-            cfg,
-            tmp_path / "x",
-            SCALE,
-            sha,
-            lookahead=ahead[:-1],
-        )
+        train_pb(*data[:6], cfg, tmp_path / "x", SCALE, sha, lookahead=ahead[:-1])
 
 
 def test_bad_model_folders_raise_model_error_naming_the_file(tmp_path):
