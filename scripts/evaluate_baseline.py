@@ -21,6 +21,7 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
+from ndst_app.analysis.metrics import relative_difference
 from ndst_app.cli import main as cli
 
 
@@ -130,6 +131,7 @@ def card_markdown(card: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+DEFAULT_LABEL = "Default: the authors' scaling, output layer refit (seeds 0, 1, 2)"
 STYLE_HEADLINES = (
     ("straight", "dist_to_target_from_standstill_m"),
     ("ndst_test", "curve_exit_dist_to_target_m"),
@@ -143,11 +145,14 @@ def style_markdown(runs: dict) -> list[str]:
         "PBs trained on 42,000 samples each of scripted style-a and style-b (7 x 300 s on the "
         "training tracks, `scripts/record_styles.py`), driven on straight-10km from standstill "
         "at a 30 m/s target (distance to 95 % of it) and on the first 6 km of ndst-test at "
-        "20 m/s (median distance from a curve exit back to the target). Relative error "
-        "against the source driver in brackets; null = never reached.",
+        "20 m/s (median distance from a curve exit back to the target). The difference "
+        "from the source driver in brackets (+ = longer); null = never reached.",
         "",
     ]
-    for label, summary in runs.items():
+    # The default first, then the options, then the superseded runs.
+    labels = sorted(runs, key=lambda label: (label.startswith("Before"), label != DEFAULT_LABEL))
+    for label in labels:
+        summary = runs[label]
         lines += [
             f"**{label}**",
             "",
@@ -155,14 +160,21 @@ def style_markdown(runs: dict) -> list[str]:
             "| --- | --- | --- | --- |",
         ]
         names = list(dict.fromkeys(k.split("/")[1] for k in summary))
-        order = [n for s in "AB" for n in names if n.startswith(f"{s} ") or f"PB-{s}" in n]
+        # Per style (the last letter of `A (source)`'s or `BDM+PB-A seed 1`'s first word): the
+        # source, then its PBs, the first seed first.
+        order = sorted(
+            (n for n in names if n != "BDM"),
+            key=lambda n: (n.split(" ")[0][-1], n.startswith("BDM"), " seed " in n, n),
+        )
         for name in order + ["BDM"]:
             cells, off = [], 0
             for run, key in STYLE_HEADLINES:
                 c = summary[f"{run}/{name}/{key}"]
                 v = "null" if c["value"] is None else f"{c['value']:.0f}"
-                if c.get("rel_error") is not None:
-                    v += f" ({c['rel_error']:+.0%})"
+                if name.startswith("BDM+PB-"):
+                    source = summary[f"{run}/{name.split(' ')[0][-1]} (source)/{key}"]["value"]
+                    diff = relative_difference(c["value"], source)
+                    v += "" if diff is None else f" ({diff:+.0%})"
                 cells.append(v)
                 off += c["off_road_events"] or 0
             lines.append(f"| {name} | {cells[0]} | {cells[1]} | {off} |")

@@ -23,7 +23,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from ndst_app.analysis.metrics import relative_error
+from ndst_app.analysis.metrics import relative_difference, relative_error
 from ndst_app.personalize import PersonalizeConfig, personalize
 
 FIXED_POLICIES = {
@@ -166,7 +166,7 @@ def main() -> None:
             cells = []
             for k in keys:
                 v = m.get(k)
-                err = relative_error(v, results[(source, run)].get(k)) if source else None
+                err = relative_difference(v, results[(source, run)].get(k)) if source else None
                 text = "null" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v)
                 cells.append(text + (f" ({err:+.0%})" if err is not None else ""))
             print(f"{name:<12}" + "".join(f"{c:>28}" for c in cells))

@@ -14,6 +14,7 @@ from ndst_app.analysis import (
     convex_hull,
     drive_metrics,
     gg_area,
+    relative_difference,
     relative_error,
     session_metrics,
     style_fidelity,
@@ -370,6 +371,13 @@ def test_relative_error():
     assert relative_error(100.0, None) is None
     assert relative_error(5.0, 0.0) is None
     assert relative_error(float("nan"), 1.0) is None
+
+
+def test_relative_difference_keeps_the_sign():
+    # A PB that needs 1,947 m where its source needs 2,165 m is 10 % short, not 10 % long.
+    assert relative_difference(1947.0, 2165.0) == pytest.approx(-0.1007, abs=1e-4)
+    assert relative_difference(-1.2, -1.0) == pytest.approx(-0.2)
+    assert relative_difference(None, 1.0) is None and relative_difference(1.0, 0.0) is None
 
 
 def test_style_fidelity():

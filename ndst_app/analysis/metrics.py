@@ -43,6 +43,7 @@ __all__ = [
     "drive_metrics",
     "gg_area",
     "load_session_track",
+    "relative_difference",
     "relative_error",
     "session_metrics",
     "style_fidelity",
@@ -523,12 +524,18 @@ def _number(x: object) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def relative_error(value: float | None, reference: float | None) -> float | None:
-    """|value - reference| / |reference|; None if either is missing or the reference is 0."""
+def relative_difference(value: float | None, reference: float | None) -> float | None:
+    """(value - reference) / |reference| with its sign; None if either is missing or ref is 0."""
     v, r = _number(value), _number(reference)
     if v is None or r is None or r == 0:
         return None
-    return abs(v - r) / abs(r)
+    return (v - r) / abs(r)
+
+
+def relative_error(value: float | None, reference: float | None) -> float | None:
+    """|value - reference| / |reference|; None if either is missing or the reference is 0."""
+    d = relative_difference(value, reference)
+    return None if d is None else abs(d)
 
 
 def style_fidelity(
