@@ -164,7 +164,10 @@ def test_log_to_rerun_and_clean_a_session(env):
     page.get_by_text("Clean a session").click()
     newest = app.loop.driver_data.rows[0]
     assert h.clean_session.value == newest["id"]
-    page.get_by_role("button", name="Exclude the range").click()  # 0-10 s: the whole take
+    # The take's t_s is the app's clock (it starts when the app does, not at Record), so the
+    # range is set to cover any take.
+    h.clean_to.value = 100_000.0
+    page.get_by_role("button", name="Exclude the range").click()
     page.get_by_text("rows left out of training").first.wait_for()
     wait_until(lambda: "excluded |" in h.sessions.content, what="the list to show it")
     page.get_by_role("button", name="Use all of it again").click()
