@@ -15,7 +15,7 @@ from ndst_app.nn.checkpoint import (
     read_card,
     save_model,
 )
-from ndst_app.nn.pb import NDST, PB
+from ndst_app.nn.pb import NDST, PB, PBEnsemble
 from ndst_app.nn.preprocess import ActionScale, InputConfig, crop_resize, to_tensor
 from ndst_app.nn.train import (
     Progress,
@@ -26,6 +26,7 @@ from ndst_app.nn.train import (
     refit_pb_head,
     train_bdm,
     train_pb,
+    train_pb_ensemble,
 )
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "CARD_NAME",
     "NDST",
     "PB",
+    "PBEnsemble",
     "WEIGHTS_NAME",
     "ActionScale",
     "InputConfig",
@@ -52,4 +54,5 @@ __all__ = [
     "to_tensor",
     "train_bdm",
     "train_pb",
+    "train_pb_ensemble",
 ]

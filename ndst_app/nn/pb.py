@@ -77,6 +77,37 @@ class PB(nn.Module):
         return F.relu(self.fc2(z))
 
 
+class PBEnsemble(nn.Module):
+    """Several PBs of the paper's structure, trained alike on the same data, outputs averaged.
+
+    Why: one PB's throttle at a given (speed, speed error) wobbles by about 0.01 from one
+    training to the next (its own initialisation, validation chunks and batch order), and a
+    gentle driver's approach to 30 m/s moves by about 15 % per 0.005 of throttle. The members'
+    wobbles are largely independent, so their mean is steadier (see `personalize --members`).
+    """
+
+    def __init__(self, members: list[PB]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("PBEnsemble: needs at least one member")
+        sizes = {(m.road_features_size, m.lookahead_size) for m in members}
+        if len(sizes) != 1:
+            raise ValueError(f"PBEnsemble: members differ in their inputs {sorted(sizes)}")
+        self.members = nn.ModuleList(members)
+        self.road_features_size, self.lookahead_size = sizes.pop()
+
+    def forward(
+        self,
+        bdm_action: torch.Tensor,
+        road_features: torch.Tensor,
+        speed: torch.Tensor,
+        speed_error: torch.Tensor,
+        lookahead: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        inputs = (bdm_action, road_features, speed, speed_error, lookahead)
+        return torch.stack([m(*inputs) for m in self.members]).mean(dim=0)
+
+
 class NDST(nn.Module):
     """A frozen BDM with an optional PB on top: the policy the neural driver runs.
 
@@ -87,7 +118,7 @@ class NDST(nn.Module):
     def __init__(
         self,
         bdm: BDM,
-        pb: PB | None,
+        pb: PB | PBEnsemble | None,
         bdm_scale: ActionScale,
         pb_scale: ActionScale | None = None,
     ) -> None:
