@@ -228,14 +228,17 @@ def personalize(
         "lookahead": ahead_cfg.to_dict() if ahead_cfg is not None else None,
         "code_version": code_version(),
     }
-    result = train_pb_ensemble(
-        cfg.members,
+    data = (
         features,
         bdm_actions,
         arrays.speeds_mps,
         arrays.target_speeds_mps,
         arrays.actions,
         arrays.groups,
+    )
+    result = train_pb_ensemble(
+        cfg.members,
+        data,
         train_cfg,
         out_dir,
         _pb_scale(ActionScale.from_dict(bdm_card["action_scale"]), cfg.longitudinal_scale),

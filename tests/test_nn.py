@@ -491,7 +491,7 @@ def test_pb_ensemble_averages_its_members_and_round_trips(tmp_path):
     cfg = TrainConfig(epochs=2, patience_epochs=2, lr=1e-3, num_threads=1, resumable=False)
     reports: list[Progress] = []
     out = tmp_path / "personal" / "x" / "ens"
-    result = train_pb_ensemble(3, *data[:6], cfg, out, SCALE, "0" * 64, reports.append)
+    result = train_pb_ensemble(3, data[:6], cfg, out, SCALE, "0" * 64, reports.append)
     assert len(result["members"]) == 3 and result["epochs_done"] == 6
     assert [h["member"] for h in result["history"]] == [0, 0, 1, 1, 2, 2]
     # Epochs run on across members, and only the very last report says done.
@@ -522,6 +522,6 @@ def test_pb_ensemble_stopped_saves_nothing(tmp_path):
             stop.set()
 
     out = tmp_path / "ens"
-    result = train_pb_ensemble(2, *data[:6], cfg, out, SCALE, "0" * 64, progress, stop)
+    result = train_pb_ensemble(2, data[:6], cfg, out, SCALE, "0" * 64, progress, stop)
     assert result["stopped"] and result["model_path"] is None
     assert not (out / "model.pt").exists() and not list(tmp_path.glob(".*members"))

@@ -96,15 +96,8 @@ class PBEnsemble(nn.Module):
         self.members = nn.ModuleList(members)
         self.road_features_size, self.lookahead_size = sizes.pop()
 
-    def forward(
-        self,
-        bdm_action: torch.Tensor,
-        road_features: torch.Tensor,
-        speed: torch.Tensor,
-        speed_error: torch.Tensor,
-        lookahead: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        inputs = (bdm_action, road_features, speed, speed_error, lookahead)
+    def forward(self, *inputs: torch.Tensor | None) -> torch.Tensor:
+        """The members' mean output; `inputs` as for `PB.forward`."""
         return torch.stack([m(*inputs) for m in self.members]).mean(dim=0)
 
 

@@ -612,21 +612,14 @@ def train_pb(
 
 def train_pb_ensemble(
     members: int,
-    features: np.ndarray,
-    bdm_actions: np.ndarray,
-    speeds_mps: np.ndarray,
-    target_speeds_mps: np.ndarray,
-    actions_raw: np.ndarray,
-    groups: np.ndarray,
+    arrays: tuple[np.ndarray, ...],
     cfg: TrainConfig,
     out_dir: Path,
     scale: ActionScale,
     bdm_sha256: str,
     progress: ProgressFn | None = None,
     stop: StopEvent | None = None,
-    card_extra: dict[str, Any] | None = None,
-    head_refit: bool = True,
-    lookahead: np.ndarray | None = None,
+    **options: Any,
 ) -> dict[str, Any]:
     """Train `members` PBs with seeds cfg.seed, cfg.seed + 1, ... (each its own initialisation,
     validation chunks and batch order) and save their average (`PBEnsemble`) to out_dir.
@@ -636,16 +629,14 @@ def train_pb_ensemble(
     member is done, so a stop or a crash never leaves a half ensemble. Progress epochs run on
     across members (member k's epoch e is reported as k * cfg.epochs + e of members *
     cfg.epochs). The ensemble's `best_val_loss` is the members' mean: each member validated on
-    its own chunks, which the others trained on.
+    its own chunks, which the others trained on. `arrays` are train_pb's six data arrays
+    (features ... groups, in its order); `options` its keywords (card_extra, head_refit,
+    lookahead).
     """
-    arrays = (features, bdm_actions, speeds_mps, target_speeds_mps, actions_raw, groups)
     if members < 1:
         raise ValueError(f"train_pb_ensemble: members must be >= 1, got {members}")
     if members == 1:
-        return train_pb(
-            *arrays, cfg, out_dir, scale, bdm_sha256, progress, stop, card_extra,
-            head_refit=head_refit, lookahead=lookahead,
-        )  # fmt: skip
+        return train_pb(*arrays, cfg, out_dir, scale, bdm_sha256, progress, stop, **options)
     out_dir = Path(out_dir)
     work = out_dir.parent / f".{out_dir.name}.members"
     results: list[dict[str, Any]] = []
@@ -664,10 +655,17 @@ def train_pb_ensemble(
                         )
                     )
 
+            member_cfg = replace(cfg, seed=cfg.seed + k)
             r = train_pb(
-                *arrays, replace(cfg, seed=cfg.seed + k), work / str(k), scale, bdm_sha256,
-                member_progress, stop, card_extra, head_refit=head_refit, lookahead=lookahead,
-            )  # fmt: skip
+                *arrays,
+                member_cfg,
+                work / str(k),
+                scale,
+                bdm_sha256,
+                member_progress,
+                stop,
+                **options,
+            )
             results.append(r)
             if r["stopped"] or not r["model_path"]:
                 return _ensemble_result(results, None, stopped=True)
