@@ -86,8 +86,11 @@ class Recorder:
         w = self.writer
         if w is None:
             return None
-        self.writer, self.source = None, ""
-        w.close(complete=True)
+        try:
+            w.close(complete=True)
+        finally:
+            # Only once the take is closed: whoever sees `writer is None` may read it complete.
+            self.writer, self.source = None, ""
         self.last_take = w
         self.coverage.clear_take()
         return w
