@@ -75,8 +75,7 @@ def bench_recording(track_name: str, seconds: float) -> dict[str, float]:
 
 
 def bench_personalize(models_dir: str, epochs: int = 15) -> dict[str, float]:
-    """Wall time of `personalize` on one 5-minute session (6000 frames), 2 threads, with its
-    default number of PB members (each trained for `epochs`)."""
+    """Wall time of `personalize` on one 5-minute session (6000 frames), 2 threads."""
     from pathlib import Path
 
     from ndst_app.cli import main as cli
@@ -113,7 +112,6 @@ def bench_personalize(models_dir: str, epochs: int = 15) -> dict[str, float]:
         wall = time.perf_counter() - t0
     return {
         "personalize_6000_frames_s": wall,
-        "personalize_members": float(len(result.get("members") or [None])),
         "personalize_epochs": float(result["epochs_done"]),
         "personalize_train_samples_per_s": float(result["samples_per_s"]),
     }

@@ -238,7 +238,6 @@ def cmd_personalize(args: argparse.Namespace) -> int:
         longitudinal_scale=args.longitudinal_scale,
         head_refit=not args.no_head_refit,
         lookahead=args.lookahead,
-        members=args.members,
     )
     bars: dict[str, ProgressBar] = {}
 
@@ -257,23 +256,14 @@ def cmd_personalize(args: argparse.Namespace) -> int:
     )
     for b in bars.values():
         b.close()
-    for r in result.get("members", [result]):
-        for i, h in enumerate(r["history"], 1):
-            member = f"member {h['member'] + 1} " if "member" in h else ""
-            print(f"{member}epoch {i}: train {h['train_loss']:.5f} val {h['val_loss']:.5f}")
+    for i, h in enumerate(result["history"], 1):
+        print(f"epoch {i}: train {h['train_loss']:.5f} val {h['val_loss']:.5f}")
     if result.get("model_dir") is None:
-        raise UserError("training stopped before every member had a validation: no model saved")
-    if "members" in result:
-        epochs = " / ".join(str(r["best_epoch"]) for r in result["members"])
-        print(
-            f"{len(result['members'])} members, best epochs {epochs}, mean val "
-            f"{result['best_val_loss']:.5f}, {result['wall_s']:.0f} s"
-        )
-    else:
-        print(
-            f"best val {result['best_val_loss']:.5f} at epoch {result['best_epoch']}, "
-            f"{result['wall_s']:.0f} s"
-        )
+        raise UserError("training stopped before the first validation: no model was saved")
+    print(
+        f"best val {result['best_val_loss']:.5f} at epoch {result['best_epoch']}, "
+        f"{result['wall_s']:.0f} s"
+    )
     refit = result.get("head_refit")
     if refit:
         print(
@@ -527,13 +517,6 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="option, not the paper's: give the PB a fifth input, the road's curvature "
         "400 m ahead from the track map (see the README for its measured effect)",
-    )
-    p.add_argument(
-        "--members",
-        type=_positive(int),
-        default=3,
-        help="train this many PBs (seeds SEED, SEED+1, ...) and drive their average (3; "
-        "1 = the paper's single PB; see the README for why)",
     )
     _dirs(p)
     p.set_defaults(func=cmd_personalize)

@@ -59,7 +59,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         seed=args.seed,
         longitudinal_scale=args.longitudinal_scale,
         lookahead=args.lookahead,
-        members=args.members,
     )
     results = reproduce(cfg, _stderr, _command())
     print(results["paths"]["report"])
@@ -157,13 +156,6 @@ def add_parsers(sub: Any, dirs: Callable[[argparse.ArgumentParser], None]) -> No
         "--lookahead",
         action="store_true",
         help="PB option: the road's curvature ahead as a fifth input (`personalize --lookahead`)",
-    )
-    p.add_argument(
-        "--members",
-        type=int,
-        default=3,
-        help="PBs trained and averaged per style (3; 1 = the paper's single PB; "
-        "`personalize --members`)",
     )
     dirs(p)
     p.set_defaults(func=cmd_reproduce)

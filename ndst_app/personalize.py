@@ -21,13 +21,7 @@ from ndst_app.data.session import Session, SessionError, list_sessions, new_sess
 from ndst_app.nn.checkpoint import file_sha256, load_bdm
 from ndst_app.nn.dataset import load_drive_arrays
 from ndst_app.nn.preprocess import ActionScale
-from ndst_app.nn.train import (
-    Progress,
-    StopEvent,
-    TrainConfig,
-    compute_features,
-    train_pb_ensemble,
-)
+from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
 from ndst_app.policies import baseline_dir
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.version import code_version
@@ -57,17 +51,10 @@ class PersonalizeConfig:
     # map (sim/lookahead.py). Sessions must be on tracks that load; driving then needs the
     # track too (the CLI and the app give it).
     lookahead: bool = False
-    # Not the authors' (they trained one PB): this many PBs of their structure, seeds seed,
-    # seed + 1, ..., each with its own validation chunks, and the PB used is their average
-    # (nn/pb.PBEnsemble). One PB's approach to 30 m/s on style A ranged -10..+34 % from the
-    # driver's over three trainings; averages of three were within -5..+18 %. 1 = the paper.
-    members: int = 3
 
     def __post_init__(self) -> None:
         if not self.longitudinal_scale > 0:
             raise ValueError(f"longitudinal_scale must be > 0, got {self.longitudinal_scale}")
-        if not 1 <= self.members <= 10:
-            raise ValueError(f"members must be within 1..10, got {self.members}")
 
 
 def _pb_scale(bdm_scale: ActionScale, longitudinal: float) -> ActionScale:
@@ -228,17 +215,13 @@ def personalize(
         "lookahead": ahead_cfg.to_dict() if ahead_cfg is not None else None,
         "code_version": code_version(),
     }
-    data = (
+    result = train_pb(
         features,
         bdm_actions,
         arrays.speeds_mps,
         arrays.target_speeds_mps,
         arrays.actions,
         arrays.groups,
-    )
-    result = train_pb_ensemble(
-        cfg.members,
-        data,
         train_cfg,
         out_dir,
         _pb_scale(ActionScale.from_dict(bdm_card["action_scale"]), cfg.longitudinal_scale),

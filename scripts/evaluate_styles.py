@@ -11,7 +11,7 @@ With `--seeds 0,1,2` a PB per style is trained and driven for each seed (rows `B
 
 Usage: python scripts/evaluate_styles.py [--sessions runs/style-sessions] [--out runs/style-eval]
        [--skip-train] [--seeds 0] [--longitudinal-scale 1] [--no-head-refit] [--lookahead]
-       [--members 3] [--jobs 2]
+       [--jobs 2]
 """
 
 from __future__ import annotations
@@ -112,7 +112,6 @@ def main() -> None:
     ap.add_argument("--longitudinal-scale", type=float, default=1.0, help="PersonalizeConfig")
     ap.add_argument("--no-head-refit", action="store_true", help="PersonalizeConfig")
     ap.add_argument("--lookahead", action="store_true", help="PersonalizeConfig (an option)")
-    ap.add_argument("--members", type=int, default=3, help="PersonalizeConfig (3)")
     ap.add_argument("--seeds", default="0", help="PB training seeds, comma-separated (0)")
     args = ap.parse_args()
     seeds = [int(x) for x in args.seeds.split(",")]
@@ -133,7 +132,6 @@ def main() -> None:
             longitudinal_scale=args.longitudinal_scale,
             head_refit=not args.no_head_refit,
             lookahead=args.lookahead,
-            members=args.members,
         )
         r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
         policies[row] = f"personal:{driver}/{Path(r['model_dir']).name}"
@@ -194,7 +192,6 @@ def main() -> None:
                 "longitudinal_scale": args.longitudinal_scale,
                 "head_refit": not args.no_head_refit,
                 "lookahead": args.lookahead,
-                "members": args.members,
                 "table": table,
             },
             indent=1,

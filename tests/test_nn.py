@@ -19,7 +19,6 @@ from ndst_app.nn import (
     ActionScale,
     InputConfig,
     ModelError,
-    PBEnsemble,
     Progress,
     TrainConfig,
     chunk_split,
@@ -33,7 +32,6 @@ from ndst_app.nn import (
     to_tensor,
     train_bdm,
     train_pb,
-    train_pb_ensemble,
 )
 
 INPUT = InputConfig()
@@ -483,45 +481,3 @@ def test_bad_model_folders_raise_model_error_naming_the_file(tmp_path):
         load_bdm(pb_dir)
     with pytest.raises(ModelError, match="parent_bdm_sha256"):
         save_model(pb_dir, PB(7040), {"action_scale": SCALE})
-
-
-def test_pb_ensemble_averages_its_members_and_round_trips(tmp_path):
-    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
-    data = _pb_dataset(bdm, n=256)
-    cfg = TrainConfig(epochs=2, patience_epochs=2, lr=1e-3, num_threads=1, resumable=False)
-    reports: list[Progress] = []
-    out = tmp_path / "personal" / "x" / "ens"
-    result = train_pb_ensemble(3, data[:6], cfg, out, SCALE, "0" * 64, reports.append)
-    assert len(result["members"]) == 3 and result["epochs_done"] == 6
-    assert [h["member"] for h in result["history"]] == [0, 0, 1, 1, 2, 2]
-    # Epochs run on across members, and only the very last report says done.
-    assert max(p.epoch for p in reports) == 6 and {p.epochs for p in reports} == {6}
-    assert [p.done for p in reports].count(True) == 1 and reports[-1].done
-    assert not list(out.parent.glob(".*members"))  # the work folder is gone
-    pb, card = load_pb(out)
-    assert isinstance(pb, PBEnsemble) and len(pb.members) == 3
-    assert card["members"] == 3 and card["member_seeds"] == [0, 1, 2]
-    assert len(card["member_metrics"]) == 3
-    feats, bdm_actions, speeds, targets = (torch.from_numpy(np.asarray(a[:16])) for a in data[:4])
-    inputs = (bdm_actions, feats.float(), speeds, targets - speeds)
-    with torch.inference_mode():
-        mean = torch.stack([m(*inputs) for m in pb.members]).mean(0)
-        assert torch.allclose(pb(*inputs), mean)
-        # Seeds differ, so the members do too.
-        assert not torch.allclose(pb.members[0](*inputs), pb.members[1](*inputs))
-
-
-def test_pb_ensemble_stopped_saves_nothing(tmp_path):
-    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
-    data = _pb_dataset(bdm, n=256)
-    cfg = TrainConfig(epochs=2, patience_epochs=2, num_threads=1, resumable=False)
-    stop = threading.Event()
-
-    def progress(p: Progress) -> None:
-        if p.epoch >= 3:  # during the second member
-            stop.set()
-
-    out = tmp_path / "ens"
-    result = train_pb_ensemble(2, data[:6], cfg, out, SCALE, "0" * 64, progress, stop)
-    assert result["stopped"] and result["model_path"] is None
-    assert not (out / "model.pt").exists() and not list(tmp_path.glob(".*members"))

@@ -17,8 +17,7 @@ from ndst_app.data.session import (
     update_meta,
 )
 from ndst_app.nn.bdm import BDM
-from ndst_app.nn.checkpoint import ModelError, file_sha256, load_bdm, load_pb, save_model
-from ndst_app.nn.pb import PBEnsemble
+from ndst_app.nn.checkpoint import file_sha256, load_bdm, load_pb, save_model
 from ndst_app.nn.preprocess import ActionScale, InputConfig
 from ndst_app.personalize import PersonalizeConfig, personalize, training_sessions
 
@@ -73,10 +72,7 @@ def test_personalize_trains_a_pb_on_the_frozen_bdm(world_dirs, capsys):
     assert "coverage" in card and card["driver"] == "alice"
     # 12 s of driving cannot cover every situation: the gaps are named.
     assert any("warning" in m for m in messages)
-    # By default three PBs (seeds 0, 1, 2) are trained and averaged.
-    assert isinstance(pb, PBEnsemble) and card["members"] == 3
-    assert card["member_seeds"] == [0, 1, 2] and len(result["members"]) == 3
-    assert len(result["history"]) == 6 and result["epochs_done"] == 6
+    assert len(result["history"]) == 2
 
 
 def test_drive_with_the_personal_model_records_both_outputs(world_dirs, tmp_path, capsys):
@@ -276,28 +272,3 @@ def test_the_lookahead_option_is_computed_stored_and_driven(world_dirs, tmp_path
     lost = SimpleNamespace(meta=SimpleNamespace(track="no-such-track", session_id="x"))
     with pytest.raises(SessionError, match="look-ahead"):
         lookahead_inputs([lost], [3], np.zeros(3), LookaheadConfig())
-
-
-def test_members_one_is_the_papers_single_pb(world_dirs, capsys):
-    models, sessions = world_dirs
-    args = ["personalize", "--driver", "alice", "--epochs", "1", "--members", "1"]
-    code = main([*args, "--sessions-dir", str(sessions), "--models-dir", str(models)])
-    out = capsys.readouterr().out
-    assert code == 0 and "member" not in out
-    pb, card = load_pb(out.strip().splitlines()[-1])
-    assert type(pb).__name__ == "PB" and card["members"] == 1
-    with pytest.raises(ValueError, match="members"):
-        PersonalizeConfig(members=0)
-
-
-def test_a_bad_members_count_in_a_card_is_a_clear_error(world_dirs):
-    models, sessions = world_dirs
-    result = personalize(
-        "alice", sessions, models, PersonalizeConfig(epochs=1, members=2), log=lambda m: None
-    )
-    card_path = Path(result["model_dir"]) / "card.json"
-    card = json.loads(card_path.read_text())
-    card["members"] = "three"
-    card_path.write_text(json.dumps(card))
-    with pytest.raises(ModelError, match="members must be an integer"):
-        load_pb(result["model_dir"])

@@ -61,7 +61,6 @@ def _worker(
             seed=budget.seed,
             threads=1,
             lookahead=budget.lookahead,
-            members=budget.members,
         )
         result = personalize(
             driver,
@@ -83,7 +82,6 @@ def _worker(
             "n_val": result.get("n_val"),
             "wall_s": result.get("wall_s"),
             "head_refit": result.get("head_refit"),
-            "members": len(result.get("members") or [None]),
             "coverage_ok": (result.get("coverage") or {}).get("ok"),
         }
         events.put(("cancelled" if summary["stopped"] else "done", summary))

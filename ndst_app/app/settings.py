@@ -20,7 +20,6 @@ class TrainBudget:
     chunk_s: float = 10.0  # validation chunk length (a take needs two chunks at least)
     seed: int = 0  # initialisation, split and shuffling
     lookahead: bool = False  # the PB option: the road's curvature ahead as a fifth input
-    members: int = 3  # PBs trained one after the other and averaged (1 = the paper's one PB)
 
 
 @dataclass(frozen=True)

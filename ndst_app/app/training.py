@@ -121,13 +121,10 @@ class Training:
             name = Path(r["model_dir"]).name
             best = r.get("best_val_loss")
             refit = r.get("head_refit") or {}
-            members = int(r.get("members") or 1)
             self.h.job_status.content = (
-                f"**Done**: model `{name}`"
-                + (f" (the average of {members} PBs)" if members > 1 else "")
-                + f", best validation loss {best if best is None else round(best, 4)}"
-                + (" (their mean)" if members > 1 else "")
-                + f" after {r.get('epochs_done')} epoch(s)"
+                f"**Done**: model `{name}`, best validation loss "
+                f"{best if best is None else round(best, 4)} after {r.get('epochs_done')} "
+                f"epoch(s)"
                 + (
                     f" ({refit['val_loss_after']:.4f} after the output-layer refit)"
                     if refit.get("kept")

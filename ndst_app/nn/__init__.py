@@ -15,7 +15,7 @@ from ndst_app.nn.checkpoint import (
     read_card,
     save_model,
 )
-from ndst_app.nn.pb import NDST, PB, PBEnsemble
+from ndst_app.nn.pb import NDST, PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig, crop_resize, to_tensor
 from ndst_app.nn.train import (
     Progress,
@@ -26,7 +26,6 @@ from ndst_app.nn.train import (
     refit_pb_head,
     train_bdm,
     train_pb,
-    train_pb_ensemble,
 )
 
 __all__ = [
@@ -34,7 +33,6 @@ __all__ = [
     "CARD_NAME",
     "NDST",
     "PB",
-    "PBEnsemble",
     "WEIGHTS_NAME",
     "ActionScale",
     "InputConfig",
@@ -54,5 +52,4 @@ __all__ = [
     "to_tensor",
     "train_bdm",
     "train_pb",
-    "train_pb_ensemble",
 ]

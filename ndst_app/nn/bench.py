@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ndst_app.nn.bdm import BDM
-from ndst_app.nn.pb import NDST, PB, PBEnsemble
+from ndst_app.nn.pb import NDST, PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig, crop_resize, to_tensor
 from ndst_app.nn.train import TrainConfig, _torch_threads, compute_features, train_bdm, train_pb
 
@@ -45,10 +45,7 @@ def bench_nn(
         torch.manual_seed(seed)
         bdm = BDM(input_cfg).eval()
         pb = PB(bdm.road_features_size).eval()
-        # personalize's default: the average of three PBs
-        ensemble = PBEnsemble([PB(bdm.road_features_size) for _ in range(3)]).eval()
     policy = NDST(bdm, pb, scale)
-    policy3 = NDST(bdm, ensemble, scale)
     results: dict[str, float] = {}
 
     with _torch_threads(1), torch.inference_mode():
@@ -64,9 +61,6 @@ def bench_nn(
         )
         results["predict_frame_bdm_pb_1thread_ms"] = _median_ms(
             lambda: policy.predict_frame(frame, 15.0, 20.0), 200
-        )
-        results["predict_frame_bdm_3pb_1thread_ms"] = _median_ms(
-            lambda: policy3.predict_frame(frame, 15.0, 20.0), 200
         )
 
     h, w = input_cfg.height_px, input_cfg.width_px

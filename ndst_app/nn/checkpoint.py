@@ -24,7 +24,7 @@ from torch import nn
 
 from ndst_app import __version__
 from ndst_app.nn.bdm import BDM
-from ndst_app.nn.pb import PB, PBEnsemble
+from ndst_app.nn.pb import PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig
 
 WEIGHTS_NAME = "model.pt"
@@ -94,7 +94,7 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 def _architecture(model: nn.Module) -> str:
     if isinstance(model, BDM):
         return "BDM"
-    if isinstance(model, PB | PBEnsemble):
+    if isinstance(model, PB):
         return "PB"
     raise TypeError(f"save_model: expected a BDM or a PB, got {type(model).__name__}")
 
@@ -122,9 +122,8 @@ def save_model(directory: str | os.PathLike[str], model: nn.Module, card: dict[s
     full["format_version"] = CARD_FORMAT_VERSION
     full["architecture"] = arch
     full["road_features_size"] = model.road_features_size
-    if isinstance(model, PB | PBEnsemble):
+    if isinstance(model, PB):
         full["lookahead_size"] = model.lookahead_size
-        full["members"] = len(model.members) if isinstance(model, PBEnsemble) else 1
     if isinstance(model, BDM):
         full["input_config"] = model.input_cfg.to_dict()
     else:
@@ -234,10 +233,9 @@ def load_bdm(directory: str | os.PathLike[str]) -> tuple[BDM, dict[str, Any]]:
 
 def load_pb(
     directory: str | os.PathLike[str], bdm_sha256: str | None = None
-) -> tuple[PB | PBEnsemble, dict[str, Any]]:
-    """A PB (an ensemble of PBs if its card says `members` > 1) in eval mode and its card.
-    With `bdm_sha256` (file_sha256 of the BDM's model.pt), a PB trained on a different BDM is
-    refused: its road features would mean other things."""
+) -> tuple[PB, dict[str, Any]]:
+    """A PB in eval mode and its card. With `bdm_sha256` (file_sha256 of the BDM's model.pt),
+    a PB trained on a different BDM is refused: its road features would mean other things."""
     directory = Path(directory)
     card = read_card(directory)
     if card["architecture"] != "PB":
@@ -248,13 +246,6 @@ def load_pb(
             f", not on the loaded BDM {bdm_sha256[:12]}"
         )
     # Cards written before the look-ahead option have no lookahead_size: the paper's PB.
-    members = card.get("members", 1)
-    if not isinstance(members, int) or isinstance(members, bool) or members < 1:
-        raise ModelError(f"{directory / CARD_NAME}: members must be an integer >= 1: {members!r}")
-
-    def member() -> PB:
-        return PB(card["road_features_size"], lookahead_size=int(card.get("lookahead_size", 0)))
-
-    model = member() if members == 1 else PBEnsemble([member() for _ in range(members)])
+    model = PB(card["road_features_size"], lookahead_size=int(card.get("lookahead_size", 0)))
     _load_weights(directory, card, model)
     return model, card

@@ -77,30 +77,6 @@ class PB(nn.Module):
         return F.relu(self.fc2(z))
 
 
-class PBEnsemble(nn.Module):
-    """Several PBs of the paper's structure, trained alike on the same data, outputs averaged.
-
-    Why: one PB's throttle at a given (speed, speed error) wobbles by about 0.01 from one
-    training to the next (its own initialisation, validation chunks and batch order), and a
-    gentle driver's approach to 30 m/s moves by about 15 % per 0.005 of throttle. The members'
-    wobbles are largely independent, so their mean is steadier (see `personalize --members`).
-    """
-
-    def __init__(self, members: list[PB]) -> None:
-        super().__init__()
-        if not members:
-            raise ValueError("PBEnsemble: needs at least one member")
-        sizes = {(m.road_features_size, m.lookahead_size) for m in members}
-        if len(sizes) != 1:
-            raise ValueError(f"PBEnsemble: members differ in their inputs {sorted(sizes)}")
-        self.members = nn.ModuleList(members)
-        self.road_features_size, self.lookahead_size = sizes.pop()
-
-    def forward(self, *inputs: torch.Tensor | None) -> torch.Tensor:
-        """The members' mean output; `inputs` as for `PB.forward`."""
-        return torch.stack([m(*inputs) for m in self.members]).mean(dim=0)
-
-
 class NDST(nn.Module):
     """A frozen BDM with an optional PB on top: the policy the neural driver runs.
 
@@ -111,7 +87,7 @@ class NDST(nn.Module):
     def __init__(
         self,
         bdm: BDM,
-        pb: PB | PBEnsemble | None,
+        pb: PB | None,
         bdm_scale: ActionScale,
         pb_scale: ActionScale | None = None,
     ) -> None:

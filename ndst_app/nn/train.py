@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, replace
@@ -24,8 +23,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from ndst_app.nn.bdm import BDM
-from ndst_app.nn.checkpoint import WEIGHTS_NAME, ModelError, load_pb, read_card, save_model
-from ndst_app.nn.pb import PB, PBEnsemble
+from ndst_app.nn.checkpoint import WEIGHTS_NAME, ModelError, load_pb, save_model
+from ndst_app.nn.pb import PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig, adjust_brightness, to_tensor
 
 LAST_NAME = "last.pt"  # resumable state (weights, optimiser, history) beside model.pt
@@ -608,122 +607,6 @@ def train_pb(
     if head_refit and result["model_path"] and not result["stopped"]:
         result["head_refit"] = refit_pb_head(out_dir, batch, train_idx, val_idx, cfg)
     return result
-
-
-def train_pb_ensemble(
-    members: int,
-    arrays: tuple[np.ndarray, ...],
-    cfg: TrainConfig,
-    out_dir: Path,
-    scale: ActionScale,
-    bdm_sha256: str,
-    progress: ProgressFn | None = None,
-    stop: StopEvent | None = None,
-    **options: Any,
-) -> dict[str, Any]:
-    """Train `members` PBs with seeds cfg.seed, cfg.seed + 1, ... (each its own initialisation,
-    validation chunks and batch order) and save their average (`PBEnsemble`) to out_dir.
-
-    One member is exactly `train_pb`. The members are trained one after the other in a work
-    folder beside out_dir, which is removed at the end; out_dir gets a model only once every
-    member is done, so a stop or a crash never leaves a half ensemble. Progress epochs run on
-    across members (member k's epoch e is reported as k * cfg.epochs + e of members *
-    cfg.epochs). The ensemble's `best_val_loss` is the members' mean: each member validated on
-    its own chunks, which the others trained on. `arrays` are train_pb's six data arrays
-    (features ... groups, in its order); `options` its keywords (card_extra, head_refit,
-    lookahead).
-    """
-    if members < 1:
-        raise ValueError(f"train_pb_ensemble: members must be >= 1, got {members}")
-    if members == 1:
-        return train_pb(*arrays, cfg, out_dir, scale, bdm_sha256, progress, stop, **options)
-    out_dir = Path(out_dir)
-    work = out_dir.parent / f".{out_dir.name}.members"
-    results: list[dict[str, Any]] = []
-    try:
-        for k in range(members):
-
-            def member_progress(p: Progress, k: int = k) -> None:
-                if progress is not None:
-                    last = k == members - 1
-                    progress(
-                        replace(
-                            p,
-                            epoch=k * cfg.epochs + p.epoch,
-                            epochs=members * cfg.epochs,
-                            done=p.done and last,
-                        )
-                    )
-
-            member_cfg = replace(cfg, seed=cfg.seed + k)
-            r = train_pb(
-                *arrays,
-                member_cfg,
-                work / str(k),
-                scale,
-                bdm_sha256,
-                member_progress,
-                stop,
-                **options,
-            )
-            results.append(r)
-            if r["stopped"] or not r["model_path"]:
-                return _ensemble_result(results, None, stopped=True)
-        pbs = [load_pb(work / str(k))[0] for k in range(members)]
-        cards = [read_card(work / str(k)) for k in range(members)]
-        card = {k: v for k, v in cards[0].items() if k not in ("weights_sha256", "created_utc")}
-        card["train_config"] = {**cards[0]["train_config"], "seed": cfg.seed}
-        card["member_seeds"] = [cfg.seed + k for k in range(members)]
-        card["member_metrics"] = [c["metrics"] for c in cards]
-        card["head_refit"] = [c.get("head_refit") for c in cards]
-        result = _ensemble_result(results, out_dir / WEIGHTS_NAME, stopped=False)
-        card["metrics"] = {
-            "best_val_loss": result["best_val_loss"],
-            "loss": "mse on scaled actions, mean of the members (each on its own validation)",
-        }
-        save_model(out_dir, PBEnsemble(pbs), card)
-        return result
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-
-
-def _member_val_loss(r: dict[str, Any]) -> float:
-    refit = r.get("head_refit") or {}
-    return float(refit["val_loss_after"] if refit.get("kept") else r["best_val_loss"])
-
-
-def _ensemble_result(
-    results: list[dict[str, Any]], model_path: Path | None, stopped: bool
-) -> dict[str, Any]:
-    """One result for the whole ensemble, with each member's own under `members`."""
-    done = [r for r in results if r.get("model_path")]
-    refits = [r["head_refit"] for r in done if r.get("head_refit")]
-    history = [{**h, "member": k} for k, r in enumerate(results) for h in r["history"]]
-    first = results[0]
-    return {
-        "kind": "PB",
-        "history": history,
-        "members": results,
-        "best_val_loss": float(np.mean([_member_val_loss(r) for r in done])) if done else None,
-        "best_epoch": first["best_epoch"],
-        "epochs_done": sum(int(r["epochs_done"]) for r in results),
-        "stopped": stopped,
-        "early_stopped": all(r["early_stopped"] for r in results),
-        "model_path": str(model_path) if model_path is not None else None,
-        "n_train": first["n_train"],
-        "n_val": first["n_val"],
-        "samples_per_s": float(np.mean([r["samples_per_s"] for r in results])),
-        "wall_s": sum(float(r["wall_s"]) for r in results),
-        "head_refit": (
-            {
-                "kept": all(h["kept"] for h in refits),
-                "val_loss_before": float(np.mean([h["val_loss_before"] for h in refits])),
-                "val_loss_after": float(np.mean([h["val_loss_after"] for h in refits])),
-            }
-            if refits and len(refits) == len(done)
-            else None
-        ),
-    }
 
 
 def _hidden_and_targets(

@@ -106,7 +106,6 @@ class ExperimentConfig:
     threads: int = 2  # torch threads for PB training
     longitudinal_scale: float = 1.0  # PersonalizeConfig option (1 = the authors' scaling)
     lookahead: bool = False  # PersonalizeConfig option: the road-ahead fifth PB input
-    members: int = 3  # PersonalizeConfig: PBs averaged per style (1 = the paper's single PB)
 
 
 def _rel(path: Path | str, root: Path) -> str:
@@ -284,7 +283,6 @@ class Experiment:
             seed=self.cfg.seed,
             longitudinal_scale=self.cfg.longitudinal_scale,
             lookahead=self.cfg.lookahead,
-            members=self.cfg.members,
         )
         slots = {"PB1": STYLE_A, "PB2": self.cfg.driver or STYLE_B}
         out: dict[str, dict[str, Any]] = {}

@@ -322,12 +322,6 @@ def _setup(
         else f"PB loss: option --longitudinal-scale {k:g} (throttle and brake weighed {k:g} "
         "times more than in the authors' scaling; steering x10)."
     )
-    lines.append(
-        "PB: one network of the paper's structure (--members 1)."
-        if cfg.members == 1
-        else f"PB: the average of {cfg.members} networks of the paper's structure, trained "
-        f"with seeds {cfg.seed}..{cfg.seed + cfg.members - 1} (--members; not the paper's)."
-    )
     if cfg.lookahead:
         lines.append(
             "PB inputs: the paper's four and, as an option, the road's curvature 400 m ahead "
