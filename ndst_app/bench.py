@@ -50,6 +50,17 @@ def bench_lookahead(track_name: str, n: int = 2000) -> dict[str, float]:
     }
 
 
+def bench_frame_codec(track_name: str, n: int = 500) -> dict[str, float]:
+    """The neural driver's JPEG round trip per step (`as_stored`, so it sees training frames)."""
+    from ndst_app.data.session import as_stored
+    from ndst_app.sim.track import load_track
+    from ndst_app.sim.world import World
+
+    with World(load_track(track_name)) as world:
+        frame = world.observe().image
+    return {"as_stored_frame_us": _time_us(lambda: as_stored(frame), n)}
+
+
 def bench_recording(track_name: str, seconds: float) -> dict[str, float]:
     """The `record` loop: physics, 320x160 render, scripted driver, JPEG + CSV writes."""
     from ndst_app.data.session import SessionWriter
@@ -122,6 +133,7 @@ def run_bench(track_name: str = "circuit-train", quick: bool = False) -> dict[st
     results: dict[str, float | str] = {"track": track_name}
     results |= bench_physics(5000 if quick else 20000)
     results |= bench_lookahead(track_name, 500 if quick else 2000)
+    results |= bench_frame_codec(track_name, 100 if quick else 500)
     from ndst_app.sim.render import bench_render
 
     results |= {f"render_{k}": v for k, v in bench_render(track_name).items()}

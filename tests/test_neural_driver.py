@@ -5,6 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from ndst_app.data.session import as_stored
 from ndst_app.drivers.neural import GuardConfig, NeuralDriver, PostProcess
 from ndst_app.types import Observation
 
@@ -42,6 +43,7 @@ class FakePolicy:
 
     def predict_frame(self, image, speed, target, lookahead=None):
         self.seen_lookahead.append(lookahead)
+        self.seen_image = image
         pb = None if self.pb_action is None else np.array(self.pb_action, float)
         return self.bdm_action.copy(), pb
 
@@ -56,6 +58,15 @@ def test_post_process_follows_the_authors_thresholds():
     assert (light.throttle, light.brake) == pytest.approx((0.7, 0.0))
     clipped = p.apply(3.0, 1.5, -0.2)
     assert (clipped.steering, clipped.throttle, clipped.brake) == (1.0, 1.0, 0.0)
+
+
+def test_the_networks_see_the_frame_as_a_session_stores_it():
+    policy = FakePolicy([0.0, 0.2, 0.0], None)
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (160, 320, 3), dtype=np.uint8)
+    NeuralDriver(policy).act(replace(OBS, image=frame))
+    np.testing.assert_array_equal(policy.seen_image, as_stored(frame))
+    assert not np.array_equal(policy.seen_image, frame)  # noise does not survive the JPEG
 
 
 def test_bdm_alone_passes_through():

@@ -28,6 +28,7 @@ from ndst_app.data.session import (
     SessionError,
     SessionMeta,
     SessionWriter,
+    as_stored,
     list_sessions,
     new_session_id,
     resolve_session,
@@ -79,6 +80,14 @@ def record(
     if close:
         w.close()
     return w.path, rows
+
+
+def test_as_stored_is_exactly_what_a_session_gives_back(tmp_path: Path) -> None:
+    # The driver feeds the networks as_stored(frame): it must equal the training frame.
+    path, _ = record(tmp_path, 3)
+    s = Session.open(path)
+    for i in range(3):
+        np.testing.assert_array_equal(s.image(i), as_stored(make_image(i)))
 
 
 def rewrite_lines(csv_path: Path, edit) -> None:

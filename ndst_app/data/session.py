@@ -310,6 +310,28 @@ def _parse_excluded(v: object, fail: Any) -> tuple[tuple[float, float], ...]:
     return tuple(out)
 
 
+JPEG_QUALITY = 90  # camera frames are stored as JPEG at this quality
+
+
+def encode_jpeg(image_rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    """An RGB uint8 frame as the JPEG bytes a session stores."""
+    bgr = cv2.cvtColor(np.ascontiguousarray(image_rgb), cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError(f"JPEG encoding failed for an image of shape {image_rgb.shape}")
+    return buf.tobytes()
+
+
+def as_stored(image_rgb: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
+    """The frame as a session gives it back (JPEG round trip), i.e. what the networks trained on.
+
+    The networks learn from stored frames; a live render fed to them raw differs by the JPEG
+    loss, which moved the BDM's throttle by 0.007 on a straight at 27 m/s.
+    """
+    buf = np.frombuffer(encode_jpeg(image_rgb, quality), dtype=np.uint8)
+    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
 def new_session_id() -> str:
     """A fresh session id, "%Y%m%d-%H%M%S-" (UTC) plus 4 random hex digits.
 
@@ -427,7 +449,7 @@ class SessionWriter:
         extra: dict[str, Any] | None = None,
         session_id: str | None = None,
         policy_columns: bool = False,
-        jpeg_quality: int = 90,
+        jpeg_quality: int = JPEG_QUALITY,
     ) -> None:
         self.driver = validate_driver_name(driver)
         if source not in SOURCES:
@@ -443,7 +465,7 @@ class SessionWriter:
         self.control_hz = control_hz
         if not _is_int(jpeg_quality) or not 1 <= jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be an integer in 1..100, got {jpeg_quality!r}")
-        self._jpeg_params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+        self._jpeg_quality = int(jpeg_quality)
         self._camera = _json_object("camera", camera)
         self._vehicle = _json_object("vehicle", vehicle)
         self._extra = _json_object("extra", extra)
@@ -645,11 +667,7 @@ class SessionWriter:
                 else type(image).__name__
             )
             raise ValueError(f"image must be an RGB uint8 (H, W, 3) array, got {desc}")
-        bgr = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
-        ok, buf = cv2.imencode(".jpg", bgr, self._jpeg_params)
-        if not ok:
-            raise ValueError(f"JPEG encoding failed for an image of shape {image.shape}")
-        return buf.tobytes()
+        return encode_jpeg(image, self._jpeg_quality)
 
     def _sync(self) -> None:
         self._csv.flush()

@@ -1,7 +1,9 @@
 """The neural driver: the BDM alone, or BDM + PB, with post-processing and a safety guard.
 
 Order of operations each step:
-1. both networks predict from the camera frame, the speed and the target speed;
+1. both networks predict from the camera frame, the speed and the target speed; the frame
+   first goes through the sessions' JPEG round trip (`data.session.as_stored`), so the networks
+   see it as they saw their training frames;
 2. the guard bounds the PB's output against the BDM's (below);
 3. the PB weight moves toward 1 (PB on) or 0 (off) at a limited rate, and the command is the
    blend, so switching the PB mid-drive never jerks the car;
@@ -25,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ndst_app.config import VehicleConfig
+from ndst_app.data.session import as_stored
 from ndst_app.nn.pb import NDST
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.sim.track import Track
@@ -146,7 +149,8 @@ class NeuralDriver:
             if self.track is None:
                 raise ValueError("this PB reads the road ahead: the driver needs the track")
             ahead = curvature_lookahead(self.track, obs.station_m, self.lookahead)[0]
-        bdm, pb = self.policy.predict_frame(obs.image, obs.speed_mps, obs.target_speed_mps, ahead)
+        image = as_stored(obs.image)
+        bdm, pb = self.policy.predict_frame(image, obs.speed_mps, obs.target_speed_mps, ahead)
         step = self.guard.pb_switch_per_s * self.dt_s
         goal = 1.0 if self.pb_enabled else 0.0
         self.pb_weight += min(step, max(-step, goal - self.pb_weight))
