@@ -10,8 +10,11 @@ With `--seeds 0,1,2` a PB per style is trained and driven for each seed (rows `B
 `BDM+PB-A seed 1`, ...): how much the result depends on the training run.
 
 Usage: python scripts/evaluate_styles.py [--sessions runs/style-sessions] [--out runs/style-eval]
-       [--skip-train] [--seeds 0] [--longitudinal-scale 1] [--no-head-refit] [--lookahead]
-       [--jobs 2]
+       [--skip-train | --reuse RESULTS.json] [--seeds 0] [--longitudinal-scale 1]
+       [--no-head-refit] [--lookahead] [--jobs 2]
+
+`--reuse` drives again the PBs an earlier run trained (its results.json names them, with their
+seeds and training options), e.g. after a change to driving: same PBs, new drives.
 """
 
 from __future__ import annotations
@@ -107,6 +110,7 @@ def main() -> None:
     ap.add_argument("--models-dir", type=Path, default=Path("models"))
     ap.add_argument("--out", type=Path, default=Path("runs/style-eval"))
     ap.add_argument("--skip-train", action="store_true", help="use the newest existing PBs")
+    ap.add_argument("--reuse", type=Path, help="drive the PBs of this earlier results.json")
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--longitudinal-scale", type=float, default=1.0, help="PersonalizeConfig")
@@ -119,6 +123,16 @@ def main() -> None:
         raise SystemExit("--skip-train drives the newest PB per style: give one seed")
     policies = dict(FIXED_POLICIES)
     training = {}
+    if args.reuse is not None:
+        earlier = json.loads(args.reuse.read_text())
+        seeds, training = earlier["seeds"], earlier["training"]
+        args.longitudinal_scale = earlier["longitudinal_scale"]
+        args.no_head_refit = not earlier["head_refit"]
+        args.lookahead = earlier["lookahead"]
+        for row, t in training.items():
+            model = Path(t["model_dir"])
+            policies[row] = f"personal:{model.parent.name}/{model.name}"
+        seeds = []  # nothing left to train
     for seed, style in ((seed, style) for seed in seeds for style in "AB"):
         driver = f"style-{style.lower()}"
         row = pb_row(style, seed, seeds[0])
@@ -188,7 +202,8 @@ def main() -> None:
         json.dumps(
             {
                 "training": training,
-                "seeds": seeds,
+                "seeds": earlier["seeds"] if args.reuse is not None else seeds,
+                "reused_from": str(args.reuse) if args.reuse is not None else None,
                 "longitudinal_scale": args.longitudinal_scale,
                 "head_refit": not args.no_head_refit,
                 "lookahead": args.lookahead,
