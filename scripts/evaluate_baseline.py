@@ -131,7 +131,9 @@ def card_markdown(card: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-DEFAULT_LABEL = "Default: the authors' scaling, output layer refit (seeds 0, 1, 2)"
+DEFAULT_LABEL = (
+    "Default: the authors' scaling, output layer refit, drives on stored frames (seeds 0, 1, 2)"
+)
 STYLE_HEADLINES = (
     ("straight", "dist_to_target_from_standstill_m"),
     ("ndst_test", "curve_exit_dist_to_target_m"),
@@ -146,7 +148,10 @@ def style_markdown(runs: dict) -> list[str]:
         "training tracks, `scripts/record_styles.py`), driven on straight-10km from standstill "
         "at a 30 m/s target (distance to 95 % of it) and on the first 6 km of ndst-test at "
         "20 m/s (median distance from a curve exit back to the target). The difference "
-        "from the source driver in brackets (+ = longer); null = never reached.",
+        'from the source driver in brackets (+ = longer); null = never reached. "Drives on '
+        'stored frames": the driver JPEG round-trips each camera frame as the sessions store '
+        'it, so the networks drive on what they trained on; tables marked "Before drives saw '
+        'stored frames" fed them the raw render.',
         "",
     ]
     # The default first, then the options, then the superseded runs.

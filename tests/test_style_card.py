@@ -55,12 +55,10 @@ def test_the_card_tables_are_signed_ordered_and_merged(tmp_path, monkeypatch):
         card_script.main()
 
     run("Before: old=" + str(old), "--replace")
-    run("Default: the authors' scaling, output layer refit (seeds 0, 1, 2)=" + str(new))
+    default_label = card_script.ev.DEFAULT_LABEL
+    run(f"{default_label}={new}")
     card = json.loads((models / "baseline" / "card.json").read_text())
-    assert list(card["metrics"]["style_transfer"]) == [
-        "Before: old",
-        "Default: the authors' scaling, output layer refit (seeds 0, 1, 2)",
-    ]
+    assert list(card["metrics"]["style_transfer"]) == ["Before: old", default_label]
     md = (models / "baseline" / "MODEL_CARD.md").read_text()
     section = md.split("## Style transfer")[1]
     # The default comes first although the card holds the older run first.

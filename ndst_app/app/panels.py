@@ -178,7 +178,7 @@ class Panels:
                 "Road look-ahead",
                 cfg.budget.lookahead,
                 hint="option, not the paper's: the PB also reads the road's curvature 400 m "
-                "ahead from the track map (steadier for gentle styles, see the README)",
+                "ahead from the track map (a gentle style's PB comes closer, see the README)",
             )
             personalize = gui.add_button("Personalize", color="green", icon=viser.Icon.SPARKLES)
             cancel = gui.add_button("Cancel training", icon=viser.Icon.X, disabled=True)
