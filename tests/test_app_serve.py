@@ -13,9 +13,9 @@ from ndst_app.app.server import config_from_args
 from ndst_app.app.settings import AppConfig
 
 
-def test_serve_prints_the_url_serves_the_page_and_stops_on_ctrl_c(tmp_path):
+def _serve(tmp_path: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(
+    return subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -35,23 +35,55 @@ def test_serve_prints_the_url_serves_the_page_and_stops_on_ctrl_c(tmp_path):
         env=env,
         cwd=Path(__file__).resolve().parents[1],
     )
+
+
+def _wait_for_url(proc: subprocess.Popen) -> str:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120:
+        line = proc.stdout.readline()
+        if not line and proc.poll() is not None:
+            break
+        if "ndst-app is ready at " in line:
+            return line.split("ready at ")[1].split()[0]
+    raise AssertionError(proc.stderr.read())
+
+
+def _interrupt(proc: subprocess.Popen) -> int:
+    """Ctrl-C; if it does not exit within a minute, fail with every thread's stack."""
+    proc.send_signal(signal.SIGINT)
     try:
-        url = None
-        t0 = time.monotonic()
-        while url is None and time.monotonic() - t0 < 120:
-            line = proc.stdout.readline()
-            if not line and proc.poll() is not None:
-                break
-            if "ndst-app is ready at " in line:
-                url = line.split("ready at ")[1].split()[0]
-        assert url is not None, proc.stderr.read()
+        return proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)  # serve's faulthandler dumps the threads to stderr
+        time.sleep(2)
+        proc.kill()
+        _, err = proc.communicate()
+        raise AssertionError(f"serve did not stop on Ctrl-C within 60 s:\n{err[-6000:]}") from None
+
+
+def test_serve_prints_the_url_serves_the_page_and_stops_on_ctrl_c(tmp_path):
+    proc = _serve(tmp_path)
+    try:
+        url = _wait_for_url(proc)
         assert url.startswith("http://127.0.0.1:")
         with urllib.request.urlopen(url, timeout=30) as r:
             assert r.status == 200 and b"<html" in r.read(2000).lower()
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=60) == 0
+        assert _interrupt(proc) == 0
         # No baseline in this models folder: the app says so, and still served.
         assert "No baseline model" in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_ctrl_c_right_as_it_is_ready_still_stops_it(tmp_path):
+    # The main thread may not have got past announcing itself yet (a loaded machine): the
+    # interrupt must stop the app's threads all the same, or the process never exits.
+    proc = _serve(tmp_path)
+    try:
+        _wait_for_url(proc)
+        assert _interrupt(proc) == 0
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -7,8 +7,10 @@ the command: it prints the URL, opens the browser and runs until Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import queue
+import signal
 import sys
 import threading
 import time
@@ -97,22 +99,28 @@ def serve(args: argparse.Namespace) -> int:
             "record and train. Use --host 127.0.0.1 to keep it local.",
             file=sys.stderr,
         )
+    if hasattr(signal, "SIGUSR1"):
+        # `kill -USR1 <pid>` prints every thread's stack to stderr: how to see what a hung
+        # app waits for without stopping it.
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     t0 = time.perf_counter()
     try:
         app = App(cfg)
     except OSError as e:
         print(f"ndst-app serve: error: cannot serve on {cfg.host}:{cfg.port}: {e}", file=sys.stderr)
         return 2
-    app.start()
-    if app.port != cfg.port and cfg.port != 0:
-        print(f"port {cfg.port} is taken; using {app.port}", file=sys.stderr)
-    print(f"ndst-app is ready at {app.url} ({time.perf_counter() - t0:.1f} s)", flush=True)
-    if not app.loop.baseline_ok:
-        print(f"note: {app.loop.baseline_note}", file=sys.stderr)
-    if cfg.open_browser:
-        # In a thread: some platforms' browser launchers block until the browser exits.
-        threading.Thread(target=webbrowser.open, args=(app.url,), daemon=True).start()
+    # Everything from here on is inside the try: a Ctrl-C that lands while the app starts or
+    # announces itself must still stop its threads, or the process would hang on exit.
     try:
+        app.start()
+        if app.port != cfg.port and cfg.port != 0:
+            print(f"port {cfg.port} is taken; using {app.port}", file=sys.stderr)
+        print(f"ndst-app is ready at {app.url} ({time.perf_counter() - t0:.1f} s)", flush=True)
+        if not app.loop.baseline_ok:
+            print(f"note: {app.loop.baseline_note}", file=sys.stderr)
+        if cfg.open_browser:
+            # In a thread: some platforms' browser launchers block until the browser exits.
+            threading.Thread(target=webbrowser.open, args=(app.url,), daemon=True).start()
         while True:
             time.sleep(0.5)
     except KeyboardInterrupt:
