@@ -34,6 +34,9 @@ def _serve(tmp_path: Path) -> subprocess.Popen:
         text=True,
         env=env,
         cwd=Path(__file__).resolve().parents[1],
+        # As from a terminal: a shell's background job (a CI script run with &) ignores
+        # SIGINT, and Python keeps an inherited "ignore", so Ctrl-C would never arrive.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
 
 
@@ -48,9 +51,9 @@ def _wait_for_url(proc: subprocess.Popen) -> str:
     raise AssertionError(proc.stderr.read())
 
 
-def _interrupt(proc: subprocess.Popen) -> int:
-    """Ctrl-C; if it does not exit within a minute, fail with every thread's stack."""
-    proc.send_signal(signal.SIGINT)
+def _interrupt(proc: subprocess.Popen, sig: int = signal.SIGINT) -> int:
+    """Ctrl-C (or `sig`); if it does not exit within a minute, fail with every thread's stack."""
+    proc.send_signal(sig)
     try:
         return proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
@@ -84,6 +87,18 @@ def test_ctrl_c_right_as_it_is_ready_still_stops_it(tmp_path):
     try:
         _wait_for_url(proc)
         assert _interrupt(proc) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_kill_stops_it_as_cleanly_as_ctrl_c(tmp_path):
+    proc = _serve(tmp_path)
+    try:
+        _wait_for_url(proc)
+        assert _interrupt(proc, signal.SIGTERM) == 0
+        assert "stopping..." in proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()

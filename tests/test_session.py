@@ -404,7 +404,9 @@ def test_good_names_pass(good: str) -> None:
 
 def test_new_session_ids_are_sortable_and_valid() -> None:
     ids = [new_session_id() for _ in range(50)]
-    assert len(set(ids)) == 50
+    # 4 hex digits: two ids of one second clash with p = 1/65536 (SessionWriter then draws
+    # again), so 50 of them hold a clash 2 % of the time; three clashes would mean no entropy.
+    assert len(set(ids)) >= 48
     for sid in ids:
         assert validate_session_id(sid) == sid
         date, clock, suffix = sid.split("-")

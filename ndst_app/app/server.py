@@ -90,6 +90,10 @@ def config_from_args(args: argparse.Namespace) -> AppConfig:
     )
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def serve(args: argparse.Namespace) -> int:
     """Run the GUI until interrupted; returns the exit code."""
     cfg = config_from_args(args)
@@ -99,6 +103,9 @@ def serve(args: argparse.Namespace) -> int:
             "record and train. Use --host 127.0.0.1 to keep it local.",
             file=sys.stderr,
         )
+    # `kill <pid>` (how a background server is stopped) closes the app as Ctrl-C does, so an
+    # open take is closed complete instead of cut off.
+    signal.signal(signal.SIGTERM, _interrupt)
     if hasattr(signal, "SIGUSR1"):
         # `kill -USR1 <pid>` prints every thread's stack to stderr: how to see what a hung
         # app waits for without stopping it.
