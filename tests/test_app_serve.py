@@ -1,21 +1,25 @@
 """`ndst-app serve` as a user starts it: prints the URL, serves the page, stops on Ctrl-C."""
 
 import argparse
+import contextlib
 import os
 import signal
 import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 from ndst_app.app.server import config_from_args
 from ndst_app.app.settings import AppConfig
 
 
-def _serve(tmp_path: Path) -> subprocess.Popen:
+@contextlib.contextmanager
+def _serve(tmp_path: Path) -> Iterator[subprocess.Popen]:
+    """`ndst-app serve` in a child process, killed at the end if it is still running."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen(
+    proc = subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -38,6 +42,12 @@ def _serve(tmp_path: Path) -> subprocess.Popen:
         # SIGINT, and Python keeps an inherited "ignore", so Ctrl-C would never arrive.
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def _wait_for_url(proc: subprocess.Popen) -> str:
@@ -65,8 +75,7 @@ def _interrupt(proc: subprocess.Popen, sig: int = signal.SIGINT) -> int:
 
 
 def test_serve_prints_the_url_serves_the_page_and_stops_on_ctrl_c(tmp_path):
-    proc = _serve(tmp_path)
-    try:
+    with _serve(tmp_path) as proc:
         url = _wait_for_url(proc)
         assert url.startswith("http://127.0.0.1:")
         with urllib.request.urlopen(url, timeout=30) as r:
@@ -74,35 +83,21 @@ def test_serve_prints_the_url_serves_the_page_and_stops_on_ctrl_c(tmp_path):
         assert _interrupt(proc) == 0
         # No baseline in this models folder: the app says so, and still served.
         assert "No baseline model" in proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def test_ctrl_c_right_as_it_is_ready_still_stops_it(tmp_path):
     # The main thread may not have got past announcing itself yet (a loaded machine): the
     # interrupt must stop the app's threads all the same, or the process never exits.
-    proc = _serve(tmp_path)
-    try:
+    with _serve(tmp_path) as proc:
         _wait_for_url(proc)
         assert _interrupt(proc) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def test_kill_stops_it_as_cleanly_as_ctrl_c(tmp_path):
-    proc = _serve(tmp_path)
-    try:
+    with _serve(tmp_path) as proc:
         _wait_for_url(proc)
         assert _interrupt(proc, signal.SIGTERM) == 0
         assert "stopping..." in proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def test_options_map_to_the_config_and_only_loopback_is_the_default():
