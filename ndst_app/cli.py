@@ -238,6 +238,7 @@ def cmd_personalize(args: argparse.Namespace) -> int:
         longitudinal_scale=args.longitudinal_scale,
         head_refit=not args.no_head_refit,
         lookahead=args.lookahead,
+        retrain_all_rows=args.retrain_all_rows,
     )
     bars: dict[str, ProgressBar] = {}
 
@@ -517,6 +518,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="option, not the paper's: give the PB a fifth input, the road's curvature "
         "400 m ahead from the track map (see the README for its measured effect)",
+    )
+    p.add_argument(
+        "--retrain-all-rows",
+        action="store_true",
+        help="option, not the paper's: once early stopping has chosen the epoch count, train "
+        "again on every row, the validation chunks too (takes 0.4-0.8x longer; see the README)",
     )
     _dirs(p)
     p.set_defaults(func=cmd_personalize)

@@ -51,6 +51,9 @@ class PersonalizeConfig:
     # map (sim/lookahead.py). Sessions must be on tracks that load; driving then needs the
     # track too (the CLI and the app give it).
     lookahead: bool = False
+    # Option, not the authors': after early stopping has chosen the epoch count, train again
+    # on every row, the validation chunks too (nn/train.train_pb); 0.4-0.8x more time.
+    retrain_all_rows: bool = False
 
     def __post_init__(self) -> None:
         if not self.longitudinal_scale > 0:
@@ -231,6 +234,7 @@ def personalize(
         card_extra=card_extra,
         head_refit=cfg.head_refit,
         lookahead=ahead,
+        retrain_all_rows=cfg.retrain_all_rows,
     )
     result["model_dir"] = str(out_dir) if result.get("model_path") else None
     result["coverage"] = coverage.to_dict()

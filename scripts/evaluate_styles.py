@@ -11,7 +11,7 @@ With `--seeds 0,1,2` a PB per style is trained and driven for each seed (rows `B
 
 Usage: python scripts/evaluate_styles.py [--sessions runs/style-sessions] [--out runs/style-eval]
        [--skip-train | --reuse RESULTS.json] [--seeds 0] [--longitudinal-scale 1]
-       [--no-head-refit] [--lookahead] [--jobs 2]
+       [--no-head-refit] [--lookahead] [--retrain-all-rows] [--jobs 2]
 
 `--reuse` drives again the PBs an earlier run trained (its results.json names them, with their
 seeds and training options), e.g. after a change to driving: same PBs, new drives.
@@ -116,6 +116,7 @@ def main() -> None:
     ap.add_argument("--longitudinal-scale", type=float, default=1.0, help="PersonalizeConfig")
     ap.add_argument("--no-head-refit", action="store_true", help="PersonalizeConfig")
     ap.add_argument("--lookahead", action="store_true", help="PersonalizeConfig (an option)")
+    ap.add_argument("--retrain-all-rows", action="store_true", help="PersonalizeConfig (option)")
     ap.add_argument("--seeds", default="0", help="PB training seeds, comma-separated (0)")
     args = ap.parse_args()
     seeds = [int(x) for x in args.seeds.split(",")]
@@ -129,6 +130,7 @@ def main() -> None:
         args.longitudinal_scale = earlier["longitudinal_scale"]
         args.no_head_refit = not earlier["head_refit"]
         args.lookahead = earlier["lookahead"]
+        args.retrain_all_rows = earlier.get("retrain_all_rows", False)
         for row, t in training.items():
             model = Path(t["model_dir"])
             policies[row] = f"personal:{model.parent.name}/{model.name}"
@@ -146,6 +148,7 @@ def main() -> None:
             longitudinal_scale=args.longitudinal_scale,
             head_refit=not args.no_head_refit,
             lookahead=args.lookahead,
+            retrain_all_rows=args.retrain_all_rows,
         )
         r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
         policies[row] = f"personal:{driver}/{Path(r['model_dir']).name}"
@@ -207,6 +210,7 @@ def main() -> None:
                 "longitudinal_scale": args.longitudinal_scale,
                 "head_refit": not args.no_head_refit,
                 "lookahead": args.lookahead,
+                "retrain_all_rows": args.retrain_all_rows,
                 "table": table,
             },
             indent=1,

@@ -248,6 +248,29 @@ def test_train_pb_learns_and_leaves_the_bdm_unchanged(tmp_path):
         load_pb(tmp_path / "pb", bdm_sha256="f" * 64)
 
 
+def test_retrain_all_rows_trains_again_on_every_row_for_the_chosen_epochs(tmp_path):
+    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
+    data = _pb_dataset(bdm)
+    cfg = TrainConfig(epochs=12, patience_epochs=2, lr=1e-3, num_threads=1, resumable=False)
+    first = train_pb(*data[:6], cfg, tmp_path / "first", SCALE, "0" * 64, head_refit=False)
+    out = tmp_path / "all"
+    result = train_pb(*data[:6], cfg, out, SCALE, "0" * 64, head_refit=False, retrain_all_rows=True)
+    # The first run is the normal one (same seed: same split, init and order); its figures
+    # are kept, and the second run lasts exactly the epochs it chose, on all 512 rows.
+    kept = {k: first[k] for k in ("best_val_loss", "best_epoch", "epochs_done")}
+    assert {k: result["retrain_all_rows"][k] for k in kept} == kept
+    assert result["epochs_done"] == first["best_epoch"]
+    assert result["n_train"] == 512 and result["n_val"] == first["n_val"]
+    card = load_pb(out)[1]
+    assert card["training_data"]["n_train"] == 512
+    assert card["training_data"]["split"] == "chunks, then all rows"
+    assert card["retrain_all_rows"]["best_epoch"] == first["best_epoch"]
+    assert card["train_config"]["epochs"] == first["best_epoch"]
+    # A new network, not the first one continued: the saved weights differ from the first's.
+    first_pb, second_pb = load_pb(tmp_path / "first")[0], load_pb(out)[0]
+    assert not torch.equal(first_pb.head.weight, second_pb.head.weight)
+
+
 def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
     data = _pb_dataset(bdm)

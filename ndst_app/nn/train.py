@@ -532,6 +532,7 @@ def train_pb(
     resume: bool = False,
     head_refit: bool = True,
     lookahead: np.ndarray | None = None,
+    retrain_all_rows: bool = False,
 ) -> dict[str, Any]:
     """Train a PB on one driver's data and save the best to out_dir.
 
@@ -542,6 +543,11 @@ def train_pb(
     groups: chunk id per sample; validation takes whole chunks (`chunk_split`).
     head_refit: then refit the output layer with dropout off (`refit_pb_head`).
     lookahead: optional (N, K) fifth input (`sim.lookahead`, an option, not the paper's).
+    retrain_all_rows: an option, not the paper's: once early stopping has chosen the epoch
+    count E, train again from the same initialisation on every row (the validation chunks
+    too) for E epochs. Why: a gentle driver spends only seconds near its top speed, and the
+    chunks held out for validation take a fifth of those away from the PB. The validation
+    loss of that second run is in-sample; the card keeps the first run's figures as well.
     """
     n = len(features)
     if features.ndim != 2:
@@ -578,32 +584,59 @@ def train_pb(
             inputs += (torch.from_numpy(ahead[idx]),)
         return inputs, torch.from_numpy(targets[idx])
 
-    data = {
-        "n_samples": n,
-        "n_train": len(train_idx),
-        "n_val": len(val_idx),
-        "n_chunks": int(len(np.unique(groups))),
-        "split": "chunks",
-        "speed_mps_max": float(speeds.max()) if n else 0.0,
-    }
-    extra = {"parent_bdm_sha256": bdm_sha256, **(card_extra or {})}
-    task = _Task(
-        kind="PB",
-        model=_seeded_model(cfg.seed, lambda: PB(size, lookahead_size=ahead_size)),
-        batch=batch,
-        card=_card(scale, cfg, data, extra),
-        fingerprint={
-            "kind": "PB",
+    def task_for(train_rows: np.ndarray, run_cfg: TrainConfig, extra: dict[str, Any]) -> _Task:
+        data = {
             "n_samples": n,
+            "n_train": len(train_rows),
             "n_val": len(val_idx),
-            "seed": cfg.seed,
-            "road_features_size": size,
-            "lookahead_size": ahead_size,
-            "bdm_sha256": bdm_sha256,
-            "action_scale": scale.to_dict(),
-        },
+            "n_chunks": int(len(np.unique(groups))),
+            "split": "chunks" if len(train_rows) < n else "chunks, then all rows",
+            "speed_mps_max": float(speeds.max()) if n else 0.0,
+        }
+        return _Task(
+            kind="PB",
+            model=_seeded_model(run_cfg.seed, lambda: PB(size, lookahead_size=ahead_size)),
+            batch=batch,
+            card=_card(scale, run_cfg, data, {"parent_bdm_sha256": bdm_sha256, **extra}),
+            fingerprint={
+                "kind": "PB",
+                "n_samples": n,
+                "n_train": len(train_rows),
+                "n_val": len(val_idx),
+                "seed": run_cfg.seed,
+                "road_features_size": size,
+                "lookahead_size": ahead_size,
+                "bdm_sha256": bdm_sha256,
+                "action_scale": scale.to_dict(),
+            },
+        )
+
+    result = _fit(
+        task_for(train_idx, cfg, card_extra or {}),
+        train_idx,
+        val_idx,
+        cfg,
+        out_dir,
+        progress,
+        stop,
+        resume,
     )
-    result = _fit(task, train_idx, val_idx, cfg, out_dir, progress, stop, resume)
+    if retrain_all_rows and result["model_path"] and not result["stopped"]:
+        first = {k: result[k] for k in ("best_val_loss", "best_epoch", "epochs_done", "wall_s")}
+        epochs = int(result["best_epoch"])
+        all_cfg = replace(cfg, epochs=epochs, patience_epochs=epochs, resumable=False)
+        extra = {**(card_extra or {}), "retrain_all_rows": first}
+        train_idx = np.arange(n)
+        result = _fit(
+            task_for(train_idx, all_cfg, extra),
+            train_idx,
+            val_idx,
+            all_cfg,
+            out_dir,
+            progress,
+            stop,
+            False,
+        ) | {"retrain_all_rows": first}
     if head_refit and result["model_path"] and not result["stopped"]:
         result["head_refit"] = refit_pb_head(out_dir, batch, train_idx, val_idx, cfg)
     return result
