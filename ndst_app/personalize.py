@@ -16,8 +16,8 @@ import numpy as np
 
 from ndst_app.analysis.coverage import coverage_of_sessions
 from ndst_app.analysis.metrics import load_session_track
-from ndst_app.data.names import validate_driver_name
-from ndst_app.data.session import Session, SessionError, list_sessions, new_session_id
+from ndst_app.data.names import validate_driver_name, validate_session_id
+from ndst_app.data.session import Session, SessionError, list_sessions, new_id_dir
 from ndst_app.nn.checkpoint import file_sha256, load_bdm
 from ndst_app.nn.dataset import load_drive_arrays
 from ndst_app.nn.preprocess import ActionScale
@@ -138,6 +138,14 @@ def personalize(
 ) -> dict[str, Any]:
     """Train and save `models/personal/<driver>/<id>/`; returns the result with `model_dir`."""
     cfg = cfg or PersonalizeConfig()
+    driver_dir = Path(models_dir) / "personal" / validate_driver_name(driver)
+    given_dir = None
+    if model_id is not None:
+        # The app claims its id (an empty folder) when the job starts; a model is never
+        # overwritten, and this is checked before the minute of feature caching.
+        given_dir = driver_dir / validate_session_id(model_id)
+        if (given_dir / "card.json").exists():
+            raise FileExistsError(f"personal model {given_dir} already exists; pick another id")
     sessions, skipped = training_sessions(sessions_dir, driver, session_ids)
     for line in skipped:
         log(f"left out {line}")
@@ -187,12 +195,7 @@ def personalize(
         ahead = lookahead_inputs(sessions, arrays.session_rows, arrays.stations_m, ahead_cfg)
         log(f"look-ahead input: {ahead_cfg.size} bins of {ahead_cfg.bin_m:g} m (an option)")
 
-    out_dir = (
-        Path(models_dir)
-        / "personal"
-        / validate_driver_name(driver)
-        / (model_id or new_session_id())
-    )
+    out_dir = new_id_dir(driver_dir) if given_dir is None else given_dir
     train_cfg = TrainConfig(
         epochs=cfg.epochs,
         batch_size=cfg.batch_size,

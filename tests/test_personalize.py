@@ -75,6 +75,23 @@ def test_personalize_trains_a_pb_on_the_frozen_bdm(world_dirs, capsys):
     assert len(result["history"]) == 2
 
 
+def test_personalize_never_overwrites_a_model(world_dirs):
+    models, sessions = world_dirs
+    cfg = PersonalizeConfig(epochs=1)
+    first = personalize("alice", sessions, models, cfg, log=lambda m: None)
+    card_before = (Path(first["model_dir"]) / "card.json").read_bytes()
+    with pytest.raises(FileExistsError, match="already exists"):
+        personalize(
+            "alice",
+            sessions,
+            models,
+            cfg,
+            log=lambda m: None,
+            model_id=Path(first["model_dir"]).name,
+        )
+    assert (Path(first["model_dir"]) / "card.json").read_bytes() == card_before
+
+
 def test_drive_with_the_personal_model_records_both_outputs(world_dirs, tmp_path, capsys):
     models, sessions = world_dirs
     personalize("alice", sessions, models, PersonalizeConfig(epochs=1), log=lambda m: None)

@@ -30,6 +30,7 @@ from ndst_app.data.session import (
     SessionWriter,
     as_stored,
     list_sessions,
+    new_id_dir,
     new_session_id,
     resolve_session,
     scan_sessions,
@@ -412,6 +413,17 @@ def test_new_session_ids_are_sortable_and_valid() -> None:
         date, clock, suffix = sid.split("-")
         assert len(date) == 8 and len(clock) == 6 and len(suffix) == 4
     assert sorted(i[:15] for i in ids) == [i[:15] for i in ids]
+
+
+def test_new_id_dir_draws_again_on_a_clash(tmp_path: Path, monkeypatch) -> None:
+    import ndst_app.data.session as session_mod
+
+    ids = iter(["20261217-120000-aaaa", "20261217-120000-aaaa", "20261217-120000-bbbb"])
+    monkeypatch.setattr(session_mod, "new_session_id", lambda: next(ids))
+    first = new_id_dir(tmp_path / "alice")
+    second = new_id_dir(tmp_path / "alice")
+    assert (first.name, second.name) == ("20261217-120000-aaaa", "20261217-120000-bbbb")
+    assert first.is_dir() and second.is_dir()
 
 
 def test_existing_session_id_is_refused(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ from typing import Any
 
 from ndst_app.app.settings import TrainBudget
 from ndst_app.data.names import validate_driver_name
-from ndst_app.data.session import new_session_id
+from ndst_app.data.session import new_id_dir
 
 FEATURES_SHARE = 0.1  # share of the progress bar for caching the BDM's features
 
@@ -131,7 +131,8 @@ class PersonalizeJob:
         self.sessions_dir = Path(sessions_dir)
         self.models_dir = Path(models_dir)
         self.budget = budget
-        self.model_id = new_session_id()
+        # Claiming the folder now keeps two jobs started in the same second apart.
+        self.model_id = new_id_dir(self.models_dir / "personal" / self.driver).name
         self.state = JobState(epochs=budget.epochs)
         ctx = mp.get_context("spawn")  # fork would copy the server's threads and sockets
         self._events = ctx.Queue()

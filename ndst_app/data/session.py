@@ -53,6 +53,7 @@ __all__ = [
     "SessionMeta",
     "SessionWriter",
     "list_sessions",
+    "new_id_dir",
     "new_session_id",
     "resolve_session",
     "scan_sessions",
@@ -341,6 +342,22 @@ def new_session_id() -> str:
     return datetime.now(UTC).strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(2)
 
 
+def new_id_dir(parent: Path) -> Path:
+    """Create and return `parent/<new_session_id()>`, drawing again on a same-second clash.
+
+    Creating the folder is what claims the id, so two writers can never share one.
+    """
+    parent = Path(parent)
+    parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        path = parent / new_session_id()
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+
+
 def _fsync_dir(path: Path) -> None:
     # Makes a new or renamed entry survive power loss; some filesystems refuse, which is fine.
     try:
@@ -491,17 +508,11 @@ class SessionWriter:
         self.created_utc = datetime.now(UTC).isoformat(timespec="milliseconds")
 
         driver_dir = Path(sessions_dir) / self.driver
-        driver_dir.mkdir(parents=True, exist_ok=True)
         if session_id is None:
-            while True:
-                session_id = new_session_id()
-                try:
-                    (driver_dir / session_id).mkdir()
-                    break
-                except FileExistsError:
-                    continue
+            session_id = new_id_dir(driver_dir).name
         else:
             validate_session_id(session_id)
+            driver_dir.mkdir(parents=True, exist_ok=True)
             try:
                 (driver_dir / session_id).mkdir()
             except FileExistsError:
