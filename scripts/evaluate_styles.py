@@ -7,11 +7,12 @@
    OUT/results.json.
 
 With `--seeds 0,1,2` a PB per style is trained and driven for each seed (rows `BDM+PB-A`,
-`BDM+PB-A seed 1`, ...): how much the result depends on the training run.
+`BDM+PB-A seed 1`, ...): how much the result depends on the training run. `--styles A`
+trains PB-A only (the sources and the BDM are driven all the same).
 
 Usage: python scripts/evaluate_styles.py [--sessions runs/style-sessions] [--out runs/style-eval]
        [--skip-train | --reuse RESULTS.json] [--seeds 0] [--longitudinal-scale 1]
-       [--no-head-refit] [--lookahead] [--retrain-all-rows] [--jobs 2]
+       [--no-head-refit] [--lookahead] [--retrain-all-rows] [--styles AB] [--jobs 2]
 
 `--reuse` drives again the PBs an earlier run trained (its results.json names them, with their
 seeds and training options), e.g. after a change to driving: same PBs, new drives.
@@ -118,8 +119,12 @@ def main() -> None:
     ap.add_argument("--lookahead", action="store_true", help="PersonalizeConfig (an option)")
     ap.add_argument("--retrain-all-rows", action="store_true", help="PersonalizeConfig (option)")
     ap.add_argument("--seeds", default="0", help="PB training seeds, comma-separated (0)")
+    ap.add_argument("--styles", default="AB", help="which PBs to train: A, B or AB (AB)")
     args = ap.parse_args()
     seeds = [int(x) for x in args.seeds.split(",")]
+    styles = args.styles.upper()
+    if not styles or set(styles) - set("AB"):
+        raise SystemExit(f"--styles takes A, B or AB, not {args.styles!r}")
     if args.skip_train and len(seeds) > 1:
         raise SystemExit("--skip-train drives the newest PB per style: give one seed")
     policies = dict(FIXED_POLICIES)
@@ -135,7 +140,7 @@ def main() -> None:
             model = Path(t["model_dir"])
             policies[row] = f"personal:{model.parent.name}/{model.name}"
         seeds = []  # nothing left to train
-    for seed, style in ((seed, style) for seed in seeds for style in "AB"):
+    for seed, style in ((seed, style) for seed in seeds for style in sorted(set(styles))):
         driver = f"style-{style.lower()}"
         row = pb_row(style, seed, seeds[0])
         if args.skip_train:
