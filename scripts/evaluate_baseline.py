@@ -154,8 +154,11 @@ def style_markdown(runs: dict) -> list[str]:
         'stored frames" fed them the raw render.',
         "",
     ]
-    # The default first, then the options, then the superseded runs.
-    labels = sorted(runs, key=lambda label: (label.startswith("Before"), label != DEFAULT_LABEL))
+    # The default first, then the options, then the superseded runs; alphabetical within each,
+    # so the order does not depend on which run was merged last.
+    labels = sorted(
+        runs, key=lambda label: (label.startswith("Before"), label != DEFAULT_LABEL, label)
+    )
     for label in labels:
         summary = runs[label]
         lines += [
