@@ -238,18 +238,20 @@ def test_personalize_job_trains_and_lists_the_model(make_app):
     assert key.split("/")[-1] in app.loop.h.models.content
 
 
-def test_a_lookahead_pb_is_trained_and_driven_by_the_app(make_app):
+def test_a_lookahead_pb_trained_again_on_all_rows_is_driven_by_the_app(make_app):
     app = make_app(driver="carol", autopilot_off_road_s=1e9)
     tab = Tab(app)
     settle(app)
     before = set(app.loop.driver_data.models)
-    app.commands.put(st.StartPersonalize(CID, 1, lookahead=True))
+    app.commands.put(st.StartPersonalize(CID, 1, lookahead=True, retrain_all_rows=True))
     wait_for(app, lambda: app.loop.training.job is not None and app.loop.training.job.reported)
     assert app.loop.training.job.state.error is None, app.loop.training.job.state.error
     settle(app)
     (key,) = set(app.loop.driver_data.models) - before
     card = json.loads((app.loop.training.job.out_dir / "card.json").read_text())
     assert card["lookahead_size"] == 8 and card["personalize_config"]["lookahead"] is True
+    assert card["personalize_config"]["retrain_all_rows"] is True
+    assert card["training_data"]["split"] == "chunks, then all rows"
     # The autopilot gives it the road ahead of the car on the app's track.
     app.commands.put(st.StartAutopilot(CID, key, True, False))
     wait_for(app, lambda: app.loop.mode is Mode.AUTOPILOT)

@@ -61,6 +61,7 @@ def _worker(
             seed=budget.seed,
             threads=1,
             lookahead=budget.lookahead,
+            retrain_all_rows=budget.retrain_all_rows,
         )
         result = personalize(
             driver,

@@ -348,8 +348,10 @@ class SimLoop:
                     self.autopilot.driver.set_pb(on)
             case st.StartAB():
                 self._start_ab(cmd)
-            case st.StartPersonalize(epochs=epochs, lookahead=lookahead):
-                self._start_personalize(cmd.client_id, epochs, lookahead)
+            case st.StartPersonalize():
+                self._start_personalize(
+                    cmd.client_id, cmd.epochs, cmd.lookahead, cmd.retrain_all_rows
+                )
             case st.CancelPersonalize():
                 self.training.cancel()
             case st.ChaseChanged(on=on):
@@ -717,7 +719,11 @@ class SimLoop:
 
     # -- personalize --------------------------------------------------------------------
     def _start_personalize(
-        self, client_id: int | None, epochs: int, lookahead: bool = False
+        self,
+        client_id: int | None,
+        epochs: int,
+        lookahead: bool = False,
+        retrain_all_rows: bool = False,
     ) -> None:
         if self.training.busy:
             self.panels.notify(client_id, "Already training", "Wait for it, or cancel it.")
@@ -732,7 +738,7 @@ class SimLoop:
             return
         if self.recorder.source == "human":
             self._stop_recording()  # the take being recorded is part of the data
-        self.training.start(driver, epochs, lookahead)
+        self.training.start(driver, epochs, lookahead, retrain_all_rows)
         self.views.buttons()
 
     # -- figures ------------------------------------------------------------------------

@@ -62,6 +62,7 @@ class Handles:
     coverage: Any
     epochs: Any
     lookahead: Any
+    retrain_all_rows: Any
     personalize: Any
     cancel: Any
     progress: Any
@@ -180,6 +181,13 @@ class Panels:
                 hint="option, not the paper's: the PB also reads the road's curvature 400 m "
                 "ahead from the track map (a gentle style's PB comes closer, see the README)",
             )
+            retrain_all_rows = gui.add_checkbox(
+                "Train again on all rows",
+                cfg.budget.retrain_all_rows,
+                hint="option, not the paper's: once early stopping has chosen the epoch count, "
+                "train again on every row, the validation chunks too (with the look-ahead it "
+                "held a gentle style within 25 % on every seed, see the README)",
+            )
             personalize = gui.add_button("Personalize", color="green", icon=viser.Icon.SPARKLES)
             cancel = gui.add_button("Cancel training", icon=viser.Icon.X, disabled=True)
             progress = gui.add_progress_bar(0.0, animated=False)
@@ -239,7 +247,7 @@ class Panels:
             hud, camera, driver, track, zones, set_speed, input_source, record, stop_recording,
             discard, reset_car, back_on_road, drive_status, sessions, rerun, rerun_status,
             clean_session, clean_from, clean_to, exclude_range, exclude_session, include_all,
-            clean_status, coverage, epochs, lookahead,
+            clean_status, coverage, epochs, lookahead, retrain_all_rows,
             personalize, cancel, progress, job_status, loss_plot, models, model, pb_on,
             record_auto, start_auto, stop_auto, hand_back, auto_status, ab_model, ab_distance,
             ab_start_speed, start_ab, stop_ab, ab_result, stats, plots,
@@ -297,7 +305,10 @@ class Panels:
         h.personalize.on_click(
             action(
                 lambda e: st.StartPersonalize(
-                    e.client_id, int(h.epochs.value), bool(h.lookahead.value)
+                    e.client_id,
+                    int(h.epochs.value),
+                    bool(h.lookahead.value),
+                    bool(h.retrain_all_rows.value),
                 )
             )
         )

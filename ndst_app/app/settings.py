@@ -20,6 +20,7 @@ class TrainBudget:
     chunk_s: float = 10.0  # validation chunk length (a take needs two chunks at least)
     seed: int = 0  # initialisation, split and shuffling
     lookahead: bool = False  # the PB option: the road's curvature ahead as a fifth input
+    retrain_all_rows: bool = False  # the option: train again on every row for the chosen epochs
 
 
 @dataclass(frozen=True)

@@ -106,6 +106,7 @@ class SetPB(Command):
 class StartPersonalize(Command):
     epochs: int = 15
     lookahead: bool = False  # the PB option (personalize --lookahead)
+    retrain_all_rows: bool = False  # the option (personalize --retrain-all-rows)
 
 
 @dataclass(frozen=True)

@@ -71,9 +71,14 @@ class Training:
     def busy(self) -> bool:
         return self.job is not None and not self.job.state.finished
 
-    def start(self, driver: str, epochs: int, lookahead: bool = False) -> None:
+    def start(
+        self, driver: str, epochs: int, lookahead: bool = False, retrain_all_rows: bool = False
+    ) -> None:
         budget = dataclasses.replace(
-            self.cfg.budget, epochs=max(1, int(epochs)), lookahead=bool(lookahead)
+            self.cfg.budget,
+            epochs=max(1, int(epochs)),
+            lookahead=bool(lookahead),
+            retrain_all_rows=bool(retrain_all_rows),
         )
         self._reaped = False
         self.job = PersonalizeJob(driver, self.cfg.sessions_dir, self.cfg.models_dir, budget)
