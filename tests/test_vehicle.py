@@ -251,8 +251,8 @@ def test_one_hour_of_random_inputs():
 def test_wheel_positions():
     a, b, half = CFG.cg_to_front_m, CFG.cg_to_rear_m, CFG.track_width_m / 2
     wheels = wheel_positions(CFG, initial_state(10.0, 5.0, 0.0))
-    assert wheels == pytest.approx(
-        [(10 + a, 5 + half), (10 + a, 5 - half), (10 - b, 5 + half), (10 - b, 5 - half)]
-    )
+    expected = [(10 + a, 5 + half), (10 + a, 5 - half), (10 - b, 5 + half), (10 - b, 5 - half)]
+    # Flattened: pytest.approx compares numbers and flat sequences, not nested tuples.
+    assert [c for w in wheels for c in w] == pytest.approx([c for w in expected for c in w])
     front_left = wheel_positions(CFG, initial_state(0.0, 0.0, math.pi / 2))[0]
     assert front_left == pytest.approx((-half, a))
