@@ -11,8 +11,12 @@ import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
+
 from ndst_app.app.server import config_from_args
 from ndst_app.app.settings import AppConfig
+
+pytestmark = pytest.mark.slow  # starts the server in its own process
 
 
 @contextlib.contextmanager

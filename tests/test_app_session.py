@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-import torch
+from conftest import untrained_baseline
 
 from ndst_app.app import state as st
 from ndst_app.app.bench import record_scripted
@@ -18,9 +18,6 @@ from ndst_app.app.server import App
 from ndst_app.app.settings import AppConfig, TrainBudget
 from ndst_app.app.state import Mode
 from ndst_app.data.session import list_sessions
-from ndst_app.nn.bdm import BDM
-from ndst_app.nn.checkpoint import save_model
-from ndst_app.nn.preprocess import ActionScale
 from ndst_app.personalize import PersonalizeConfig, personalize
 
 CID = 7  # the pretend tab
@@ -30,8 +27,7 @@ CID = 7  # the pretend tab
 def dirs(tmp_path_factory):
     root = tmp_path_factory.mktemp("app")
     models, sessions = root / "models", root / "sessions"
-    torch.manual_seed(0)
-    save_model(models / "baseline", BDM(), {"action_scale": ActionScale()})
+    untrained_baseline(models)
     record_scripted(sessions, "carol", 12.0, seed=1)
     personalize(
         "carol",
@@ -210,6 +206,7 @@ def test_reset_ends_the_take_and_back_on_road_keeps_it(make_app):
     assert s.meta.complete and len(s) == 30
 
 
+@pytest.mark.slow
 def test_personalize_error_is_shown_and_the_loop_goes_on(make_app):
     app = make_app(driver="nobody-here")
     app.commands.put(st.StartPersonalize(CID, 1))
@@ -221,6 +218,7 @@ def test_personalize_error_is_shown_and_the_loop_goes_on(make_app):
     assert app.loop.ticks == ticks + 1 and app.loop.errors == 0
 
 
+@pytest.mark.slow
 def test_personalize_job_trains_and_lists_the_model(make_app):
     app = make_app(driver="carol")
     settle(app)
@@ -238,6 +236,7 @@ def test_personalize_job_trains_and_lists_the_model(make_app):
     assert key.split("/")[-1] in app.loop.h.models.content
 
 
+@pytest.mark.slow
 def test_a_lookahead_pb_trained_again_on_all_rows_is_driven_by_the_app(make_app):
     app = make_app(driver="carol", autopilot_off_road_s=1e9)
     tab = Tab(app)
@@ -263,6 +262,7 @@ def test_a_lookahead_pb_trained_again_on_all_rows_is_driven_by_the_app(make_app)
     assert app.loop.mode is Mode.MANUAL
 
 
+@pytest.mark.slow
 def test_personalize_can_be_cancelled(make_app):
     app = make_app(driver="carol", budget=TrainBudget(epochs=200, patience_epochs=200, chunk_s=1.0))
     settle(app)
@@ -321,6 +321,7 @@ def test_a_drive_key_takes_over_and_a_button_hands_back(make_app):
     assert not app.loop.takeover and not app.loop.h.hand_back.visible
 
 
+@pytest.mark.slow
 def test_ab_drives_two_cars_and_ends_with_a_style_table(make_app):
     app = make_app(driver="carol", autopilot_off_road_s=1e9)
     tab = Tab(app)

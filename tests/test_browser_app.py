@@ -11,19 +11,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from conftest import chromium_path, untrained_baseline
 
 from ndst_app.app.bench import CHROMIUM_ARGS, record_scripted
 from ndst_app.app.server import App
 from ndst_app.app.settings import AppConfig, TrainBudget
 from ndst_app.app.state import Mode
 from ndst_app.data.session import list_sessions
-from ndst_app.nn.bdm import BDM
-from ndst_app.nn.checkpoint import save_model
-from ndst_app.nn.preprocess import ActionScale
 
 pytestmark = pytest.mark.browser
-CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM = chromium_path()
 DRIVER = "e2e-driver"
 
 
@@ -37,14 +34,14 @@ def wait_until(pred, timeout_s=60.0, what="condition"):
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    if not CHROMIUM.exists():
-        pytest.skip("Chromium is not installed at /usr/bin/chromium (apt-get install chromium)")
+    if CHROMIUM is None:
+        # .ci/run fails before it gets here when it cannot install Chromium.
+        pytest.skip("no Chromium: apt-get install chromium, or set NDST_CHROMIUM to its path")
     from playwright.sync_api import sync_playwright
 
     root = tmp_path_factory.mktemp("browser")
     models, sessions = root / "models", root / "sessions"
-    torch.manual_seed(0)
-    save_model(models / "baseline", BDM(), {"action_scale": ActionScale()})
+    untrained_baseline(models)
     record_scripted(sessions, DRIVER, 12.0, seed=2)  # so that a reference drive exists
     cfg = AppConfig(
         sessions_dir=sessions,
@@ -62,7 +59,7 @@ def env(tmp_path_factory):
     )
     app = App(cfg).start()
     pw = sync_playwright().start()
-    browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+    browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.goto(app.url)
     page.wait_for_function("window.__ndstInput !== undefined", timeout=60000)

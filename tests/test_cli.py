@@ -121,6 +121,7 @@ def test_every_subcommand_has_help(capsys):
         assert "usage" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_killed_recording_keeps_all_but_the_last_second(tmp_path):
     import os
     import signal

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import untrained_baseline
 
 from ndst_app.cli import main
 from ndst_app.data.session import TELEMETRY_COLUMNS, Session, SessionWriter
@@ -94,16 +95,14 @@ def test_a_session_still_recording_is_not_edited(tmp_path):
     assert exclude_session(w.path).excluded_all
 
 
+@pytest.mark.slow
 def test_personalize_honours_and_reports_exclusions(tmp_path, capsys):
-    torch = pytest.importorskip("torch")
-    from ndst_app.nn.bdm import BDM
-    from ndst_app.nn.checkpoint import load_pb, save_model
-    from ndst_app.nn.preprocess import ActionScale
+    pytest.importorskip("torch")
+    from ndst_app.nn.checkpoint import load_pb
     from ndst_app.personalize import PersonalizeConfig, personalize
 
     models, sessions = tmp_path / "models", tmp_path / "sessions"
-    torch.manual_seed(0)
-    save_model(models / "baseline", BDM(), {"action_scale": ActionScale()})
+    untrained_baseline(models)
     for seed in (1, 2, 3):
         code = main(
             [

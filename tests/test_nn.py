@@ -221,6 +221,7 @@ def test_compute_features_match_the_bdm():
     assert reports[-1].stage == "features" and reports[-1].batch == reports[-1].batches == 3
 
 
+@pytest.mark.slow
 def test_train_pb_learns_and_leaves_the_bdm_unchanged(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
     bdm_dir = tmp_path / "bdm"
@@ -248,6 +249,7 @@ def test_train_pb_learns_and_leaves_the_bdm_unchanged(tmp_path):
         load_pb(tmp_path / "pb", bdm_sha256="f" * 64)
 
 
+@pytest.mark.slow
 def test_retrain_all_rows_trains_again_on_every_row_for_the_chosen_epochs(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
     data = _pb_dataset(bdm)
@@ -271,6 +273,7 @@ def test_retrain_all_rows_trains_again_on_every_row_for_the_chosen_epochs(tmp_pa
     assert not torch.equal(first_pb.head.weight, second_pb.head.weight)
 
 
+@pytest.mark.slow
 def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
     data = _pb_dataset(bdm)
@@ -338,6 +341,7 @@ def _bdm_data(n: int = 128):
     return images, speeds, actions
 
 
+@pytest.mark.slow
 def test_train_bdm_writes_model_and_resumes(tmp_path):
     images, speeds, actions = _bdm_data()
     cfg2 = TrainConfig(epochs=2, batch_size=32, num_threads=1, patience_epochs=5)
@@ -423,6 +427,7 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path):
     assert bdm_raw.shape == (3,) and pb_raw is not None and pb_raw.shape == (3,)
 
 
+@pytest.mark.slow
 def test_a_lookahead_pb_trains_saves_and_needs_its_input(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
     data = _pb_dataset(bdm)

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from conftest import untrained_baseline
 
 from ndst_app.cli import main
 from ndst_app.data.session import (
@@ -16,18 +17,18 @@ from ndst_app.data.session import (
     SessionWriter,
     update_meta,
 )
-from ndst_app.nn.bdm import BDM
-from ndst_app.nn.checkpoint import file_sha256, load_bdm, load_pb, save_model
-from ndst_app.nn.preprocess import ActionScale, InputConfig
+from ndst_app.nn.checkpoint import file_sha256, load_bdm, load_pb
+from ndst_app.nn.preprocess import InputConfig
 from ndst_app.personalize import PersonalizeConfig, personalize, training_sessions
+
+pytestmark = pytest.mark.slow  # trains PBs
 
 
 @pytest.fixture(scope="module")
 def world_dirs(tmp_path_factory):
     root = tmp_path_factory.mktemp("ndst")
     models, sessions = root / "models", root / "sessions"
-    torch.manual_seed(0)
-    save_model(models / "baseline", BDM(), {"action_scale": ActionScale()})
+    untrained_baseline(models)
     for seed in (1, 2):
         code = main(
             [

@@ -14,16 +14,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
+from conftest import untrained_baseline
 
 from ndst_app.cli import _dirs
 from ndst_app.cli_reproduce import add_parsers
-from ndst_app.nn.bdm import BDM
-from ndst_app.nn.checkpoint import save_model
-from ndst_app.nn.preprocess import ActionScale
 from ndst_app.reproduce import TINY, ExperimentConfig, compare_drives, compare_metrics, reproduce
 from ndst_app.reproduce.drives import FromZero, StallStop
 from ndst_app.reproduce.table import Column, Row, build_table, table_markdown
+
+pytestmark = pytest.mark.slow  # runs the reproduce pipeline end to end
 
 # TINY, with drives short enough for a loaded test machine (the untrained BDM stalls).
 TEST_BUDGET = replace(
@@ -39,8 +38,7 @@ def _tree(root: Path) -> dict[str, int]:
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("reproduce")
     models = root / "models"
-    torch.manual_seed(0)
-    save_model(models / "baseline", BDM(), {"action_scale": ActionScale()})
+    untrained_baseline(models)
     before = _tree(models)
     out = root / "report"
     cfg = ExperimentConfig(

@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import pytest
+
 from ndst_app.config import WorldConfig
 from ndst_app.nn.checkpoint import file_sha256, load_bdm, read_card
 from ndst_app.policies import PolicySpec, make_driver
@@ -9,6 +11,8 @@ from ndst_app.recording import StopRule, run_drive
 from ndst_app.sim.targets import ConstantTarget
 from ndst_app.sim.track import load_track
 from ndst_app.sim.world import World
+
+pytestmark = pytest.mark.slow  # closed-loop drives of the shipped baseline
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 

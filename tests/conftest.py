@@ -1,0 +1,45 @@
+"""Fixtures shared by the test files.
+
+The tiers: `python -m pytest -q` runs the fast tier (unit and small integration tests);
+training, spawned processes, servers, reproduce and end-to-end runs are marked `slow`, the
+headless-Chromium tests `browser`, and `.ci/run` runs them as its second step.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+
+def untrained_baseline(models_dir: Path, seed: int = 0) -> Path:
+    """An untrained BDM saved as `models_dir/baseline`: enough for every code path that needs a
+    baseline, and it takes a second instead of a training run."""
+    import torch
+
+    from ndst_app.nn.bdm import BDM
+    from ndst_app.nn.checkpoint import save_model
+    from ndst_app.nn.preprocess import ActionScale
+
+    torch.manual_seed(seed)
+    target = Path(models_dir) / "baseline"
+    save_model(target, BDM(), {"action_scale": ActionScale()})
+    return target
+
+
+def chromium_path() -> str | None:
+    """Chromium for the browser tests: $NDST_CHROMIUM, else `chromium` on the PATH."""
+    given = os.environ.get("NDST_CHROMIUM")
+    if given:
+        return given if Path(given).is_file() else None
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture
+def baseline_models(tmp_path: Path) -> Path:
+    """A models folder holding an untrained baseline."""
+    models = tmp_path / "models"
+    untrained_baseline(models)
+    return models
