@@ -229,17 +229,27 @@ def cmd_personalize(args: argparse.Namespace) -> int:
     from ndst_app.personalize import PersonalizeConfig, personalize
     from ndst_app.progress import ProgressBar
 
-    cfg = PersonalizeConfig(
-        epochs=args.epochs,
-        patience_epochs=args.patience,
-        lr=args.lr,
-        threads=args.threads,
-        seed=args.seed,
-        longitudinal_scale=args.longitudinal_scale,
-        head_refit=not args.no_head_refit,
-        lookahead=args.lookahead,
-        retrain_all_rows=args.retrain_all_rows,
-    )
+    given = {
+        "lookahead": args.lookahead,
+        "retrain_all_rows": args.retrain_all_rows,
+        "waits_target_zero": args.waits_target_zero,
+        "envelope": args.envelope,
+        "pedal_window_s": args.pedal_window,
+    }
+    make = PersonalizeConfig.paper if args.paper else PersonalizeConfig
+    try:
+        cfg = make(
+            epochs=args.epochs,
+            patience_epochs=args.patience,
+            lr=args.lr,
+            threads=args.threads,
+            seed=args.seed,
+            longitudinal_scale=args.longitudinal_scale,
+            head_refit=not args.no_head_refit,
+            **{k: v for k, v in given.items() if v is not None},
+        )
+    except ValueError as e:
+        raise UserError(str(e)) from None
     bars: dict[str, ProgressBar] = {}
 
     def progress(p) -> None:
@@ -514,16 +524,35 @@ def build_parser() -> argparse.ArgumentParser:
         "with dropout off, kept if the validation loss improves)",
     )
     p.add_argument(
-        "--lookahead",
+        "--paper",
         action="store_true",
-        help="option, not the paper's: give the PB a fifth input, the road's curvature "
-        "400 m ahead from the track map (see the README for its measured effect)",
+        help="the paper's method: four PB inputs, one training run, the recorded labels, no "
+        "envelope (the flags below still change single parts)",
     )
+    recipe = [
+        ("lookahead", "the PB's fifth input, the road's curvature 400 m ahead (track map)"),
+        (
+            "retrain-all-rows",
+            "once early stopping has chosen the epoch count, train again on "
+            "every row, the validation chunks too",
+        ),
+        ("waits-target-zero", "the driver's own stops under a target > 0 train with target 0"),
+        ("envelope", "measure the driver's envelope into the card; driving keeps the PB in it"),
+    ]
+    for flag, what in recipe:
+        p.add_argument(
+            f"--{flag}",
+            action=argparse.BooleanOptionalAction,
+            default=None,
+            help=f"default recipe, not the paper's: {what}",
+        )
     p.add_argument(
-        "--retrain-all-rows",
-        action="store_true",
-        help="option, not the paper's: once early stopping has chosen the epoch count, train "
-        "again on every row, the validation chunks too (takes 0.4-0.8x longer; see the README)",
+        "--pedal-window",
+        type=float,
+        default=None,
+        metavar="S",
+        help="default recipe, not the paper's: train on the pedal averaged over S seconds "
+        "(the driver's intent, not a keyboard's flicker; 1; 0 = the recorded command)",
     )
     _dirs(p)
     p.set_defaults(func=cmd_personalize)

@@ -16,10 +16,12 @@ import numpy as np
 
 from ndst_app.analysis.coverage import coverage_of_sessions
 from ndst_app.analysis.metrics import load_session_track
+from ndst_app.analysis.training_rows import IntentConfig, training_rows
 from ndst_app.data.names import validate_driver_name, validate_session_id
 from ndst_app.data.session import Session, SessionError, list_sessions, new_id_dir
+from ndst_app.drivers.envelope import DriverEnvelope
 from ndst_app.nn.checkpoint import file_sha256, load_bdm
-from ndst_app.nn.dataset import load_drive_arrays
+from ndst_app.nn.dataset import DriveArrays, load_drive_arrays, usable_rows
 from ndst_app.nn.preprocess import ActionScale
 from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
 from ndst_app.policies import baseline_dir
@@ -47,17 +49,50 @@ class PersonalizeConfig:
     # (nn/train.refit_pb_head): removes the dropout train/drive shift, kept only if the
     # validation loss improves.
     head_refit: bool = True
-    # Option, not the authors': a fifth PB input, the road's curvature ahead from the track
-    # map (sim/lookahead.py). Sessions must be on tracks that load; driving then needs the
-    # track too (the CLI and the app give it).
-    lookahead: bool = False
-    # Option, not the authors': after early stopping has chosen the epoch count, train again
-    # on every row, the validation chunks too (nn/train.train_pb); 0.4-0.8x more time.
-    retrain_all_rows: bool = False
+    # Not the authors' (the default recipe; `paper()` turns it off): a fifth PB input, the
+    # road's curvature ahead from the track map (sim/lookahead.py). Sessions must be on tracks
+    # that load; driving then needs the track too (the CLI and the app give it).
+    lookahead: bool = True
+    # Not the authors' (default recipe): after early stopping has chosen the epoch count, train
+    # again on every row, the validation chunks too (nn/train.train_pb).
+    retrain_all_rows: bool = True
+    # Not the authors' (default recipe): the PB learns the driver's intended pedal, the
+    # throttle - brake averaged over this centred window (analysis/training_rows.py), not a
+    # keyboard's on/off flicker; 0 trains on the recorded command.
+    pedal_window_s: float = 1.0
+    # Not the authors' (default recipe): the driver's own stops under a target > 0 train with
+    # target 0, so that "standing, target 20" is never taught as "brake".
+    waits_target_zero: bool = True
+    # Not the authors' (default recipe): measure the driver's envelope (drivers/envelope.py)
+    # into the card; driving then keeps the PB inside it, or inside what the BDM does.
+    envelope: bool = True
 
     def __post_init__(self) -> None:
         if not self.longitudinal_scale > 0:
             raise ValueError(f"longitudinal_scale must be > 0, got {self.longitudinal_scale}")
+        if not self.pedal_window_s >= 0:
+            raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
+
+    @classmethod
+    def paper(cls, **changes: Any) -> PersonalizeConfig:
+        """The authors' method: four inputs, one training run, the recorded labels, no
+        envelope (the default of `reproduce`; `personalize --paper`)."""
+        return cls(
+            **{
+                "lookahead": False,
+                "retrain_all_rows": False,
+                "pedal_window_s": 0.0,
+                "waits_target_zero": False,
+                "envelope": False,
+                **changes,
+            }
+        )
+
+    @property
+    def intent(self) -> IntentConfig:
+        return IntentConfig(
+            pedal_window_s=self.pedal_window_s, waits_target_zero=self.waits_target_zero
+        )
 
 
 def _pb_scale(bdm_scale: ActionScale, longitudinal: float) -> ActionScale:
@@ -125,6 +160,39 @@ def training_sessions(
     return chosen, skipped
 
 
+def apply_training_rows(
+    sessions: Sequence[Session], arrays: DriveArrays, cfg: PersonalizeConfig
+) -> tuple[DriverEnvelope | None, int]:
+    """Put the intended labels and the targets as asked into `arrays` (in place); the driver's
+    envelope (None unless cfg.envelope) and how many rows were a wait under a target > 0."""
+    parts = [training_rows(s, cfg.intent) for s in sessions]
+    picks = [usable_rows(s) for s in sessions]
+    if [len(r) for r in picks] != list(arrays.session_rows):
+        raise SessionError("a session changed while it was read for training; run again")
+
+    def cat(values: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(values) if values else np.empty(0)
+
+    arrays.actions[:, 1] = cat([p.throttle[r] for p, r in zip(parts, picks, strict=True)])
+    arrays.actions[:, 2] = cat([p.brake[r] for p, r in zip(parts, picks, strict=True)])
+    arrays.target_speeds_mps[:] = cat([p.target_mps[r] for p, r in zip(parts, picks, strict=True)])
+    waits = int(sum(np.count_nonzero(p.waits[r]) for p, r in zip(parts, picks, strict=True)))
+    if not cfg.envelope:
+        return None, waits
+
+    def col(name: str) -> np.ndarray:
+        return cat([s.column(name)[r] for s, r in zip(sessions, picks, strict=True)])
+
+    envelope = DriverEnvelope.measure(
+        col("speed_mps"),
+        col("target_speed_mps"),
+        col("ax_mps2"),
+        col("ay_mps2"),
+        cat([p.curvature_per_m[r] for p, r in zip(parts, picks, strict=True)]),
+    )
+    return envelope, waits
+
+
 def personalize(
     driver: str,
     sessions_dir: Path,
@@ -177,6 +245,13 @@ def personalize(
     if left_out:
         log(f"rows left out (excluded ranges or no image): {left_out}")
     log(f"{len(arrays)} samples from {len(sessions)} session(s)")
+    envelope, waits = apply_training_rows(sessions, arrays, cfg)
+    if cfg.pedal_window_s > 0:
+        log(f"labels: the intended pedal, averaged over {cfg.pedal_window_s:g} s")
+    if waits:
+        log(f"{waits} rows of the driver's own stops train with target 0")
+    if envelope is not None:
+        log(f"envelope: {envelope.describe()}")
 
     import torch
 
@@ -219,6 +294,11 @@ def personalize(
         "coverage": coverage.to_dict(),
         "personalize_config": asdict(cfg),
         "lookahead": ahead_cfg.to_dict() if ahead_cfg is not None else None,
+        "envelope": envelope.to_dict() if envelope is not None else None,
+        "labels": {
+            "pedal_window_s": cfg.pedal_window_s,
+            "wait_rows_target_zero": waits,
+        },
         "code_version": code_version(),
     }
     result = train_pb(

@@ -119,27 +119,48 @@ def lookahead_of(cards: dict[str, Any]):
     return LookaheadConfig.from_dict(pb_card["lookahead"])
 
 
-def make_driver(spec: PolicySpec, models_dir: Path, track: Track, config: WorldConfig, seed=0):
-    """A driver for the spec, and a description for the session's metadata."""
-    if spec.kind == "scripted":
-        from ndst_app.drivers.scripted import ScriptedDriver, parse_style
+def envelope_of(cards: dict[str, Any]):
+    """The driver's envelope from the loaded PB's card (`drivers.envelope`), None without."""
+    from ndst_app.drivers.envelope import DriverEnvelope
 
-        driver = ScriptedDriver(track, parse_style(spec.style), config.vehicle, config.dt_s, seed)
-        return driver, driver.describe()
+    raw = (cards.get("pb") or {}).get("envelope")
+    if raw is None:
+        return None
+    try:
+        return DriverEnvelope.from_dict(raw)
+    except (TypeError, ValueError) as e:
+        from ndst_app.nn.checkpoint import ModelError
+
+        raise ModelError(f"{cards.get('pb_dir')}/card.json: {e}") from None
+
+
+def neural_driver(
+    models_dir: Path,
+    spec: PolicySpec,
+    vehicle,
+    dt_s: float,
+    pb_on: bool = True,
+    track: Track | None = None,
+):
+    """A NeuralDriver for a baseline or personal spec, and a description for metadata.
+
+    One torch thread: two multi-threaded torch processes on two cores made inference 40x
+    slower. The track may be set later (`driver.track`), before the drive starts.
+    """
     import torch
 
     from ndst_app.drivers.neural import NeuralDriver
 
-    # One thread: two multi-threaded torch processes on two cores made inference 40x slower.
     torch.set_num_threads(1)
     policy, cards = load_ndst(models_dir, spec)
     driver = NeuralDriver(
         policy,
-        config.vehicle,
-        config.dt_s,
-        pb_enabled=spec.kind == "personal",
+        vehicle,
+        dt_s,
+        pb_enabled=spec.kind == "personal" and pb_on,
         lookahead=lookahead_of(cards),
         track=track,
+        envelope=envelope_of(cards),
     )
     describe = {
         "kind": spec.kind,
@@ -147,5 +168,16 @@ def make_driver(spec: PolicySpec, models_dir: Path, track: Track, config: WorldC
         "bdm_sha256": cards["bdm"].get("weights_sha256"),
         "pb_dir": cards.get("pb_dir"),
         "pb_sha256": cards["pb"].get("weights_sha256") if "pb" in cards else None,
+        "envelope": (cards.get("pb") or {}).get("envelope"),
     }
     return driver, describe
+
+
+def make_driver(spec: PolicySpec, models_dir: Path, track: Track, config: WorldConfig, seed=0):
+    """A driver for the spec, and a description for the session's metadata."""
+    if spec.kind == "scripted":
+        from ndst_app.drivers.scripted import ScriptedDriver, parse_style
+
+        driver = ScriptedDriver(track, parse_style(spec.style), config.vehicle, config.dt_s, seed)
+        return driver, driver.describe()
+    return neural_driver(models_dir, spec, config.vehicle, config.dt_s, track=track)

@@ -118,6 +118,12 @@ def main() -> None:
     ap.add_argument("--no-head-refit", action="store_true", help="PersonalizeConfig")
     ap.add_argument("--lookahead", action="store_true", help="PersonalizeConfig (an option)")
     ap.add_argument("--retrain-all-rows", action="store_true", help="PersonalizeConfig (option)")
+    ap.add_argument(
+        "--default-recipe",
+        action="store_true",
+        help="train with personalize's defaults (the recipe the app uses) instead of the "
+        "paper's PB plus the options given",
+    )
     ap.add_argument("--seeds", default="0", help="PB training seeds, comma-separated (0)")
     ap.add_argument("--styles", default="AB", help="which PBs to train: A, B or AB (AB)")
     args = ap.parse_args()
@@ -146,14 +152,16 @@ def main() -> None:
         if args.skip_train:
             policies[row] = f"personal:{driver}"
             continue
-        cfg = PersonalizeConfig(
+        # The style experiment's tables are the paper's PB plus the named options.
+        make = PersonalizeConfig if args.default_recipe else PersonalizeConfig.paper
+        cfg = make(
             epochs=args.epochs,
             threads=2,
             seed=seed,
             longitudinal_scale=args.longitudinal_scale,
             head_refit=not args.no_head_refit,
-            lookahead=args.lookahead,
-            retrain_all_rows=args.retrain_all_rows,
+            lookahead=args.lookahead or args.default_recipe,
+            retrain_all_rows=args.retrain_all_rows or args.default_recipe,
         )
         r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
         policies[row] = f"personal:{driver}/{Path(r['model_dir']).name}"

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ndst_app.data.session import as_stored
+from ndst_app.drivers.guard_rules import rules_of
 from ndst_app.drivers.neural import GuardConfig, NeuralDriver, PostProcess
 from ndst_app.types import Observation
 
@@ -101,7 +102,7 @@ def test_guard_keeps_a_bdm_brake():
     d = NeuralDriver(FakePolicy([0.0, 0.0, 0.4], [0.0, 0.5, 0.05]))
     u = d.act(OBS)
     assert u.brake == pytest.approx(0.4) and u.throttle == 0.0
-    assert d.interventions == 1 and d.last["guard"] == 1.0
+    assert d.interventions == 1 and rules_of(d.last["guard"]) == ["bdm_brake"]
 
 
 def test_guard_bounds_the_steering_correction():

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from ndst_app.data.session import Session
+from ndst_app.drivers.guard_rules import rule_counts
 from ndst_app.sim.track import Track, TrackError, load_track
 
 __all__ = [
@@ -83,9 +84,9 @@ class Trace:
 
     `ax_mps2` is the body-frame longitudinal acceleration, `ay_mps2` the body-frame lateral one
     (left positive). `lateral_offset_m` is measured from the driving-lane centre, as in the
-    session's telemetry. `guard` is a per-step value whose sum is the number of guard
-    interventions (a 0/1 "the guard intervened this step" flag, or a per-step count, never a
-    running total). `progress_m` is the distance along the track; None derives it by
+    session's telemetry. `guard` is the per-step bit mask of the guard's rules that acted
+    (`drivers.guard_rules`; 0 = none, and an older 0/1 flag reads as its first rule).
+    `progress_m` is the distance along the track; None derives it by
     integrating speed over time.
     """
 
@@ -144,8 +145,8 @@ def trace_from_session(session: Session, track: Track | None = None) -> Trace:
     load). With a track, `off_road` is estimated from the lateral offset (a wheel beyond the
     road edge, the car assumed parallel to the road; the wheel track comes from meta.vehicle)
     and `progress_m` is the unwrapped station. Without one both are left to `drive_metrics`'
-    fallbacks (unknown, and integrated speed). The `guard` column, when present, is read as
-    a per-step 0/1 flag of "the guard intervened this step".
+    fallbacks (unknown, and integrated speed). The `guard` column, when present, is the
+    per-step bit mask of the guard's rules (see `Trace`).
     """
     if track is None:
         track = load_session_track(session)
@@ -400,7 +401,8 @@ def drive_metrics(
     gg_area, jerk_rms_mps3, dist_to_target_from_standstill_m, curve_exit_dist_to_target_m,
     guard_interventions; extras: frames, max_speed_mps, ax_max_mps2, ax_min_mps2,
     ay_max_abs_mps2, off_road_steps, curve_exits_counted, curve_exits_unreached,
-    guard_steps, per_road_type ({straight, left, right} -> G-G summary; None without a track).
+    guard_steps, guard_rules ({rule: steps}, None without a guard column), per_road_type
+    ({straight, left, right} -> G-G summary; None without a track).
 
     Each row stands for one control step (the median time step): `duration_s` and
     `distance_m` include the last row's step, as meta.duration_s does. `laps_completed`
@@ -448,12 +450,13 @@ def drive_metrics(
         off_road_events = _rising_edges(trace.off_road)
         off_road_steps = int(np.count_nonzero(trace.off_road))
 
-    guard_interventions, guard_steps = 0, 0
+    guard_interventions, guard_steps, guard_rules = 0, 0, None
     if trace.guard is not None and n:
         g = np.clip(np.nan_to_num(trace.guard), 0.0, None)
-        total = float(np.sum(g))
-        guard_interventions = int(round(total)) if float(total).is_integer() else total
-        guard_steps = int(np.count_nonzero(g > 0))
+        # The per-step value is the bit mask of the rules that acted: a step is one
+        # intervention however many rules acted in it.
+        guard_interventions = guard_steps = int(np.count_nonzero(g > 0))
+        guard_rules = rule_counts(g)
 
     curve_exit = None
     exits_counted = exits_unreached = 0
@@ -499,6 +502,7 @@ def drive_metrics(
         "curve_exits_counted": exits_counted,
         "curve_exits_unreached": exits_unreached,
         "guard_steps": guard_steps,
+        "guard_rules": guard_rules,
         "per_road_type": per_road,
     }
     return _json_safe(metrics)

@@ -106,31 +106,13 @@ def load_policy(
     models_dir: Path, key: str, vehicle: VehicleConfig, dt_s: float, pb_on: bool = True
 ) -> LoadedPolicy:
     """A NeuralDriver for 'baseline' or 'personal:<driver>/<id>' (torch, one thread)."""
-    import torch
+    from ndst_app.policies import neural_driver
 
-    from ndst_app.drivers.neural import NeuralDriver
-    from ndst_app.policies import load_ndst, lookahead_of
-
-    torch.set_num_threads(1)
     spec = parse_policy(key)
     if spec.kind == "scripted":
         raise ValueError("the app's autopilot drives neural policies only")
-    policy, cards = load_ndst(models_dir, spec)
-    # The track is set by the loop before each drive (a look-ahead PB reads it).
-    driver = NeuralDriver(
-        policy,
-        vehicle,
-        dt_s,
-        pb_enabled=spec.kind == "personal" and pb_on,
-        lookahead=lookahead_of(cards),
-    )
-    describe = {
-        "kind": spec.kind,
-        "bdm_dir": cards["bdm_dir"],
-        "bdm_sha256": cards["bdm"].get("weights_sha256"),
-        "pb_dir": cards.get("pb_dir"),
-        "pb_sha256": cards["pb"].get("weights_sha256") if "pb" in cards else None,
-    }
+    # The track is set by the loop before each drive (a look-ahead PB and the envelope read it).
+    driver, describe = neural_driver(models_dir, spec, vehicle, dt_s, pb_on)
     return LoadedPolicy(key, policy_label(spec), driver, describe)
 
 

@@ -722,8 +722,8 @@ class SimLoop:
         self,
         client_id: int | None,
         epochs: int,
-        lookahead: bool = False,
-        retrain_all_rows: bool = False,
+        lookahead: bool = True,
+        retrain_all_rows: bool = True,
     ) -> None:
         if self.training.busy:
             self.panels.notify(client_id, "Already training", "Wait for it, or cancel it.")

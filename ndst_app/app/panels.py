@@ -178,15 +178,14 @@ class Panels:
             lookahead = gui.add_checkbox(
                 "Road look-ahead",
                 cfg.budget.lookahead,
-                hint="option, not the paper's: the PB also reads the road's curvature 400 m "
-                "ahead from the track map (a gentle style's PB comes closer, see the README)",
+                hint="default recipe, not the paper's: the PB also reads the road's curvature "
+                "400 m ahead from the track map (untick both for the paper's four-input PB)",
             )
             retrain_all_rows = gui.add_checkbox(
                 "Train again on all rows",
                 cfg.budget.retrain_all_rows,
-                hint="option, not the paper's: once early stopping has chosen the epoch count, "
-                "train again on every row, the validation chunks too (with the look-ahead it "
-                "held a gentle style within 25 % on every seed, see the README)",
+                hint="default recipe, not the paper's: once early stopping has chosen the epoch "
+                "count, train again on every row, the validation chunks too",
             )
             personalize = gui.add_button("Personalize", color="green", icon=viser.Icon.SPARKLES)
             cancel = gui.add_button("Cancel training", icon=viser.Icon.X, disabled=True)

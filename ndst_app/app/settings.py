@@ -19,8 +19,8 @@ class TrainBudget:
     patience_epochs: int = 4  # epochs without a better validation loss before stopping
     chunk_s: float = 10.0  # validation chunk length (a take needs two chunks at least)
     seed: int = 0  # initialisation, split and shuffling
-    lookahead: bool = False  # the PB option: the road's curvature ahead as a fifth input
-    retrain_all_rows: bool = False  # the option: train again on every row for the chosen epochs
+    lookahead: bool = True  # the default recipe: the road's curvature ahead as a fifth input
+    retrain_all_rows: bool = True  # the default recipe: train again on every row
 
 
 @dataclass(frozen=True)

@@ -105,8 +105,8 @@ class SetPB(Command):
 @dataclass(frozen=True)
 class StartPersonalize(Command):
     epochs: int = 15
-    lookahead: bool = False  # the PB option (personalize --lookahead)
-    retrain_all_rows: bool = False  # the option (personalize --retrain-all-rows)
+    lookahead: bool = True  # the default recipe (personalize --lookahead)
+    retrain_all_rows: bool = True  # the default recipe (personalize --retrain-all-rows)
 
 
 @dataclass(frozen=True)

@@ -72,7 +72,7 @@ class Training:
         return self.job is not None and not self.job.state.finished
 
     def start(
-        self, driver: str, epochs: int, lookahead: bool = False, retrain_all_rows: bool = False
+        self, driver: str, epochs: int, lookahead: bool = True, retrain_all_rows: bool = True
     ) -> None:
         budget = dataclasses.replace(
             self.cfg.budget,

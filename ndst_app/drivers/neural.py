@@ -16,7 +16,17 @@ The guard keeps the BDM's safety-critical actions, the property the paper builds
 - the PB may not push the lateral acceleration beyond `max_ay_mps2`: where the car already
   corners harder than that, it may not add throttle beyond the BDM's nor brake less;
   and its steering is clipped to the envelope unless the BDM itself asks for more.
-Every step where a rule changed the PB's output counts as one intervention.
+With a PB that carries its driver's envelope (drivers/envelope.py), three more rules keep the
+car inside what its driver or the BDM would do:
+- above the envelope (the driver's top speed, the target plus their overshoot, the speed
+  from which their braking meets the curves ahead) the PB may not add throttle beyond the
+  BDM's nor brake less; `coast_above_mps` past it the throttle is cut, and further past it
+  the car brakes in proportion;
+- launch: standing still with a target above zero for `launch_after_s`, the PB may not hold
+  the car where the BDM would move off (a take that taught "brake" there never strands it).
+Every step where a rule changed the PB's output counts as one intervention, and each rule's
+steps are counted by name (`GUARD_RULES`); the per-step `guard` value is the bit mask of the
+rules that acted (bit i = GUARD_RULES[i]).
 """
 
 from __future__ import annotations
@@ -28,6 +38,8 @@ import numpy as np
 
 from ndst_app.config import VehicleConfig
 from ndst_app.data.session import as_stored
+from ndst_app.drivers.envelope import DriverEnvelope
+from ndst_app.drivers.guard_rules import BIT, GUARD_RULES, rules_of
 from ndst_app.nn.pb import NDST
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.sim.track import Track
@@ -73,6 +85,13 @@ class GuardConfig:
     max_steer_correction: float = 0.05  # |PB steering - BDM steering|, fraction of full lock
     max_ay_mps2: float = 5.0  # lateral-acceleration envelope
     pb_switch_per_s: float = 2.0  # PB weight change rate: off -> on in 0.5 s
+    use_envelope: bool = True  # apply the driver's envelope when the PB's card has one
+    approach_band_mps: float = 0.5  # below the envelope by less: no more throttle than the BDM
+    coast_above_mps: float = 0.5  # above the envelope by more: no throttle at all
+    brake_above_mps: float = 1.5  # above the envelope by more: brake, per m/s beyond it
+    brake_per_mps: float = 0.08  # brake command per m/s past brake_above_mps (up to 0.4)
+    launch_after_s: float = 1.0  # standing this long with a target > 0: the launch rule acts
+    launch_min_target_mps: float = 1.0  # targets below this are a stop: the car may stand
 
 
 class NeuralDriver:
@@ -93,6 +112,7 @@ class NeuralDriver:
         post: PostProcess | None = None,
         lookahead: LookaheadConfig | None = None,
         track: Track | None = None,
+        envelope: DriverEnvelope | None = None,
     ) -> None:
         need = policy.lookahead_size
         if need and (lookahead is None or lookahead.size != need):
@@ -105,6 +125,7 @@ class NeuralDriver:
         self.dt_s = dt_s
         self.guard = guard or GuardConfig()
         self.post = post or PostProcess()
+        self.envelope = envelope if self.guard.use_envelope else None
         self.pb_enabled = pb_enabled and policy.pb is not None
         self.reset()
 
@@ -118,12 +139,37 @@ class NeuralDriver:
     def reset(self) -> None:
         self.pb_weight = 1.0 if self.pb_enabled else 0.0
         self.interventions = 0
+        self.rule_counts = dict.fromkeys(GUARD_RULES, 0)
+        self._standing_s = 0.0
         self.last: dict[str, float] = {}
 
-    def guarded(self, bdm: np.ndarray, pb: np.ndarray, obs: Observation) -> tuple[np.ndarray, bool]:
-        """The PB's action bounded by the guard; True when a rule changed it."""
+    def envelope_speed(self, obs: Observation) -> tuple[float, str]:
+        """The envelope's speed bound here and the rule that sets it (inf, "" without one)."""
+        env = self.envelope
+        if env is None:
+            return math.inf, ""
+        bounds = [
+            (env.top_speed_mps(), "top_speed"),
+            (env.target_speed_mps(obs.target_speed_mps), "target_speed"),
+        ]
+        if self.track is not None:
+            bounds.append(
+                (env.curves_ahead_mps(self.track, obs.station_m, obs.speed_mps), "curve_speed")
+            )
+        return min(bounds)
+
+    def guarded(self, bdm: np.ndarray, pb: np.ndarray, obs: Observation) -> tuple[np.ndarray, int]:
+        """The PB's action bounded by the guard, and the bit mask of the rules that changed it."""
         g = self.guard
         out = pb.astype(float).copy()
+        mask = 0
+
+        def note(rule: str, before: np.ndarray) -> None:
+            nonlocal mask
+            if np.any(np.abs(out - before) > 1e-9):
+                mask |= BIT[rule]
+
+        before = out.copy()
         s_lo, s_hi = bdm[0] - g.max_steer_correction, bdm[0] + g.max_steer_correction
         out[0] = min(s_hi, max(s_lo, out[0]))
         # Steering envelope: |ay| ~ v^2 tan(delta) / L, unless the BDM itself steers harder.
@@ -133,13 +179,40 @@ class NeuralDriver:
         )
         limit = max(limit, abs(float(bdm[0])))
         out[0] = min(limit, max(-limit, out[0]))
+        note("steering", before)
         if bdm[2] > g.keep_brake_above:
+            before = out.copy()
             out[2] = max(out[2], bdm[2])
             out[1] = min(out[1], bdm[1])
+            note("bdm_brake", before)
         if abs(obs.ay_mps2) > g.max_ay_mps2:
+            before = out.copy()
             out[1] = min(out[1], bdm[1])
             out[2] = max(out[2], bdm[2])
-        return out, bool(np.any(np.abs(out - pb) > 1e-9))
+            note("lateral_accel", before)
+        bound, rule = self.envelope_speed(obs)
+        excess = obs.speed_mps - bound
+        if excess > -g.approach_band_mps:
+            before = out.copy()
+            out[1] = min(out[1], bdm[1])
+            out[2] = max(out[2], bdm[2])
+            if excess > g.coast_above_mps:
+                out[1] = 0.0
+            if excess > g.brake_above_mps:
+                push = min(0.4, g.brake_per_mps * (excess - g.brake_above_mps) + 0.02)
+                out[2] = max(out[2], push)
+            note(rule, before)
+        if (
+            self._standing_s >= g.launch_after_s
+            and obs.target_speed_mps >= g.launch_min_target_mps
+            and bdm[1] > bdm[2]
+            and bdm[2] <= g.keep_brake_above
+        ):
+            before = out.copy()
+            out[1] = max(out[1], bdm[1])
+            out[2] = min(out[2], bdm[2])
+            note("launch", before)
+        return out, mask
 
     def act(self, obs: Observation) -> Control:
         if obs.image is None:
@@ -154,12 +227,15 @@ class NeuralDriver:
         step = self.guard.pb_switch_per_s * self.dt_s
         goal = 1.0 if self.pb_enabled else 0.0
         self.pb_weight += min(step, max(-step, goal - self.pb_weight))
-        intervened = False
+        mask = 0
         action = bdm
         if pb is not None and self.pb_weight > 0.0:
-            safe_pb, intervened = self.guarded(bdm, pb, obs)
+            safe_pb, mask = self.guarded(bdm, pb, obs)
             action = (1.0 - self.pb_weight) * bdm + self.pb_weight * safe_pb
-            self.interventions += int(intervened)
+            self.interventions += int(mask != 0)
+            for rule in rules_of(mask):
+                self.rule_counts[rule] += 1
+        self._standing_s = self._standing_s + self.dt_s if obs.speed_mps < 0.3 else 0.0
         nan = float("nan")
         self.last = {
             "bdm_steering": float(bdm[0]),
@@ -169,6 +245,6 @@ class NeuralDriver:
             "pb_throttle": float(pb[1]) if pb is not None else nan,
             "pb_brake": float(pb[2]) if pb is not None else nan,
             "pb_weight": self.pb_weight,
-            "guard": float(intervened),
+            "guard": float(mask),
         }
         return self.post.apply(float(action[0]), float(action[1]), float(action[2]))

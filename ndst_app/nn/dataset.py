@@ -37,7 +37,8 @@ class DriveArrays:
         return len(self.speeds_mps)
 
 
-def _usable_rows(session: Session) -> np.ndarray:
+def usable_rows(session: Session) -> np.ndarray:
+    """The rows a network trains on: not excluded by cleaning, with a camera frame."""
     has_image = session.column("image") != ""
     return np.flatnonzero(session.training_mask() & has_image)
 
@@ -51,7 +52,7 @@ def load_drive_arrays(
 ) -> DriveArrays:
     """Decode every usable frame of the sessions into network-size arrays."""
     sessions = [Session.open(p) for p in paths]
-    rows = [_usable_rows(s) for s in sessions]
+    rows = [usable_rows(s) for s in sessions]
     total = int(sum(len(r) for r in rows))
     if total == 0:
         raise SessionError("no usable frames in the given sessions (excluded or telemetry-only)")

@@ -275,7 +275,8 @@ class Experiment:
         from ndst_app.personalize import PersonalizeConfig, personalize
 
         b = self.cfg.budget
-        cfg = PersonalizeConfig(
+        # reproduce is the paper's experiment: the authors' PB unless an option is asked for.
+        cfg = PersonalizeConfig.paper(
             epochs=b.pb_epochs,
             patience_epochs=b.pb_patience,
             chunk_s=b.pb_chunk_s,

@@ -1,0 +1,199 @@
+"""The driver's envelope: how fast this person drove, for the situation, and how near the target.
+
+A PB answers states its training data never showed (above the target, above the driver's
+top speed, a curve sharper than any they took) with whatever its weights extrapolate, and a
+5-minute take leaves many such states. The envelope is measured once from the training rows
+and stored in the PB's card; while driving, the guard (drivers/neural.py) lets the PB take
+the car above it only as far as the BDM itself goes. So a PB never takes the car where
+neither its driver nor the BDM would go.
+
+Three bounds, the lowest applies:
+- top speed: the highest speed the driver drove, plus `speed_margin_frac`;
+- target: the target plus the driver's own overshoot (the 99th percentile of speed - target)
+  plus `target_margin_mps`: a driver who always kept to the target is held to it;
+- curves: for each band of road curvature, the highest speed the driver drove there (plus the
+  margin); in a band they never drove, the speed at which their highest lateral acceleration
+  would be reached. Curves ahead count from where the driver's own braking, planned at
+  `plan_decel_frac` of their firm deceleration, would have to start.
+
+Only numpy and the track: measured from arrays, so personalize, tests and scripts share it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ndst_app.sim.track import Track
+
+# Edges of the curvature bands (1/m): radius > 2 km counts as straight; 1-2 km, 500 m-1 km
+# (the paper's 550 m arcs), 250-500 m, 125-250 m, 60-125 m, tighter.
+CURVATURE_EDGES_PER_M: tuple[float, ...] = (0.0005, 0.001, 0.002, 0.004, 0.008, 0.016)
+
+
+@dataclass(frozen=True)
+class EnvelopeConfig:
+    """How the envelope is measured and how much room it leaves."""
+
+    curvature_edges_per_m: tuple[float, ...] = CURVATURE_EDGES_PER_M  # band edges, increasing
+    min_seconds_per_band: float = 4.0  # a band driven for less is not measured (lateral bound)
+    control_hz: float = 20.0  # rows per second of the arrays it is measured from
+    speed_margin_frac: float = 0.03  # room above the driver's top and curve speeds
+    target_margin_mps: float = 0.5  # room above the target plus the driver's overshoot
+    overshoot_quantile: float = 0.99  # the driver's overshoot: this quantile of speed - target
+    ay_quantile: float = 0.99  # the driver's lateral limit: this quantile of |ay|
+    min_plan_decel_mps2: float = 1.0  # slowest braking assumed when planning for a curve
+    plan_decel_frac: float = 0.7  # plans with this share of the driver's firm deceleration
+    min_speed_mps: float = 3.0  # rows slower than this say nothing about curve speeds
+
+
+@dataclass(frozen=True)
+class DriverEnvelope:
+    """What one driver did, as the guard reads it (stored as the card's `envelope`)."""
+
+    max_speed_mps: float  # the highest speed in the training rows
+    overshoot_mps: float  # the driver's overshoot above the target (>= 0)
+    ay_max_mps2: float  # the driver's lateral limit
+    decel_mps2: float  # the driver's firm deceleration (90th percentile while braking)
+    curve_speeds_mps: tuple[float | None, ...]  # per curvature band; None = not driven
+    config: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+
+    # -- measuring ------------------------------------------------------------------------------
+    @classmethod
+    def measure(
+        cls,
+        speed_mps: np.ndarray,
+        target_mps: np.ndarray,
+        ax_mps2: np.ndarray,
+        ay_mps2: np.ndarray,
+        curvature_per_m: np.ndarray,
+        cfg: EnvelopeConfig | None = None,
+    ) -> DriverEnvelope:
+        """From row-aligned arrays of the training rows (|curvature| of the road at each row)."""
+        cfg = cfg or EnvelopeConfig()
+        v = np.asarray(speed_mps, float)
+        ok = np.isfinite(v)
+        if not ok.any():
+            raise ValueError("the driver's envelope needs at least one row with a speed")
+        target = np.asarray(target_mps, float)
+        moving = ok & np.isfinite(target) & (target >= 1.0) & (v >= 1.0)
+        over = v[moving] - target[moving]
+        overshoot = float(np.quantile(over, cfg.overshoot_quantile)) if over.size else 0.0
+        ay = np.abs(np.asarray(ay_mps2, float))
+        ay = ay[np.isfinite(ay)]
+        ay_max = float(np.quantile(ay, cfg.ay_quantile)) if ay.size else 0.0
+        ax = np.asarray(ax_mps2, float)
+        braking = -ax[np.isfinite(ax) & (ax < -0.3)]
+        decel = float(np.quantile(braking, 0.9)) if braking.size else cfg.min_plan_decel_mps2
+        k = np.abs(np.asarray(curvature_per_m, float))
+        band = np.digitize(k, cfg.curvature_edges_per_m)
+        fast = ok & np.isfinite(k) & (v >= cfg.min_speed_mps)
+        speeds: list[float | None] = []
+        for b in range(len(cfg.curvature_edges_per_m) + 1):
+            sel = fast & (band == b)
+            enough = np.count_nonzero(sel) >= cfg.min_seconds_per_band * cfg.control_hz
+            speeds.append(float(np.max(v[sel])) if enough else None)
+        return cls(
+            max_speed_mps=float(np.max(v[ok])),
+            overshoot_mps=max(0.0, overshoot),
+            ay_max_mps2=ay_max,
+            decel_mps2=decel,
+            curve_speeds_mps=tuple(speeds),
+            config=cfg,
+        )
+
+    # -- reading --------------------------------------------------------------------------------
+    def curve_speed_mps(self, curvature_per_m: np.ndarray) -> np.ndarray:
+        """The speed bound of each |curvature| (inf on a straight the driver never drove)."""
+        cfg = self.config
+        k = np.abs(np.asarray(curvature_per_m, float))
+        band = np.digitize(k, cfg.curvature_edges_per_m)
+        measured = np.array(
+            [math.inf if s is None else s for s in self.curve_speeds_mps], dtype=float
+        )
+        room = 1.0 + cfg.speed_margin_frac
+        out = measured[band] * room
+        # A band they never drove: where their own lateral limit would be reached.
+        lateral = np.sqrt(max(self.ay_max_mps2, 0.5) * room / np.maximum(k, 1e-9))
+        unmeasured = ~np.isfinite(out)
+        out[unmeasured] = lateral[unmeasured]
+        return out
+
+    def top_speed_mps(self) -> float:
+        return self.max_speed_mps * (1.0 + self.config.speed_margin_frac)
+
+    def target_speed_mps(self, target_mps: float) -> float:
+        return target_mps + self.overshoot_mps + self.config.target_margin_mps
+
+    def curves_ahead_mps(self, track: Track, station_m: float, speed_mps: float) -> float:
+        """The highest speed here from which the driver's own braking meets every curve bound
+        ahead (inf when none binds)."""
+        cfg = self.config
+        decel = max(cfg.min_plan_decel_mps2, cfg.plan_decel_frac * self.decel_mps2)
+        horizon = min(speed_mps**2 / (2.0 * decel) + 30.0, 600.0)
+        ds = np.arange(0.0, horizon + 5.0, 5.0)
+        k = np.abs(track.curvature_at(station_m + ds))
+        if not track.closed:
+            k = np.where(station_m + ds > track.length_m, 0.0, k)
+        bound = self.curve_speed_mps(k)
+        return float(np.min(np.sqrt(bound**2 + 2.0 * decel * ds)))
+
+    # -- the card -------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["curve_speeds_mps"] = list(self.curve_speeds_mps)
+        d["config"]["curvature_edges_per_m"] = list(self.config.curvature_edges_per_m)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DriverEnvelope:
+        """From a card; ValueError naming the field for anything malformed."""
+        if not isinstance(d, dict):
+            raise ValueError("envelope must be an object")
+        raw_cfg = d.get("config", {})
+        if not isinstance(raw_cfg, dict):
+            raise ValueError("envelope.config must be an object")
+        known = {f for f in EnvelopeConfig.__dataclass_fields__}
+        cfg_kw = {k: v for k, v in raw_cfg.items() if k in known}
+        if "curvature_edges_per_m" in cfg_kw:
+            cfg_kw["curvature_edges_per_m"] = tuple(_numbers(cfg_kw["curvature_edges_per_m"]))
+        cfg = EnvelopeConfig(**cfg_kw)
+        speeds = d.get("curve_speeds_mps")
+        if not isinstance(speeds, list) or len(speeds) != len(cfg.curvature_edges_per_m) + 1:
+            raise ValueError("envelope.curve_speeds_mps must list one value per curvature band")
+        curve = tuple(None if s is None else _number(s, "curve_speeds_mps") for s in speeds)
+        return cls(
+            max_speed_mps=_number(d.get("max_speed_mps"), "max_speed_mps"),
+            overshoot_mps=_number(d.get("overshoot_mps"), "overshoot_mps"),
+            ay_max_mps2=_number(d.get("ay_max_mps2"), "ay_max_mps2"),
+            decel_mps2=_number(d.get("decel_mps2"), "decel_mps2"),
+            curve_speeds_mps=curve,
+            config=cfg,
+        )
+
+    def describe(self) -> str:
+        """One line for logs and the app."""
+        curves = ", ".join("-" if s is None else f"{s:.1f}" for s in self.curve_speeds_mps)
+        return (
+            f"top speed {self.max_speed_mps:.1f} m/s, {self.overshoot_mps:.1f} m/s over the "
+            f"target at most, lateral {self.ay_max_mps2:.2f} m/s^2, curve speeds by band "
+            f"[{curves}] m/s"
+        )
+
+
+def _number(v: Any, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+        raise ValueError(f"envelope.{name} must be a finite number >= 0, got {v!r}")
+    return float(v)
+
+
+def _numbers(v: Any) -> list[float]:
+    if not isinstance(v, list) or not v:
+        raise ValueError("envelope.config.curvature_edges_per_m must be a list of numbers")
+    out = [_number(x, "config.curvature_edges_per_m") for x in v]
+    if any(b <= a for a, b in zip(out, out[1:], strict=False)):
+        raise ValueError("envelope.config.curvature_edges_per_m must be increasing")
+    return out

@@ -1,0 +1,138 @@
+"""The driver's envelope and the guard rules that keep a PB inside it."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from test_neural_driver import OBS, FakePolicy
+
+from ndst_app.analysis.metrics import Trace, drive_metrics
+from ndst_app.drivers.envelope import CURVATURE_EDGES_PER_M, DriverEnvelope
+from ndst_app.drivers.guard_rules import GUARD_RULES, rule_counts, rules_of
+from ndst_app.drivers.neural import GuardConfig, NeuralDriver
+from ndst_app.sim.track import load_track
+
+
+def cruising_driver(top_mps: float = 22.0, n: int = 2000) -> DriverEnvelope:
+    """A driver who cruised at 15-22 m/s on a straight and took a 100 m arc at 12 m/s."""
+    speed = np.concatenate([np.linspace(15.0, top_mps, n), np.full(200, 12.0)])
+    target = np.concatenate([np.full(n, top_mps), np.full(200, 20.0)])
+    ax = np.concatenate([np.full(n, 0.3), np.full(200, -1.5)])
+    ay = np.concatenate([np.zeros(n), np.full(200, 1.44)])
+    k = np.concatenate([np.zeros(n), np.full(200, 0.01)])
+    return DriverEnvelope.measure(speed, target, ax, ay, k)
+
+
+def test_envelope_measures_top_speed_overshoot_and_curve_speeds():
+    env = cruising_driver()
+    assert env.max_speed_mps == pytest.approx(22.0)
+    assert env.overshoot_mps == pytest.approx(0.0)  # never above the target
+    assert env.ay_max_mps2 == pytest.approx(1.44)
+    assert len(env.curve_speeds_mps) == len(CURVATURE_EDGES_PER_M) + 1
+    assert env.curve_speeds_mps[0] == pytest.approx(22.0)  # straight
+    assert env.curve_speeds_mps[5] == pytest.approx(12.0)  # 0.008-0.016 1/m: the arc
+    assert env.curve_speeds_mps[2] is None  # 500 m-1 km: never driven
+    # Never driven: the speed at which their own lateral limit would be reached.
+    bound = env.curve_speed_mps(np.array([0.0018]))[0]
+    assert bound == pytest.approx(np.sqrt(1.44 * 1.03 / 0.0018))
+    assert env.target_speed_mps(20.0) == pytest.approx(20.5)
+
+
+def test_envelope_round_trips_through_the_card_and_rejects_bad_values():
+    env = cruising_driver()
+    assert DriverEnvelope.from_dict(env.to_dict()) == env
+    bad = env.to_dict() | {"max_speed_mps": float("nan")}
+    with pytest.raises(ValueError, match="max_speed_mps"):
+        DriverEnvelope.from_dict(bad)
+    with pytest.raises(ValueError, match="curve_speeds_mps"):
+        DriverEnvelope.from_dict(env.to_dict() | {"curve_speeds_mps": [1.0]})
+
+
+def test_curves_ahead_start_braking_where_the_drivers_own_decel_needs_it():
+    track = load_track("circuit-test")
+    env = cruising_driver()
+    stations = np.arange(0.0, track.length_m, 10.0)
+    bounds = np.array([env.curves_ahead_mps(track, s, 20.0) for s in stations])
+    k = np.abs(track.curvature_at(stations))
+    # In an arc the bound is the driver's curve speed there, on long straights it is higher.
+    assert np.all(bounds[k > 0.008] <= 12.0 * 1.03 + 1e-6)
+    assert bounds.max() > 20.0
+
+
+def make_driver(bdm, pb, env, **guard):
+    return NeuralDriver(FakePolicy(bdm, pb), envelope=env, guard=GuardConfig(**guard))
+
+
+def test_above_the_target_it_respected_the_pb_falls_back_to_the_bdm_then_coasts():
+    env = cruising_driver(top_mps=30.0)
+    d = make_driver([0.0, 0.3, 0.0], [0.0, 0.8, 0.0], env)
+    # Below the bound minus the approach band: the PB's throttle stands.
+    assert d.act(replace(OBS, speed_mps=19.5)).throttle == pytest.approx(0.8)
+    # Within the band: no more than the BDM's.
+    assert d.act(replace(OBS, speed_mps=20.2)).throttle == pytest.approx(0.3)
+    assert rules_of(d.last["guard"]) == ["target_speed"]
+    # Past the bound by more than coast_above_mps: no throttle at all.
+    u = d.act(replace(OBS, speed_mps=21.2))
+    assert u.throttle == 0.0
+    # Further: it brakes.
+    assert d.act(replace(OBS, speed_mps=23.0)).brake > 0.02
+    assert d.rule_counts["target_speed"] == 3
+
+
+def test_above_the_drivers_top_speed_the_pb_cannot_push_on():
+    env = cruising_driver(top_mps=22.0)
+    d = make_driver([0.0, 0.2, 0.0], [0.0, 0.9, 0.0], env)
+    u = d.act(replace(OBS, speed_mps=22.6, target_speed_mps=30.0))
+    assert u.throttle == pytest.approx(0.2)
+    assert rules_of(d.last["guard"]) == ["top_speed"]
+
+
+def test_without_an_envelope_or_with_it_switched_off_nothing_changes():
+    env = cruising_driver()
+    for d in (
+        make_driver([0, 0.3, 0], [0, 0.8, 0], None),
+        make_driver([0, 0.3, 0], [0, 0.8, 0], env, use_envelope=False),
+    ):
+        assert d.act(replace(OBS, speed_mps=25.0)).throttle == pytest.approx(0.8)
+        assert d.last["guard"] == 0.0
+
+
+def test_a_pb_that_holds_the_car_at_a_standstill_is_overruled_by_a_bdm_that_would_go():
+    d = make_driver([0.0, 0.4, 0.02], [0.0, 0.0, 0.38], None)
+    standing = replace(OBS, speed_mps=0.0, target_speed_mps=20.0)
+    first = d.act(standing)
+    assert first.brake > 0.3  # not yet: a person may pause
+    for _ in range(25):
+        u = d.act(standing)
+    assert u.throttle == pytest.approx(0.4) and u.brake == 0.0
+    assert "launch" in rules_of(d.last["guard"])
+    # A stop (target 0) is held.
+    d.reset()
+    for _ in range(30):
+        u = d.act(replace(standing, target_speed_mps=0.0))
+    assert u.brake > 0.3
+
+
+def test_metrics_count_each_rule_from_the_guard_mask():
+    masks = np.array([0, 1 << 4, (1 << 4) | (1 << 6), 0, 1 << 6], float)
+    counts = rule_counts(masks)
+    assert counts["target_speed"] == 2 and counts["launch"] == 2 and counts["steering"] == 0
+    assert set(counts) == set(GUARD_RULES)
+    n = len(masks)
+    z = np.zeros(n)
+    trace = Trace(
+        t_s=np.arange(n) * 0.05,
+        speed_mps=np.full(n, 10.0),
+        ax_mps2=z,
+        ay_mps2=z,
+        station_m=np.arange(n) * 0.5,
+        lateral_offset_m=z,
+        target_speed_mps=np.full(n, 10.0),
+        steering=z,
+        throttle=z,
+        brake=z,
+        guard=masks,
+    )
+    m = drive_metrics(trace)
+    assert m["guard_interventions"] == 3  # steps, however many rules acted in one
+    assert m["guard_rules"]["launch"] == 2

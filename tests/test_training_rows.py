@@ -1,0 +1,60 @@
+"""What a PB trains on: the intended pedal, and the target as the person took it."""
+
+import numpy as np
+import pytest
+
+from ndst_app.analysis.training_rows import IntentConfig, intended_pedals, segments, wait_rows
+
+DT = 0.05
+
+
+def test_keyboard_pulses_become_their_average_and_smooth_commands_stay():
+    t = np.arange(400) * DT
+    pulses = ((t % 1.0) < 0.4).astype(float) * 0.6  # W held 0.4 s of every 1 s, ramp peak 0.6
+    thr, brk = intended_pedals(t, pulses, np.zeros_like(t), 1.0)
+    middle = slice(40, 360)
+    assert thr[middle].mean() == pytest.approx(0.24, abs=0.01)
+    assert thr[middle].max() - thr[middle].min() < 0.1  # the flicker is gone
+    assert np.all(brk == 0)
+    smooth = np.linspace(0.0, 0.5, 400)
+    thr2, _ = intended_pedals(t, smooth, np.zeros_like(t), 1.0)
+    assert np.max(np.abs(thr2[20:-20] - smooth[20:-20])) < 1e-9
+    same, _ = intended_pedals(t, pulses, np.zeros_like(t), 0.0)
+    assert np.array_equal(same, pulses)
+
+
+def test_a_gap_in_time_starts_a_new_segment():
+    t = np.concatenate([np.arange(10) * DT, 100 + np.arange(10) * DT])
+    assert [(s.start, s.stop) for s in segments(t)] == [(0, 10), (10, 20)]
+    throttle = np.concatenate([np.zeros(10), np.ones(10)])
+    thr, _ = intended_pedals(t, throttle, np.zeros(20), 1.0)
+    assert np.all(thr[:10] == 0) and np.all(thr[10:] == 1)  # nothing leaks across the gap
+
+
+def test_a_free_drivers_stop_trains_as_target_zero_and_the_launch_keeps_its_target():
+    # Cruise at 20 (throttle on), brake to a stop, wait 4 s on the brake, launch.
+    cruise = 100
+    speed = np.concatenate(
+        [np.full(cruise, 20.0), np.linspace(20, 0, 80), np.zeros(80), np.linspace(0, 10, 60)]
+    )
+    n = len(speed)
+    t = np.arange(n) * DT
+    throttle = np.zeros(n)
+    throttle[:cruise] = 0.3
+    throttle[cruise + 160 :] = 0.8
+    target = np.full(n, 20.0)
+    waits = wait_rows(t, speed, throttle, target, IntentConfig())
+    assert waits[cruise : cruise + 160].all()  # the approach and the standstill
+    assert not waits[:cruise].any() and not waits[cruise + 160 :].any()
+    # A guided stop (target 0) is left as it is: nothing to change.
+    guided = target.copy()
+    guided[cruise : cruise + 160] = 0.0
+    assert not wait_rows(t, speed, throttle, guided, IntentConfig()).any()
+
+
+def test_standing_at_the_start_before_the_first_throttle_is_a_wait():
+    speed = np.concatenate([np.zeros(40), np.linspace(0, 8, 60)])
+    throttle = np.concatenate([np.zeros(40), np.full(60, 0.7)])
+    t = np.arange(100) * DT
+    waits = wait_rows(t, speed, throttle, np.full(100, 20.0), IntentConfig())
+    assert waits[:40].all() and not waits[40:].any()
