@@ -1,9 +1,13 @@
 """Plot data, coverage merging and the panels' texts, without viser."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from ndst_app.analysis.coverage import CoverageConfig, coverage_of_arrays
+from ndst_app.analysis.metrics import style_fidelity
+from ndst_app.analysis.verdict import DriveOutcome, ab_verdict
 from ndst_app.app.live_coverage import LiveCoverage, merge
 from ndst_app.app.plots import DistanceTrace, GGCloud, TimeWindow, shared_x_data
 from ndst_app.app.texts import (
@@ -109,11 +113,48 @@ def test_style_table_names_the_closer_drive():
     a = {"mean_speed_mps": 10.0, "gg_area": 1.0}
     b = {"mean_speed_mps": 14.0, "gg_area": 3.0}
     h = {"mean_speed_mps": 15.0, "gg_area": 3.2}
-    md = style_table_markdown(a, b, h, {"mean_rel_error": 0.5}, {"mean_rel_error": 0.1})
+    fa = style_fidelity(a, h)
+    fb = style_fidelity(b, h)
+    clean = DriveOutcome("A (baseline)", 0, True, 3000.0)
+    crashed = DriveOutcome("B (personalized)", 1, False, 989.0)
+    md = style_table_markdown(
+        a,
+        b,
+        h,
+        ab_verdict(clean, replace(crashed, off_road_events=0, completed=True), fa, fb),
+        fa,
+        fb,
+    )
     assert "Closer to you: B (personalized)" in md
-    assert "| mean speed, m/s | 10 | 14 | 15 |" in md
-    alone = style_table_markdown(a, b, None, None, None)
+    assert "| mean speed, m/s | 10 | 14 | 15 | B |" in md
+    # A car that left the road cannot be the closer one, whatever its numbers.
+    md = style_table_markdown(a, b, h, ab_verdict(clean, crashed, fa, fb), fa, fb)
+    assert "Closer to you: A (baseline)" in md and "B (personalized) left the road" in md
+    alone = style_table_markdown(a, b, None, None)
     assert "nothing to compare with" in alone
+
+
+def test_the_verdict_calls_small_differences_noise_and_judges_each_measure():
+    h = {"mean_speed_mps": 15.0, "gg_area": 3.0, "ax_p95_mps2": 1.0}
+    a = {"mean_speed_mps": 14.6, "gg_area": 3.1, "ax_p95_mps2": 1.5}
+    b = {"mean_speed_mps": 14.7, "gg_area": 2.0, "ax_p95_mps2": 1.0}
+    ok_a, ok_b = DriveOutcome("A", 0, True, 1.0), DriveOutcome("B", 0, True, 1.0)
+    v = ab_verdict(ok_a, ok_b, style_fidelity(a, h), style_fidelity(b, h))
+    assert v.per_measure["mean_speed_mps"] == "tie"  # 2.7 % against 2.0 %
+    assert v.per_measure["gg_area"] == "A" and v.per_measure["ax_p95_mps2"] == "B"
+    assert v.closer is None and "No clear difference" in v.reason  # one measure each
+    near = {"mean_speed_mps": 14.5}
+    v = ab_verdict(ok_a, ok_b, style_fidelity(near, h), style_fidelity(near, h))
+    assert v.closer is None
+    both = ab_verdict(
+        DriveOutcome("A", 0, False, 10.0),
+        DriveOutcome("B", 2, True, 1.0),
+        style_fidelity(a, h),
+        style_fidelity(b, h),
+    )
+    assert (
+        both.closer is None and "did not finish" in both.reason and "left the road" in both.reason
+    )
 
 
 def test_loss_curve_data_and_axis():
@@ -126,3 +167,14 @@ def test_loss_curve_data_and_axis():
     assert list(x) == [0.5, 1.0, 1.0]
     assert np.isfinite(train).sum() == 2 and np.isfinite(val).sum() == 1
     assert loss_scales(s)["y"]["range"] == (0.0, 0.05)
+
+
+def test_guard_note_names_the_rules_acting_now_and_their_counts():
+    from ndst_app.app.texts import guard_note
+    from ndst_app.drivers.guard_rules import BIT, GUARD_RULES
+
+    counts = dict.fromkeys(GUARD_RULES, 0) | {"launch": 12, "target_speed": 3}
+    note = guard_note(counts, float(BIT["target_speed"]))
+    assert note.startswith("Guard now: your speed over the target.")
+    assert "launch from standstill 12" in note
+    assert guard_note(dict.fromkeys(GUARD_RULES, 0), 0.0) == ""

@@ -227,7 +227,7 @@ def test_the_longitudinal_scale_option_is_stored_and_undone_when_driving(world_d
         "alice",
         sessions,
         models,
-        PersonalizeConfig(epochs=1, longitudinal_scale=4.0),
+        PersonalizeConfig.paper(epochs=1, longitudinal_scale=4.0),
         log=lambda m: None,
     )
     pb, card = load_pb(result["model_dir"])

@@ -75,6 +75,7 @@ class ABRun:
     human_trace: DistanceTrace | None = None
     logs: list[DriveLog] = field(default_factory=lambda: [DriveLog(), DriveLog()])
     finished: list[bool] = field(default_factory=lambda: [False, False])
+    reached_end: list[bool] = field(default_factory=lambda: [False, False])  # an open track's
     off_since_s: list[float | None] = field(default_factory=lambda: [None, None])
     done: bool = False
     result: dict[str, Any] | None = None  # metrics of A, B, the human, and the fidelities
@@ -108,12 +109,15 @@ class ABRun:
             self.off_since_s[car] = o.t_s
         since = self.off_since_s[car]
         left_road = since is not None and o.t_s - since >= off_road_limit_s
+        if at_end:
+            self.reached_end[car] = True
         if o.progress_m >= self.distance_m or left_road or at_end or o.t_s >= timeout_s:
             self.finished[car] = True
 
     def finish(self, track: Track, laps: tuple[int, int]) -> str:
         """The style table (Markdown) of the finished drive."""
         from ndst_app.analysis.metrics import session_metrics, style_fidelity
+        from ndst_app.analysis.verdict import ab_verdict
 
         self.done = True
         ma = self.logs[AB_A].metrics(track, laps[AB_A])
@@ -121,5 +125,28 @@ class ABRun:
         mh = session_metrics(self.human) if self.human is not None else None
         fa = style_fidelity(ma, mh) if mh else None
         fb = style_fidelity(mb, mh) if mh else None
-        self.result = {"a": ma, "b": mb, "human": mh, "fid_a": fa, "fid_b": fb}
-        return texts.style_table_markdown(ma, mb, mh, fa, fb)
+        verdict = None
+        if fa is not None and fb is not None:
+            verdict = ab_verdict(self.outcome(AB_A, ma), self.outcome(AB_B, mb), fa, fb)
+        self.result = {
+            "a": ma,
+            "b": mb,
+            "human": mh,
+            "fid_a": fa,
+            "fid_b": fb,
+            "verdict": verdict,
+        }
+        return texts.style_table_markdown(ma, mb, mh, verdict, fa, fb)
+
+    def outcome(self, car: int, metrics: dict[str, Any]):
+        """How the car's drive ended, for the verdict."""
+        from ndst_app.analysis.verdict import DriveOutcome
+
+        progress = self.logs[car].cols["progress_m"]
+        reached = progress[-1] if progress else 0.0
+        return DriveOutcome(
+            label="A (baseline)" if car == AB_A else "B (personalized)",
+            off_road_events=int(metrics.get("off_road_events") or 0),
+            completed=self.reached_end[car] or reached >= self.distance_m - 1.0,
+            distance_m=float(reached),
+        )

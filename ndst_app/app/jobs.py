@@ -35,6 +35,22 @@ class JobEvent:
     data: Any = None  # progress: dict of ndst_app.nn.train.Progress; done: the result summary
 
 
+def personalize_config(budget: TrainBudget):
+    """The PersonalizeConfig the app's Personalize button trains with (one torch thread, the
+    driving loop keeps the other core); `scripts/evaluate_personas.py` uses it too."""
+    from ndst_app.personalize import PersonalizeConfig
+
+    return PersonalizeConfig(
+        epochs=budget.epochs,
+        patience_epochs=budget.patience_epochs,
+        chunk_s=budget.chunk_s,
+        seed=budget.seed,
+        threads=1,
+        lookahead=budget.lookahead,
+        retrain_all_rows=budget.retrain_all_rows,
+    )
+
+
 def _worker(
     driver: str,
     sessions_dir: str,
@@ -52,17 +68,9 @@ def _worker(
         import torch
 
         torch.set_num_threads(1)
-        from ndst_app.personalize import PersonalizeConfig, personalize
+        from ndst_app.personalize import personalize
 
-        cfg = PersonalizeConfig(
-            epochs=budget.epochs,
-            patience_epochs=budget.patience_epochs,
-            chunk_s=budget.chunk_s,
-            seed=budget.seed,
-            threads=1,
-            lookahead=budget.lookahead,
-            retrain_all_rows=budget.retrain_all_rows,
-        )
+        cfg = personalize_config(budget)
         result = personalize(
             driver,
             Path(sessions_dir),

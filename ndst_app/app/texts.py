@@ -12,7 +12,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from ndst_app.analysis.coverage import PHASES
+from ndst_app.analysis.verdict import Verdict
 from ndst_app.app.live_coverage import CoverageView
+from ndst_app.drivers.guard_rules import rules_of
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,27 @@ class HudBanner:
     rec_frames: int = 0
     pb_weight: float | None = None  # the autopilot's PB weight, None without a PB
     note: str = ""  # a warning ("input silent", "takeover")
+
+
+RULE_WORDS = {
+    "steering": "steering bound",
+    "bdm_brake": "the baseline's brake",
+    "lateral_accel": "lateral limit",
+    "top_speed": "your top speed",
+    "target_speed": "your speed over the target",
+    "curve_speed": "your curve speed",
+    "launch": "launch from standstill",
+}
+
+
+def guard_note(counts: Mapping[str, int], last_mask: float) -> str:
+    """What the guard does to the PB now, and how often each rule acted in this drive."""
+    now = [RULE_WORDS.get(r, r) for r in rules_of(last_mask)]
+    seen = [f"{RULE_WORDS.get(r, r)} {n}" for r, n in counts.items() if n]
+    if not now and not seen:
+        return ""
+    head = f"Guard now: {', '.join(now)}." if now else "Guard idle."
+    return head + (f" Steps so far: {', '.join(seen)}." if seen else "")
 
 
 def _bar(value: float, color: str, centred: bool = False) -> str:
@@ -222,25 +245,28 @@ def style_table_markdown(
     a: Mapping[str, Any],
     b: Mapping[str, Any],
     human: Mapping[str, Any] | None,
-    fid_a: Mapping[str, Any] | None,
-    fid_b: Mapping[str, Any] | None,
+    verdict: Verdict | None,
+    fid_a: Mapping[str, Any] | None = None,
+    fid_b: Mapping[str, Any] | None = None,
 ) -> str:
-    """Metrics of A, B and the human side by side, and which drive is closer to the human."""
-    lines = ["| metric | A baseline | B personal | you |", "|---|---:|---:|---:|"]
+    """Metrics of A, B and the human side by side, which is closer per measure, and overall."""
+    lines = ["| metric | A baseline | B personal | you | closer |", "|---|---:|---:|---:|---|"]
+    per = verdict.per_measure if verdict is not None else {}
     for key, label in STYLE_ROWS:
         h = human.get(key) if human else None
-        lines.append(f"| {label} | {_fmt(a.get(key))} | {_fmt(b.get(key))} | {_fmt(h)} |")
-    if human is None or fid_a is None or fid_b is None:
+        closer = per.get(key, "")
+        closer = closer.split(" ")[0] if closer not in ("tie", "-", "") else closer
+        lines.append(
+            f"| {label} | {_fmt(a.get(key))} | {_fmt(b.get(key))} | {_fmt(h)} | {closer} |"
+        )
+    if human is None or verdict is None:
         lines += ["", "No recorded drive of yours on this track: nothing to compare with."]
         return "\n".join(lines)
-    ea, eb = fid_a.get("mean_rel_error"), fid_b.get("mean_rel_error")
-    lines += [
-        "",
-        f"Mean relative error to your drive: A {_fmt(ea)}, B {_fmt(eb)}.",
-    ]
-    if ea is None or eb is None:
-        lines.append("Not enough to say which is closer.")
+    ea = fid_a.get("mean_rel_error") if fid_a else None
+    eb = fid_b.get("mean_rel_error") if fid_b else None
+    lines += ["", f"Mean relative error to your drive: A {_fmt(ea)}, B {_fmt(eb)}."]
+    if verdict.closer is None:
+        lines.append(f"**{verdict.reason}**")
     else:
-        closer = "B (personalized)" if eb < ea else "A (baseline)" if ea < eb else "neither"
-        lines.append(f"**Closer to you: {closer}.**")
+        lines.append(f"**Closer to you: {verdict.closer}**: {verdict.reason}")
     return "\n".join(lines)

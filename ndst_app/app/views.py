@@ -131,7 +131,10 @@ class Views:
                 note = "loading the model..."
         pb = None
         if loop.mode is Mode.AUTOPILOT and loop.autopilot and loop.autopilot.driver.has_pb:
-            pb = loop.autopilot.driver.pb_weight
+            d = loop.autopilot.driver
+            pb = d.pb_weight
+            if not loop.takeover:
+                note = note or texts.guard_note(d.rule_counts, d.last.get("guard", 0.0))
         human_driving = loop.mode is Mode.MANUAL or loop.takeover
         if human_driving and loop.human_driver.silent:
             if loop.hub.controller is None and loop.human.source == "browser":
