@@ -115,38 +115,35 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
-    from ndst_app.analysis.metrics import session_metrics, write_metrics_json
-    from ndst_app.policies import make_driver, parse_policy
-    from ndst_app.sim.track import load_track
+    from ndst_app.progress import ProgressBar
+    from ndst_app.workflows.drive import DriveConfig, drive
 
-    spec = parse_policy(args.policy)
-    if args.pb is not None and spec.kind != "personal":
-        raise UserError("--pb applies to personal policies only")
-    track = load_track(args.track)
-    described: dict = {}
-
-    def make(config):
-        driver, describe = make_driver(spec, args.models_dir, track, config, args.seed)
-        described.update(describe)
-        if spec.kind == "scripted":
-            return driver, None
-        if args.pb == "off":
-            driver.set_pb(False)
-        return driver, lambda: driver.last
-
-    extra = {
-        "policy": args.policy,
-        "pb": args.pb or ("on" if spec.kind == "personal" else "none"),
-        "driver_model": described,
-        "noise_sigma": args.noise,
-    }
-    source = "scripted" if spec.kind == "scripted" else "policy"
-    summary = _run_headless(args, args.out, spec.label, source, make, extra, args.noise)
-    metrics = session_metrics(summary.path)
-    # The world knows laps and off-road events exactly; the session only estimates them.
-    metrics["laps_completed"] = summary.laps
-    metrics["off_road_events"] = summary.off_road_events
-    write_metrics_json(summary.path / "metrics.json", metrics)
+    cfg = DriveConfig(
+        track=args.track,
+        policy=args.policy,
+        out_dir=args.out,
+        models_dir=args.models_dir,
+        duration_s=args.duration,
+        laps=args.laps,
+        distance_m=args.distance,
+        target_speed_mps=args.target_speed,
+        target_profile=args.target_profile,
+        start_station_m=args.start_station,
+        start_speed_mps=args.start_speed,
+        pb=args.pb,
+        noise_sigma=args.noise,
+        seed=args.seed,
+    )
+    bar = ProgressBar(100, label=f"drive {args.policy}", unit="%")
+    try:
+        result = drive(cfg, lambda f, obs: bar.update(f * 100, f"{obs.speed_mps:4.1f} m/s"))
+    except ValueError as e:
+        bar.close()
+        raise UserError(str(e)) from None
+    bar.close(f"{result.summary.frames} frames, {result.summary.distance_m:.0f} m")
+    if result.summary.off_road_events:
+        print(f"warning: left the road {result.summary.off_road_events} time(s)", file=sys.stderr)
+    metrics = result.metrics
     keys = (
         "distance_m",
         "off_road_events",
@@ -159,7 +156,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     )
     for key in keys:
         print(f"{key:<36} {metrics.get(key)}")
-    print(summary.path)
+    print(result.path)
     return 0
 
 

@@ -15,6 +15,7 @@ RULES = {
     "analysis": {"torch", "viser", "pybullet", "ndst_app.app"},
     "drivers": {"viser", "ndst_app.app"},
     "interop": {"torch", "viser", "pybullet", "ndst_app.app", "ndst_app.nn"},
+    "workflows": {"viser", "ndst_app.app", "ndst_app.cli"},
     "": {"viser"},  # top-level modules (cli, config, types, ...) except app
 }
 

@@ -1,0 +1,111 @@
+"""Drive a policy headless on a track, record it as a session, and score it (`metrics.json`).
+
+The body of `ndst-app drive`, and what scripts and benches call to "drive, record, score".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ndst_app.recording import DriveSummary, StopRule, record_headless
+from ndst_app.sim.targets import parse_target_profile
+from ndst_app.sim.track import load_track
+from ndst_app.types import Observation
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """One closed-loop drive."""
+
+    track: str  # bundled track name or path to a track file
+    policy: str  # baseline | personal:NAME[/ID] | scripted:SPEC
+    out_dir: Path  # the drive is recorded as a session under this folder
+    models_dir: Path = Path("models")  # baseline/ and personal/<driver>/<id>/
+    duration_s: float | None = None  # stop after this much simulated time
+    laps: int | None = None  # stop after this many laps (closed tracks)
+    distance_m: float | None = None  # stop after this distance along the track
+    target_speed_mps: float | None = None  # one set speed; None: the profile or the track's
+    target_profile: str | None = None  # random[:SEED] or guided[:SEED]
+    start_station_m: float = 0.0  # where the car starts
+    start_speed_mps: float = 0.0  # its speed there
+    pb: str | None = None  # personal policies: "on" (default) or "off"
+    noise_sigma: float = 0.0  # correlated steering noise while driving (fraction of full lock)
+    seed: int = 0  # noise seed (a scripted driver's seed too)
+    label: str | None = None  # the session's driver name; None: the policy's (baseline, ...)
+
+
+@dataclass(frozen=True)
+class DriveResult:
+    """What the drive did: its session and metrics."""
+
+    path: Path  # the session folder (metrics.json inside)
+    metrics: dict[str, Any]  # analysis.metrics.session_metrics, world-exact laps and off-road
+    summary: DriveSummary  # frames, time, distance, laps, off-road events
+
+
+def drive(
+    cfg: DriveConfig, progress: Callable[[float, Observation], None] | None = None
+) -> DriveResult:
+    """Drive `cfg.policy` once; ValueError for a bad policy, track or option."""
+    from ndst_app.analysis.metrics import session_metrics, write_metrics_json
+    from ndst_app.data.names import validate_driver_name
+    from ndst_app.policies import make_driver, parse_policy
+
+    spec = parse_policy(cfg.policy)
+    if cfg.pb is not None and spec.kind != "personal":
+        raise ValueError("pb on/off applies to personal policies only")
+    track = load_track(cfg.track)
+    if cfg.laps is not None and not track.closed:
+        raise ValueError(f"track '{track.name}' is open: use a duration or distance, not laps")
+    profile = parse_target_profile(cfg.target_profile, track, cfg.target_speed_mps)
+    stop = StopRule(duration_s=cfg.duration_s, laps=cfg.laps, distance_m=cfg.distance_m)
+    described: dict[str, Any] = {}
+
+    def make(config):
+        driver, describe = make_driver(spec, cfg.models_dir, track, config, cfg.seed)
+        described.update(describe)
+        if spec.kind == "scripted":
+            return driver, None
+        if cfg.pb == "off":
+            driver.set_pb(False)
+        return driver, lambda: driver.last
+
+    target = cfg.target_profile or (
+        f"constant:{cfg.target_speed_mps}" if cfg.target_speed_mps is not None else "track"
+    )
+    extra = {
+        "seed": cfg.seed,
+        "target_profile": target,
+        "start_station_m": cfg.start_station_m,
+        "start_speed_mps": cfg.start_speed_mps,
+        "policy": cfg.policy,
+        "pb": cfg.pb or ("on" if spec.kind == "personal" else "none"),
+        "driver_model": described,
+        "noise_sigma": cfg.noise_sigma,
+    }
+    source = "scripted" if spec.kind == "scripted" else "policy"
+    summary = record_headless(
+        track,
+        str(cfg.track),
+        profile,
+        stop,
+        make,
+        Path(cfg.out_dir),
+        validate_driver_name(cfg.label) if cfg.label is not None else spec.label,
+        source,
+        extra,
+        start_station_m=cfg.start_station_m,
+        start_speed_mps=cfg.start_speed_mps,
+        noise_sigma=cfg.noise_sigma,
+        noise_seed=cfg.seed + 7,
+        progress=progress,
+    )
+    metrics = session_metrics(summary.path)
+    # The world knows laps and off-road events exactly; the session only estimates them.
+    metrics["laps_completed"] = summary.laps
+    metrics["off_road_events"] = summary.off_road_events
+    write_metrics_json(summary.path / "metrics.json", metrics)
+    return DriveResult(summary.path, metrics, summary)
