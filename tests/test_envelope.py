@@ -29,7 +29,7 @@ def test_envelope_measures_top_speed_overshoot_and_curve_speeds():
     assert env.overshoot_mps == pytest.approx(0.0)  # never above the target
     assert env.ay_max_mps2 == pytest.approx(1.44)
     assert len(env.curve_speeds_mps) == len(CURVATURE_EDGES_PER_M) + 1
-    assert env.curve_speeds_mps[0] == pytest.approx(22.0)  # straight
+    assert env.curve_speeds_mps[0] is None  # straight road: the top speed bounds it
     assert env.curve_speeds_mps[5] == pytest.approx(12.0)  # 0.008-0.016 1/m: the arc
     assert env.curve_speeds_mps[2] is None  # 500 m-1 km: never driven
     # Never driven: the speed at which their own lateral limit would be reached.

@@ -58,7 +58,8 @@ class DriverEnvelope:
     overshoot_mps: float  # the driver's overshoot above the target (>= 0)
     ay_max_mps2: float  # the driver's lateral limit
     decel_mps2: float  # the driver's firm deceleration (90th percentile while braking)
-    curve_speeds_mps: tuple[float | None, ...]  # per curvature band; None = not driven
+    curve_speeds_mps: tuple[float | None, ...]  # per curvature band; None = not driven (and
+    # always for the first band, straight road, which the top speed bounds)
     config: EnvelopeConfig = field(default_factory=EnvelopeConfig)
 
     # -- measuring ------------------------------------------------------------------------------
@@ -91,8 +92,9 @@ class DriverEnvelope:
         k = np.abs(np.asarray(curvature_per_m, float))
         band = np.digitize(k, cfg.curvature_edges_per_m)
         fast = ok & np.isfinite(k) & (v >= cfg.min_speed_mps)
-        speeds: list[float | None] = []
-        for b in range(len(cfg.curvature_edges_per_m) + 1):
+        # The first band is straight road: the top-speed bound covers it.
+        speeds: list[float | None] = [None]
+        for b in range(1, len(cfg.curvature_edges_per_m) + 1):
             sel = fast & (band == b)
             enough = np.count_nonzero(sel) >= cfg.min_seconds_per_band * cfg.control_hz
             speeds.append(float(np.max(v[sel])) if enough else None)
@@ -118,7 +120,7 @@ class DriverEnvelope:
         out = measured[band] * room
         # A band they never drove: where their own lateral limit would be reached.
         lateral = np.sqrt(max(self.ay_max_mps2, 0.5) * room / np.maximum(k, 1e-9))
-        unmeasured = ~np.isfinite(out)
+        unmeasured = ~np.isfinite(out) & (band > 0)
         out[unmeasured] = lateral[unmeasured]
         return out
 

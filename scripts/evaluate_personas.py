@@ -1,0 +1,328 @@
+"""The product's promise, measured: a 5-minute take -> Personalize with the app's defaults ->
+the autopilot with PB on drives like its driver, on roads the PB has not seen.
+
+For each driver spec (a keyboard persona, `persona:calm`, or a scripted style, `style-a`)
+and each seed:
+1. the take: 300 s on circuit-train, guided (`--take guided`: the guided programme, seed =
+   the seed), free (`--take free`: a set speed of 20 m/s, and the driver makes one stop of
+   their own at 120 s, holding it 4 s while the set speed stays 20), or `random`;
+2. personalize with the app's defaults (`app.jobs.personalize_config(TrainBudget(seed))`);
+3. from standstill, the driver itself, the BDM alone and BDM + PB drive straight-10km (30 m/s,
+   4 km), ndst-test (20 m/s, 6 km: four curve exits) and circuit-test (18 m/s, one lap);
+4. the table: per drive the launch, off-road events, max speed, the highest speed above the
+   target, distance from standstill to the target, curve-exit distance, and per PB the checks
+   of the issue (launches, 0 off-road, max speed within 10 % of the driver's, both distances
+   within 25 % of the driver's, the BDM farther). Written to OUT/results.json and
+   OUT/results.md.
+
+Usage: python scripts/evaluate_personas.py [--drivers "persona:calm;persona:sporty"]
+       [--take guided|free|random] [--seeds 0,1,2] [--out runs/persona-eval] [--jobs 2]
+       [--models-dir models] [--duration 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from ndst_app.analysis.metrics import relative_error
+from ndst_app.workflows.drive import DriveConfig, drive
+
+TAKE_TRACK = "circuit-train"
+ROADS: dict[str, dict[str, Any]] = {
+    "straight": {
+        "track": "straight-10km",
+        "target_speed_mps": 30.0,
+        "distance_m": 4000.0,
+        "start_station_m": 5.0,
+    },
+    "ndst_test": {"track": "ndst-test", "target_speed_mps": 20.0, "distance_m": 6000.0},
+    "circuit_test": {"track": "circuit-test", "target_speed_mps": 18.0, "laps": 1},
+}
+KEYS = (
+    "distance_m",
+    "off_road_events",
+    "max_speed_mps",
+    "mean_speed_mps",
+    "ay_p95_abs_mps2",
+    "dist_to_target_from_standstill_m",
+    "curve_exit_dist_to_target_m",
+    "guard_interventions",
+)
+MEASURES = {
+    "straight": "dist_to_target_from_standstill_m",
+    "ndst_test": "curve_exit_dist_to_target_m",
+    "circuit_test": "curve_exit_dist_to_target_m",
+}
+FREE_STOP_AT_S = 120.0  # the free take's own stop
+FREE_STOP_HOLD_S = 4.0
+
+
+def driver_name(spec: str, take: str, seed: int) -> str:
+    short = re.sub(r"[^A-Za-z0-9_.-]+", "-", spec.replace("persona:", "p-"))[:40].strip("-.")
+    return f"eval-{short}-{take}-s{seed}"
+
+
+class OwnStop:
+    """Wraps a driver: at `at_s` it stops of its own accord and stands `hold_s` while the
+    set speed (what the session records) stays as it is: a person stopping freely."""
+
+    def __init__(self, driver, at_s: float, hold_s: float) -> None:
+        self.driver, self.at_s, self.hold_s = driver, at_s, hold_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.driver.reset()
+        self._stood_since: float | None = None
+        self._done = False
+
+    def describe(self) -> dict:
+        return self.driver.describe() | {"own_stop_at_s": self.at_s, "own_stop_hold_s": self.hold_s}
+
+    def act(self, obs):
+        if not self._done and obs.t_s >= self.at_s:
+            if obs.speed_mps < 0.1:
+                self._stood_since = obs.t_s if self._stood_since is None else self._stood_since
+                self._done = obs.t_s - self._stood_since >= self.hold_s
+            return self.driver.act(replace(obs, target_speed_mps=0.0))
+        return self.driver.act(obs)
+
+
+def record_take(spec: str, take: str, seed: int, sessions: Path, duration_s: float) -> str:
+    """The driver's take on circuit-train; returns the session folder."""
+    from ndst_app.policies import make_driver, parse_policy
+    from ndst_app.recording import StopRule, record_headless
+    from ndst_app.sim.targets import parse_target_profile
+    from ndst_app.sim.track import load_track
+
+    track = load_track(TAKE_TRACK)
+    profile_spec = {"guided": f"guided:{seed}", "random": f"random:{seed}", "free": None}[take]
+    profile = parse_target_profile(profile_spec, track, 20.0 if take == "free" else None)
+    policy = parse_policy(f"scripted:{spec}")
+
+    def make(config):
+        driver, _ = make_driver(policy, Path("models"), track, config, seed)
+        if take == "free":
+            driver = OwnStop(driver, FREE_STOP_AT_S, FREE_STOP_HOLD_S)
+        return driver, None
+
+    extra = {
+        "autodrive": spec,
+        "target_profile": profile_spec or "constant:20",
+        "seed": seed,
+        "take": take,
+    }
+    summary = record_headless(
+        track,
+        TAKE_TRACK,
+        profile,
+        StopRule(duration_s=duration_s),
+        make,
+        sessions,
+        driver_name(spec, take, seed),
+        "scripted",
+        extra,
+    )
+    return str(summary.path)
+
+
+def train(spec: str, take: str, seed: int, sessions: Path, models: Path) -> dict[str, Any]:
+    from ndst_app.app.jobs import personalize_config
+    from ndst_app.app.settings import TrainBudget
+    from ndst_app.personalize import personalize
+
+    t0 = time.perf_counter()
+    r = personalize(
+        driver_name(spec, take, seed),
+        sessions,
+        models,
+        personalize_config(TrainBudget(seed=seed)),
+        log=lambda m: None,
+    )
+    return {
+        "model_dir": r["model_dir"],
+        "wall_s": time.perf_counter() - t0,
+        "best_epoch": r.get("best_epoch"),
+        "best_val_loss": r.get("best_val_loss"),
+        "coverage_gaps": r["coverage"].get("gaps"),
+    }
+
+
+def run_drive(
+    policy: str, road: str, out: Path, models: Path, max_m: float | None = None
+) -> dict[str, Any]:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    cfg = DriveConfig(policy=policy, out_dir=out / road, models_dir=models, **ROADS[road])
+    if max_m is not None:  # a quick look at the plumbing, not a result
+        cfg = replace(cfg, laps=None, distance_m=min(max_m, cfg.distance_m or max_m))
+    r = drive(cfg)
+    m = {k: r.metrics.get(k) for k in KEYS}
+    m["guard_rules"] = {k: v for k, v in (r.metrics.get("guard_rules") or {}).items() if v}
+    m["max_over_target_mps"] = over_target(r.path)
+    m["session"] = str(r.path)
+    return m
+
+
+def over_target(path: Path) -> float:
+    """The highest speed above the target in a drive, m/s (0 if it never went above)."""
+    from ndst_app.data.session import Session
+
+    s = Session.open(path)
+    v, t = s.column("speed_mps"), s.column("target_speed_mps")
+    return float(max(0.0, (v - t).max())) if len(v) else 0.0
+
+
+def checks(pb: dict, src: dict, bdm: dict, road: str) -> dict[str, Any]:
+    key = MEASURES[road]
+    err = relative_error(pb.get(key), src.get(key))
+    bdm_err = relative_error(bdm.get(key), src.get(key))
+    max_err = relative_error(pb.get("max_speed_mps"), src.get("max_speed_mps"))
+    return {
+        "launches": (pb.get("distance_m") or 0) > 50,
+        "on_road": pb.get("off_road_events") == 0,
+        "max_speed_rel": max_err,
+        "max_speed_ok": max_err is not None and max_err <= 0.10,
+        "measure": key,
+        "rel_error": err,
+        "within_25": err is not None and err <= 0.25,
+        "bdm_rel_error": bdm_err,
+        "bdm_farther": err is not None and (bdm_err is None or bdm_err > err),
+        "over_target_ok": pb["max_over_target_mps"] <= max(src["max_over_target_mps"], 0.0) + 1.0,
+    }
+
+
+def fmt(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--drivers", default="persona:calm;persona:sporty", help="; between specs")
+    ap.add_argument("--take", choices=("guided", "free", "random"), default="guided")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--out", type=Path, default=Path("runs/persona-eval"))
+    ap.add_argument("--models-dir", type=Path, default=Path("models"))
+    ap.add_argument("--duration", type=float, default=300.0, help="take length, s (300)")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--max-distance", type=float, help="cut every drive to M metres (a check)")
+    args = ap.parse_args()
+    specs = [s for s in args.drivers.split(";") if s]
+    seeds = [int(x) for x in args.seeds.split(",")]
+    sessions = args.out / "sessions"
+    args.out.mkdir(parents=True, exist_ok=True)
+    pairs = [(spec, seed) for spec in specs for seed in seeds]
+    with ProcessPoolExecutor(args.jobs) as pool:
+        takes = {
+            (spec, seed): pool.submit(record_take, spec, args.take, seed, sessions, args.duration)
+            for spec, seed in pairs
+        }
+        takes = {k: f.result() for k, f in takes.items()}
+        print(f"takes recorded: {len(takes)}", flush=True)
+        trained = {
+            (spec, seed): pool.submit(train, spec, args.take, seed, sessions, args.models_dir)
+            for spec, seed in pairs
+        }
+        trained = {k: f.result() for k, f in trained.items()}
+        print(
+            "trained: " + ", ".join(f"{p}: {t['wall_s']:.0f} s" for p, t in trained.items()),
+            flush=True,
+        )
+        jobs: dict[tuple[str, str], Any] = {}
+        for road in ROADS:
+            jobs[("BDM", road)] = pool.submit(
+                run_drive, "baseline", road, args.out, args.models_dir, args.max_distance
+            )
+            for spec in specs:
+                jobs[(spec, road)] = pool.submit(
+                    run_drive,
+                    f"scripted:{spec}",
+                    road,
+                    args.out,
+                    args.models_dir,
+                    args.max_distance,
+                )
+            for (spec, seed), t in trained.items():
+                model = Path(t["model_dir"])
+                policy = f"personal:{model.parent.name}/{model.name}"
+                jobs[(f"PB {spec} s{seed}", road)] = pool.submit(
+                    run_drive, policy, road, args.out, args.models_dir, args.max_distance
+                )
+        results = {f"{k[0]}|{k[1]}": f.result() for k, f in jobs.items()}
+    lines = [f"# Personas from a 5-minute {args.take} take (app defaults)", ""]
+    verdicts: dict[str, Any] = {}
+    for road in ROADS:
+        lines += [
+            f"## {road} ({ROADS[road]['track']}, target "
+            f"{ROADS[road]['target_speed_mps']:g} m/s, from standstill)",
+            "",
+            "| drive | " + " | ".join(KEYS[1:]) + " | max over target | guard rules |",
+            "|---" * (len(KEYS) + 2) + "|",
+        ]
+        rows = ["BDM", *specs, *[f"PB {spec} s{seed}" for spec, seed in pairs]]
+        for row in rows:
+            m = results[f"{row}|{road}"]
+            rules = ", ".join(f"{k} {v}" for k, v in m["guard_rules"].items())
+            lines.append(
+                f"| {row} | "
+                + " | ".join(fmt(m.get(k)) for k in KEYS[1:])
+                + f" | {fmt(m['max_over_target_mps'])} | {rules} |"
+            )
+        lines.append("")
+        for spec, seed in pairs:
+            c = checks(
+                results[f"PB {spec} s{seed}|{road}"],
+                results[f"{spec}|{road}"],
+                results[f"BDM|{road}"],
+                road,
+            )
+            verdicts[f"{spec} s{seed}|{road}"] = c
+            lines.append(
+                f"- PB {spec} s{seed}: launches {fmt(c['launches'])}, on the road "
+                f"{fmt(c['on_road'])}, max speed {fmt(c['max_speed_rel'])} rel "
+                f"({fmt(c['max_speed_ok'])}), {c['measure']} {fmt(c['rel_error'])} rel "
+                f"({fmt(c['within_25'])}; BDM {fmt(c['bdm_rel_error'])}, farther "
+                f"{fmt(c['bdm_farther'])}), over target ok {fmt(c['over_target_ok'])}"
+            )
+        lines.append("")
+    lines += ["## Training", ""]
+    for (spec, seed), t in trained.items():
+        lines.append(
+            f"- {spec} s{seed}: {t['wall_s']:.0f} s, best epoch {t['best_epoch']}, "
+            f"coverage gaps: {t['coverage_gaps'] or 'none'}"
+        )
+    (args.out / "results.md").write_text("\n".join(lines) + "\n")
+    (args.out / "results.json").write_text(
+        json.dumps(
+            {
+                "take": args.take,
+                "drivers": specs,
+                "seeds": seeds,
+                "roads": ROADS,
+                "takes": {f"{k[0]} s{k[1]}": v for k, v in takes.items()},
+                "training": {f"{k[0]} s{k[1]}": v for k, v in trained.items()},
+                "drives": results,
+                "checks": verdicts,
+            },
+            indent=1,
+            default=str,
+        )
+        + "\n"
+    )
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
