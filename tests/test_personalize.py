@@ -290,3 +290,29 @@ def test_the_lookahead_option_is_computed_stored_and_driven(world_dirs, tmp_path
     lost = SimpleNamespace(meta=SimpleNamespace(track="no-such-track", session_id="x"))
     with pytest.raises(SessionError, match="look-ahead"):
         lookahead_inputs([lost], [3], np.zeros(3), LookaheadConfig())
+
+
+def test_the_default_recipe_and_the_papers_method_from_the_cli(world_dirs, capsys):
+    models, sessions = world_dirs
+    common = ["--driver", "alice", "--epochs", "1", "--threads", "1"]
+    dirs = ["--sessions-dir", str(sessions), "--models-dir", str(models)]
+    assert main(["personalize", *common, *dirs]) == 0
+    default = Path(capsys.readouterr().out.strip().splitlines()[-1])
+    _, card = load_pb(default)
+    cfg = card["personalize_config"]
+    assert cfg["lookahead"] and cfg["retrain_all_rows"] and cfg["waits_target_zero"]
+    assert cfg["pedal_window_s"] == 1.0
+    env = card["envelope"]
+    assert env["max_speed_mps"] > 0 and len(env["curve_speeds_mps"]) == 7
+    assert main(["personalize", *common, "--paper", *dirs]) == 0
+    paper = Path(capsys.readouterr().out.strip().splitlines()[-1])
+    _, card = load_pb(paper)
+    cfg = card["personalize_config"]
+    assert not cfg["lookahead"] and not cfg["retrain_all_rows"] and cfg["pedal_window_s"] == 0
+    assert card["envelope"] is None and card["lookahead"] is None
+    # One flag changes one part of a recipe.
+    assert main(["personalize", *common, "--paper", "--envelope", *dirs]) == 0
+    one = Path(capsys.readouterr().out.strip().splitlines()[-1])
+    assert load_pb(one)[1]["envelope"] is not None
+    assert main(["personalize", *common, "--pedal-window", "-1", *dirs]) == 2
+    assert "pedal_window_s" in capsys.readouterr().err
