@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,6 +32,17 @@ def _positive(kind: type):
         return v
 
     return parse
+
+
+def _finite(text: str) -> float:
+    """A float option that must be a real number: `nan` or `inf` would run a drive of NaNs."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return v
 
 
 def _dirs(p: argparse.ArgumentParser) -> None:
@@ -283,28 +296,42 @@ def cmd_personalize(args: argparse.Namespace) -> int:
 
 
 # -- listings ---------------------------------------------------------------------------------
-def cmd_sessions(args: argparse.Namespace) -> int:
-    from ndst_app.data.session import list_sessions
+def _session_row(s) -> dict:
+    m = s.meta
+    return {
+        "driver": m.driver,
+        "session": m.session_id,
+        "track": m.track,
+        "source": m.source,
+        "duration_s": round(m.duration_s, 1),
+        "frames": m.frame_count,
+        "complete": m.complete,
+        "path": str(s.path),
+        # Missing or symlinked frames are damage, not crash debris: the user must see them.
+        "problems": [p for p in (s.frames_problem,) if p is not None],
+    }
 
-    rows = []
-    for s in list_sessions(args.sessions_dir, args.driver):
-        m = s.meta
-        rows.append(
-            {
-                "driver": m.driver,
-                "session": m.session_id,
-                "track": m.track,
-                "source": m.source,
-                "duration_s": round(m.duration_s, 1),
-                "frames": m.frame_count,
-                "complete": m.complete,
-                "path": str(s.path),
-            }
-        )
+
+def _damaged_row(b) -> dict:
+    return {
+        "driver": b.path.parent.name,
+        "session": b.path.name,
+        "path": str(b.path),
+        "damaged": b.error,
+    }
+
+
+def cmd_sessions(args: argparse.Namespace) -> int:
+    from ndst_app.data.session import scan_sessions
+
+    # One damaged folder is listed as such; it never hides the others.
+    sessions, broken = scan_sessions(args.sessions_dir, args.driver)
+    rows = [_session_row(s) for s in sessions]
+    damaged = [_damaged_row(b) for b in broken]
     if args.json:
-        print(json.dumps(rows, indent=1))
+        print(json.dumps(rows + damaged, indent=1))
         return 0
-    if not rows:
+    if not rows and not damaged:
         print(f"no sessions in {args.sessions_dir}")
         return 0
     print(
@@ -316,6 +343,10 @@ def cmd_sessions(args: argparse.Namespace) -> int:
             f"{r['driver']:<16} {r['session']:<22} {r['track'][:14]:<14} {r['source']:<9} "
             f"{r['duration_s']:>7.1f} {r['frames']:>7} {'yes' if r['complete'] else 'NO'}"
         )
+        for problem in r["problems"]:
+            print(f"  damaged: {problem}")
+    for d in damaged:
+        print(f"{d['driver']:<16} {d['session']:<22} DAMAGED: {d['damaged']}")
     return 0
 
 
@@ -355,6 +386,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 # -- serve ------------------------------------------------------------------------------------
 def cmd_serve(args: argparse.Namespace) -> int:
+    from ndst_app.app.address import bind_problem
+
+    # Before importing viser and the simulator: a bad --host fails in a fraction of a second.
+    problem = bind_problem(args.host, args.port)
+    if problem is not None:
+        raise UserError(problem)
     from ndst_app.app.server import serve
 
     return serve(args)
@@ -388,10 +425,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"ndst-app {__version__}")
     sub = parser.add_subparsers(dest="command")
+    from ndst_app.cli_interop import port_type
 
     p = sub.add_parser("serve", help="the browser GUI (the default command)")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
-    p.add_argument("--port", type=int, default=8080, help="port (8080)")
+    p.add_argument("--port", type=port_type(0), default=8080, help="port (8080; 0: any free)")
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
     p.add_argument(
         "--rerun",
@@ -400,7 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="where the 'Log to Rerun' switch sends a live drive: Rerun's web viewer on "
         "--rerun-port (default), the native viewer (spawn), or an .rrd file in runs/rerun (save)",
     )
-    p.add_argument("--rerun-port", type=int, default=9090, help="Rerun web viewer port (9090)")
+    p.add_argument(
+        "--rerun-port", type=port_type(1), default=9090, help="Rerun web viewer port (9090)"
+    )
     _dirs(p)
     p.set_defaults(func=cmd_serve)
 
@@ -423,14 +463,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the driver's noise (0)")
     p.add_argument(
         "--dart",
-        type=float,
+        type=_finite,
         default=0.0,
         metavar="SIGMA",
         help="DART: correlated steering disturbance (fraction of full lock, e.g. 0.05); the "
         "recorded label stays the clean command",
     )
-    p.add_argument("--start-station", type=float, default=0.0, metavar="M", help="start station")
-    p.add_argument("--start-speed", type=float, default=0.0, metavar="V", help="start speed, m/s")
+    p.add_argument("--start-station", type=_finite, default=0.0, metavar="M", help="start station")
+    p.add_argument("--start-speed", type=_finite, default=0.0, metavar="V", help="start speed, m/s")
     _dirs(p)
     p.set_defaults(func=cmd_record)
 
@@ -600,9 +640,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UserError, InvalidNameError, SessionError, TrackError, ValueError) as e:
         print(f"ndst-app {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except FileExistsError as e:
+        print(f"ndst-app {args.command}: error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"ndst-app {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        return _broken_pipe()
+
+
+def _broken_pipe() -> int:
+    """`ndst-app sessions | head`: the reader left, which is not an error of ours.
+
+    The recipe of the Python docs (signal module, "Note on SIGPIPE"): point stdout at
+    devnull so the interpreter's final flush does not raise again, and exit as a process
+    killed by SIGPIPE would (128 + 13).
+    """
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 141
 
 
 if __name__ == "__main__":

@@ -15,17 +15,29 @@ from typing import Any
 from ndst_app.helptext import fill_paragraphs as _text
 from ndst_app.interop import EXPORT_FORMATS, IMPORT_FORMATS, InteropError, check_format
 
-__all__ = ["add_parsers"]
+__all__ = ["add_parsers", "port_type"]
 
 
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got '{text}'") from None
-    if not 1 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"a port is 1-65535, got {text}")
-    return v
+def port_type(lowest: int = 1) -> Callable[[str], int]:
+    """An argparse type for a TCP port in lowest..65535 (0 lets the server pick one).
+
+    Checked while parsing: a port out of range used to reach viser's thread, which died
+    with OverflowError while the process waited forever.
+    """
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a port number, got '{text}'") from None
+        if not lowest <= v <= 65535:
+            raise argparse.ArgumentTypeError(f"a port is {lowest}-65535, got {text}")
+        return v
+
+    return parse
+
+
+_port = port_type(1)
 
 
 def _seconds(text: str) -> float:

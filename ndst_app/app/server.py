@@ -19,6 +19,7 @@ from pathlib import Path
 
 import viser
 
+from ndst_app.app.address import bind_problem
 from ndst_app.app.input import InputHub
 from ndst_app.app.loop import SimLoop
 from ndst_app.app.panels import Panels
@@ -97,6 +98,10 @@ def _interrupt(signum: int, frame: object) -> None:
 def serve(args: argparse.Namespace) -> int:
     """Run the GUI until interrupted; returns the exit code."""
     cfg = config_from_args(args)
+    problem = bind_problem(cfg.host, cfg.port)
+    if problem is not None:
+        print(f"ndst-app serve: error: {problem}", file=sys.stderr)
+        return 2
     if not cfg.loopback:
         print(
             f"warning: serving on {cfg.host}: anyone who can reach this address can drive, "

@@ -28,11 +28,13 @@ import operator
 import os
 import secrets
 import shutil
+import stat
+import sys
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from datetime import UTC, datetime
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from types import TracebackType
 from typing import Any
 
@@ -55,6 +57,7 @@ __all__ = [
     "list_sessions",
     "new_id_dir",
     "new_session_id",
+    "frame_file",
     "resolve_session",
     "scan_sessions",
     "update_meta",
@@ -209,11 +212,11 @@ class SessionMeta:
                 raise fail(f"{key}: {e}") from None
 
         def number(key: str, positive: bool = False) -> float:
-            v = d[key]
-            if not _is_number(v) or not math.isfinite(v) or v < 0 or (positive and v == 0):
+            v = _finite(d[key])
+            if v is None or v < 0 or (positive and v == 0):
                 kind = "a positive" if positive else "a non-negative"
-                raise fail(f"{key} must be {kind} number, got {v!r}")
-            return float(v)
+                raise fail(f"{key} must be {kind} finite number, got {_short(d[key])}")
+            return v
 
         def flag(key: str, default: bool | None = None) -> bool:
             v = d.get(key, default)
@@ -290,6 +293,26 @@ def _is_number(v: object) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
+def _finite(v: object) -> float | None:
+    """`v` as a finite float, or None. JSON integers are unbounded: 10**400 overflows float()."""
+    if not _is_number(v):
+        return None
+    try:
+        f = float(v)  # type: ignore[arg-type]
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _short(v: object, limit: int = 60) -> str:
+    # A 400-digit number or a huge object must not turn one error line into a page.
+    try:
+        text = repr(v)
+    except ValueError:  # an int beyond Python's str-conversion limit
+        return f"an integer of more than {sys.get_int_max_str_digits()} digits"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _parse_excluded(v: object, fail: Any) -> tuple[tuple[float, float], ...]:
     if not isinstance(v, Sequence) or isinstance(v, str):
         raise fail(f'excluded must be a list of {{"from_s": a, "to_s": b}}, got {v!r}')
@@ -303,11 +326,12 @@ def _parse_excluded(v: object, fail: Any) -> tuple[tuple[float, float], ...]:
             a, b = item
         else:
             raise fail(f'excluded[{i}] must be {{"from_s": a, "to_s": b}}, got {item!r}')
-        if not (_is_number(a) and _is_number(b) and math.isfinite(a) and math.isfinite(b)):
-            raise fail(f"excluded[{i}]: from_s and to_s must be finite numbers, got {item!r}")
-        if a > b:
-            raise fail(f"excluded[{i}]: from_s {a} is after to_s {b}")
-        out.append((float(a), float(b)))
+        fa, fb = _finite(a), _finite(b)
+        if fa is None or fb is None:
+            raise fail(f"excluded[{i}]: from_s and to_s must be finite numbers, got {_short(item)}")
+        if fa > fb:
+            raise fail(f"excluded[{i}]: from_s {fa} is after to_s {fb}")
+        out.append((fa, fb))
     return tuple(out)
 
 
@@ -397,9 +421,14 @@ def _read_meta(meta_path: Path) -> SessionMeta:
         raise SessionError(f"{meta_path}: cannot be read ({e})") from None
     try:
         d = json.loads(raw)
-    except json.JSONDecodeError as e:
+        return SessionMeta.from_dict(d, meta_path)
+    except RecursionError:
+        raise SessionError(f"{meta_path}: nested too deeply for session metadata") from None
+    except SessionError:
+        raise
+    except ValueError as e:
+        # JSONDecodeError, and integers beyond Python's digit limit (also a ValueError).
         raise SessionError(f"{meta_path}: not valid JSON ({e})") from None
-    return SessionMeta.from_dict(d, meta_path)
 
 
 def _session_dir(path: Path | str) -> Path:
@@ -759,9 +788,76 @@ def _jpeg_ok(path: Path) -> bool:
     return head == b"\xff\xd8" and tail == b"\xff\xd9"
 
 
-def _safe_relative(rel: str) -> bool:
-    p = Path(rel)
-    return bool(rel) and not p.is_absolute() and ".." not in p.parts
+def _frame_name(rel: str) -> str | None:
+    """The file name if `rel` is `frames/<name>` (the only form the writer produces), else None.
+
+    Anything else (absolute, `..`, a subfolder) could point outside the session.
+    """
+    parts = PurePosixPath(rel).parts
+    if len(parts) != 2 or parts[0] != FRAMES_DIR or parts[1] in (".", "..") or "\\" in rel:
+        return None
+    return parts[1]
+
+
+def frame_file(session_dir: Path | str, rel: str, where: str = "") -> Path:
+    """The frame file a telemetry row names, or SessionError saying why it cannot be read.
+
+    The one safe way from a row's `image` cell to bytes: the file must sit directly in the
+    session's frames folder, and neither it nor that folder may be a symlink (a link to
+    /etc/passwd would otherwise be copied into an export). `where` prefixes the message,
+    e.g. "telemetry.csv: row 12".
+    """
+    prefix = f"{where}: " if where else ""
+    name = _frame_name(rel)
+    if name is None:
+        raise SessionError(f"{prefix}image {rel!r} is not a file in the session's frames folder")
+    frames = Path(session_dir) / FRAMES_DIR
+    _check_not_link(frames, prefix, stat.S_ISDIR)
+    return _check_not_link(frames / name, prefix, stat.S_ISREG)
+
+
+def _check_not_link(p: Path, prefix: str, kind_ok: Any) -> Path:
+    try:
+        mode = os.lstat(p).st_mode
+    except FileNotFoundError:
+        raise SessionError(f"{prefix}{p} is missing") from None
+    except OSError as e:
+        raise SessionError(f"{prefix}{p} cannot be read ({e.strerror})") from None
+    if stat.S_ISLNK(mode):
+        raise SessionError(f"{prefix}{p} is a symlink: frames are only read from inside a session")
+    if not kind_ok(mode):
+        raise SessionError(
+            f"{prefix}{p} is not a regular {'folder' if p.name == FRAMES_DIR else 'file'}"
+        )
+    return p
+
+
+def _listed_frames(session_dir: Path) -> frozenset[str]:
+    """Names of the regular files (not symlinks) in the frames folder: one directory read,
+    so a listing can check every row's frame without opening a file."""
+    frames = session_dir / FRAMES_DIR
+    try:
+        if frames.is_symlink():
+            return frozenset()
+        with os.scandir(frames) as it:
+            return frozenset(e.name for e in it if e.is_file(follow_symlinks=False))
+    except OSError:
+        return frozenset()
+
+
+def _unusable_frames(images: np.ndarray, listed: frozenset[str]) -> np.ndarray:
+    """Rows whose image cell names a frame that is missing, a symlink or outside frames/."""
+    bad = [i for i, rel in enumerate(images.tolist()) if rel and _frame_name(rel) not in listed]
+    return np.asarray(bad, dtype=np.int64)
+
+
+def _describe_rows(rows: np.ndarray) -> str:
+    """'rows 100-199' / 'rows 3, 7-9 and 2 more ranges': short even for 100k rows."""
+    breaks = np.flatnonzero(np.diff(rows) != 1) + 1
+    runs = [(int(r[0]), int(r[-1])) for r in np.split(rows, breaks)]
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:3])
+    more = f" and {len(runs) - 3} more range(s)" if len(runs) > 3 else ""
+    return f"row{'s' if rows.size > 1 else ''} {text}{more}"
 
 
 class Session:
@@ -787,11 +883,21 @@ class Session:
         self._columns = columns
         self._data = data
         self.warnings = warnings
+        # Rows whose image cell names a frame that cannot be read safely (see frame_file).
+        self.bad_frames: np.ndarray = np.zeros(0, dtype=np.int64)
 
     @classmethod
     def open(cls, path: Path | str) -> Session:
         """Read the session folder `path` (or its meta.json)."""
         path = _session_dir(path)
+        try:
+            return cls._read(path)
+        except (ArithmeticError, RecursionError, MemoryError) as e:
+            # Hostile values the checks did not foresee still end as one line naming the folder.
+            raise SessionError(f"{path}: cannot be read ({type(e).__name__}: {e})") from None
+
+    @classmethod
+    def _read(cls, path: Path) -> Session:
         meta = _read_meta(path / META_FILE)
         csv_path = path / TELEMETRY_FILE
         notes: list[str] = []
@@ -843,11 +949,12 @@ class Session:
 
         # A crash can leave the newest rows' images missing; walk back to the first good one.
         images = data["image"]
+        listed = _listed_frames(path)
         n = len(body)
         with_image = np.flatnonzero(images != "")
         for i in with_image[::-1]:
             rel = str(images[i])
-            if _safe_relative(rel) and _jpeg_ok(path / rel):
+            if _frame_name(rel) in listed and _jpeg_ok(path / rel):
                 break
             n = int(i)
         if n < len(body):
@@ -857,7 +964,18 @@ class Session:
             )
             data = {k: v[:n].copy() for k, v in data.items()}
             dropped = True
-        return cls._finish(path, meta, columns, data, notes, dropped)
+        # Damage in the middle is not crash debris: keep the rows, but say so and never
+        # call the session complete (training takes complete sessions only).
+        bad = _unusable_frames(data["image"], listed)
+        if bad.size:
+            notes.append(
+                f"{path / FRAMES_DIR}: {bad.size} frame(s) missing, symlinked or outside the "
+                f"folder ({_describe_rows(bad)}, first {data['image'][bad[0]]!r})"
+            )
+            dropped = True
+        session = cls._finish(path, meta, columns, data, notes, dropped)
+        session.bad_frames = bad
+        return session
 
     @classmethod
     def _finish(
@@ -920,16 +1038,32 @@ class Session:
             ) from None
 
     def image_path(self, i: int) -> Path | None:
-        """The file of row `i`'s image, or None if that row has none."""
+        """The file of row `i`'s image, or None if that row has none; SessionError if that
+        file is missing, a symlink or outside the session's frames folder."""
         i = self._index(i)
         rel = str(self._data["image"][i])
         if not rel:
             return None
-        if not _safe_relative(rel):
-            raise SessionError(
-                f"{self.path / TELEMETRY_FILE}: row {i} names an image outside the session: {rel!r}"
-            )
-        return self.path / rel
+        return frame_file(self.path, rel, f"{self.path / TELEMETRY_FILE}: row {i}")
+
+    @property
+    def frames_problem(self) -> str | None:
+        """One line naming the rows whose frame cannot be read safely, or None."""
+        bad = self.bad_frames
+        if not bad.size:
+            return None
+        first = str(self._data["image"][bad[0]])
+        return (
+            f"{self.path}: {bad.size} frame(s) are missing, symlinks or outside "
+            f"{FRAMES_DIR}/ ({_describe_rows(bad)}, first {first!r})"
+        )
+
+    def check_frames(self) -> None:
+        """SessionError with `frames_problem`, if any: what an export or a viewer calls
+        before it writes anything."""
+        problem = self.frames_problem
+        if problem is not None:
+            raise SessionError(problem)
 
     def image(self, i: int) -> np.ndarray:
         """Row `i`'s camera image as RGB uint8 (H, W, 3); SessionError if it has none."""

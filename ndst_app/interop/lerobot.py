@@ -21,9 +21,9 @@ session into several episodes, wholly excluded sessions are left out (unless ask
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
-import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ndst_app.data.publish import check_new_out, publishing
 from ndst_app.data.session import Session
 from ndst_app.interop import InteropError
 
@@ -195,8 +196,7 @@ def export_lerobot(
     if not session_paths:
         raise InteropError("no sessions to export")
     out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InteropError(f"{out} is not an empty folder: pick a new --out")
+    check_new_out(out)
     sessions = [Session.open(p) for p in session_paths]
     notes: list[str] = []
 
@@ -218,6 +218,9 @@ def export_lerobot(
             "frames: export them separately"
         )
     has_images = all(with_images)
+    if has_images:
+        for s in sessions:
+            s.check_frames()
     policy = all(s.policy_columns for s in sessions)
 
     episodes: list[_Episode] = []
@@ -311,10 +314,11 @@ def export_lerobot(
     for e in episodes:
         tasks.setdefault(e.task, len(tasks))
 
-    created = not out.exists()
-    try:
-        return _write_dataset(
-            out,
+    # Written under a temporary name and renamed when complete: a half-written dataset would
+    # look complete to a reader that trusts info.json.
+    with publishing(out) as tmp:
+        result = _write_dataset(
+            tmp,
             episodes,
             features,
             schema,
@@ -327,17 +331,7 @@ def export_lerobot(
             notes,
             progress,
         )
-    except BaseException:
-        # A half-written dataset would look complete to a reader that trusts info.json.
-        if created:
-            shutil.rmtree(out, ignore_errors=True)
-        elif out.is_dir():
-            for child in out.iterdir():
-                if child.is_dir():
-                    shutil.rmtree(child)
-                else:
-                    child.unlink()
-        raise
+    return dataclasses.replace(result, out_dir=out)
 
 
 def _write_dataset(
@@ -357,7 +351,6 @@ def _write_dataset(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    out.mkdir(parents=True, exist_ok=True)
     (out / "meta").mkdir()
     episode_lines, stats_lines, source_lines, all_stats = [], [], [], []
     index = 0

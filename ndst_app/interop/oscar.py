@@ -15,7 +15,6 @@ an export writes what the format can hold (see `export_oscar`).
 from __future__ import annotations
 
 import math
-import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ndst_app.data.publish import check_new_out, publishing
 from ndst_app.data.session import Session, SessionWriter, update_meta
 from ndst_app.interop import InteropError
 
@@ -472,15 +472,13 @@ def export_oscar(
     authors' quirk); goal_vel is the target speed; linux_time is `start_epoch_s` (default: the
     session's creation time) plus t_s. Frames are copied byte for byte (JPEG). Lost: lateral
     acceleration, sideslip as such, station and lane offset, the BDM/PB outputs, the meta.
+
+    `out_dir` must be new or empty; it appears only once complete (see data.publish).
     """
     session = Session.open(session_path)
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InteropError(f"{out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / f"{session.meta.session_id}.csv"
-    if csv_path.exists():
-        raise InteropError(f"{csv_path} already exists: pick another --out folder or remove it")
+    check_new_out(out)
+    session.check_frames()
     if start_epoch_s is None:
         start_epoch_s = datetime.fromisoformat(session.meta.created_utc).timestamp()
 
@@ -508,6 +506,14 @@ def export_oscar(
         ],
         axis=1,
     )
+    name = f"{session.meta.session_id}.csv"
+    with publishing(out) as tmp:
+        images = _write_oscar(session, numeric, tmp, name)
+    return OscarExport(out / name, len(session), images)
+
+
+def _write_oscar(session: Session, numeric: np.ndarray, folder: Path, csv_name: str) -> int:
+    """The CSV and the frames into `folder`; returns the number of frames copied."""
     images = 0
     lines = []
     for i in range(len(session)):
@@ -515,10 +521,8 @@ def export_oscar(
         name = ""
         if src is not None:
             name = src.name
-            shutil.copyfile(src, out / name)
+            shutil.copyfile(src, folder / name, follow_symlinks=False)
             images += 1
         lines.append(",".join([name, *(_cell(v) for v in numeric[i])]))
-    tmp = csv_path.with_name(f".{csv_path.name}.tmp")
-    tmp.write_text("\n".join(lines) + ("\n" if lines else ""), encoding="utf-8")
-    os.replace(tmp, csv_path)
-    return OscarExport(csv_path, len(session), images)
+    (folder / csv_name).write_text("\n".join(lines) + ("\n" if lines else ""), encoding="utf-8")
+    return images

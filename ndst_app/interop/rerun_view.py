@@ -36,6 +36,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ndst_app.data.publish import publishing_file
 from ndst_app.data.session import Session
 from ndst_app.interop import InteropError
 
@@ -289,8 +290,29 @@ def view_session(
 ) -> dict[str, int]:
     """Show a session in Rerun: save an .rrd (`save`), serve the web viewer (`web_port`,
     for `serve_s` seconds or until Ctrl-C), or else spawn the native viewer."""
-    rr = _rr()
     session = Session.open(session_path)
+    if images and session.has_images():
+        session.check_frames()
+    if save is None:
+        return _show(session, web_port, images, open_browser, serve_s, log)
+    save = Path(save)
+    if save.suffix != ".rrd":
+        raise InteropError(f"--save wants a .rrd file name, got {save}")
+    # Written under a temporary name: an interrupted save leaves no .rrd that looks whole.
+    with publishing_file(save, "--save") as tmp:
+        return _show(session, None, images, open_browser, serve_s, log, save=tmp)
+
+
+def _show(
+    session: Session,
+    web_port: int | None,
+    images: bool,
+    open_browser: bool,
+    serve_s: float | None,
+    log: Any,
+    save: Path | None = None,
+) -> dict[str, int]:
+    rr = _rr()
     meta = session.meta
     blueprint = session_blueprint(
         _who(session),
@@ -301,10 +323,6 @@ def view_session(
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{meta.driver}/{meta.session_id}")
     rec.send_recording_name(f"{meta.driver}/{meta.session_id}")
     if save is not None:
-        save = Path(save)
-        if save.suffix != ".rrd":
-            raise InteropError(f"--save wants a .rrd file name, got {save}")
-        save.parent.mkdir(parents=True, exist_ok=True)
         rec.save(save, default_blueprint=blueprint)
     elif web_port is not None:
         uri = rec.serve_grpc(default_blueprint=blueprint)

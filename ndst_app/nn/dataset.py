@@ -60,7 +60,7 @@ def load_drive_arrays(
     jobs = []
     offset = 0
     for s, r in zip(sessions, rows, strict=True):
-        jobs += [(offset + k, s.path / s.column("image")[i]) for k, i in enumerate(r)]
+        jobs += [(offset + k, s.image_path(int(i))) for k, i in enumerate(r)]
         offset += len(r)
 
     def decode(job: tuple[int, Path]) -> None:

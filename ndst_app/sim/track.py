@@ -255,12 +255,31 @@ def _end_pose(p: Piece) -> tuple[float, float, float]:
 def _number(d: Mapping[str, Any], key: str, where: str, positive: bool = True) -> float:
     if key not in d:
         raise TrackError(f"{where}: missing field '{key}'")
-    v = d[key]
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise TrackError(f"{where}: field '{key}' must be a finite number, got {v!r}")
+    v = _finite(d[key])
+    if v is None:
+        raise TrackError(f"{where}: field '{key}' must be a finite number, got {_short(d[key])}")
     if positive and v <= 0:
         raise TrackError(f"{where}: field '{key}' must be > 0, got {v!r}")
-    return float(v)
+    return v
+
+
+def _finite(v: object) -> float | None:
+    # JSON integers are unbounded: float(10**400) raises OverflowError instead of being inf.
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _short(v: object, limit: int = 60) -> str:
+    try:
+        text = repr(v)
+    except ValueError:  # an int beyond Python's str-conversion limit
+        return "an integer too long to print"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def build_pieces(
@@ -321,7 +340,10 @@ def track_from_dict(d: Mapping[str, Any], where: str = "track") -> Track:
     pieces = build_pieces(d.get("pieces"), (pose[0], pose[1], math.radians(pose[2])), where)
     inset = _number(d, "edge_line_inset_m", where) if "edge_line_inset_m" in d else 1.0
     zones = []
-    for i, z in enumerate(d.get("speed_zones", []) or []):
+    raw_zones = d.get("speed_zones", []) or []
+    if not isinstance(raw_zones, list):
+        raise TrackError(f"{where}: field 'speed_zones' must be a list, got {_short(raw_zones)}")
+    for i, z in enumerate(raw_zones):
         here = f"{where}: speed_zones[{i}]"
         if not isinstance(z, Mapping):
             raise TrackError(f"{here} must be an object")
@@ -374,9 +396,18 @@ def load_track(name_or_path: str | Path) -> Track:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as e:
         raise TrackError(f"{path}: cannot read: {e}") from e
-    except json.JSONDecodeError as e:
-        raise TrackError(f"{path}: not valid JSON: {e}") from e
-    return track_from_dict(data, str(path))
+    except RecursionError:
+        raise TrackError(f"{path}: nested too deeply to be a track") from None
+    except ValueError as e:
+        # JSONDecodeError, and integers beyond Python's digit limit (also a ValueError).
+        raise TrackError(f"{path}: not valid JSON: {e}") from None
+    try:
+        return track_from_dict(data, str(path))
+    except TrackError:
+        raise
+    except (ArithmeticError, ValueError, RecursionError) as e:
+        # e.g. "math domain error" from extreme geometry: say which file it came from.
+        raise TrackError(f"{path}: cannot be built ({type(e).__name__}: {e})") from None
 
 
 def bundled_track_names() -> list[str]:
