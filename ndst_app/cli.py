@@ -175,9 +175,16 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
 def cmd_metrics(args: argparse.Namespace) -> int:
     from ndst_app.analysis.metrics import session_metrics
-    from ndst_app.data.session import resolve_session
+    from ndst_app.data.session import SessionError, resolve_session
 
-    metrics = session_metrics(resolve_session(args.sessions_dir, args.session))
+    path = resolve_session(args.sessions_dir, args.session)
+    try:
+        metrics = session_metrics(path)
+    except SessionError:
+        raise
+    except (ValueError, ArithmeticError) as e:
+        # Damaged values surface deep in the analysis ("math domain error"): name the session.
+        raise UserError(f"{path}: {e}") from None
     if args.json:
         print(json.dumps(metrics, indent=1))
     else:
@@ -636,7 +643,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ndst_app.sim.track import TrackError
 
     try:
-        return args.func(args)
+        code = args.func(args)
+        # Inside the try: with `| head`, the broken pipe shows on this flush, not on print.
+        sys.stdout.flush()
+        return code
     except (UserError, InvalidNameError, SessionError, TrackError, ValueError) as e:
         print(f"ndst-app {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -832,22 +832,39 @@ def _check_not_link(p: Path, prefix: str, kind_ok: Any) -> Path:
     return p
 
 
-def _listed_frames(session_dir: Path) -> frozenset[str]:
-    """Names of the regular files (not symlinks) in the frames folder: one directory read,
-    so a listing can check every row's frame without opening a file."""
+@dataclass(frozen=True)
+class _FrameListing:
+    """One directory read of the frames folder, so that every row's frame can be checked
+    without opening a file."""
+
+    regular: frozenset[str]  # regular files: safe to read
+    present: frozenset[str]  # every entry, symlinks included
+    linked_folder: bool  # the frames folder itself is a symlink: nothing in it is safe
+
+    def debris(self, rel: str) -> bool:
+        """Whether a row's frame is simply absent, as a crash leaves the newest ones; a
+        symlink or a path outside frames/ is damage instead."""
+        name = _frame_name(rel)
+        return not self.linked_folder and name is not None and name not in self.present
+
+
+def _listed_frames(session_dir: Path) -> _FrameListing:
     frames = session_dir / FRAMES_DIR
+    if frames.is_symlink():
+        return _FrameListing(frozenset(), frozenset(), True)
     try:
-        if frames.is_symlink():
-            return frozenset()
         with os.scandir(frames) as it:
-            return frozenset(e.name for e in it if e.is_file(follow_symlinks=False))
+            entries = [(e.name, e.is_file(follow_symlinks=False)) for e in it]
     except OSError:
-        return frozenset()
+        entries = []
+    regular = frozenset(name for name, is_file in entries if is_file)
+    return _FrameListing(regular, frozenset(name for name, _ in entries), False)
 
 
-def _unusable_frames(images: np.ndarray, listed: frozenset[str]) -> np.ndarray:
+def _unusable_frames(images: np.ndarray, listing: _FrameListing) -> np.ndarray:
     """Rows whose image cell names a frame that is missing, a symlink or outside frames/."""
-    bad = [i for i, rel in enumerate(images.tolist()) if rel and _frame_name(rel) not in listed]
+    regular = listing.regular
+    bad = [i for i, rel in enumerate(images.tolist()) if rel and _frame_name(rel) not in regular]
     return np.asarray(bad, dtype=np.int64)
 
 
@@ -949,12 +966,14 @@ class Session:
 
         # A crash can leave the newest rows' images missing; walk back to the first good one.
         images = data["image"]
-        listed = _listed_frames(path)
+        listing = _listed_frames(path)
         n = len(body)
         with_image = np.flatnonzero(images != "")
         for i in with_image[::-1]:
             rel = str(images[i])
-            if _frame_name(rel) in listed and _jpeg_ok(path / rel):
+            if not listing.debris(rel) and (
+                _frame_name(rel) not in listing.regular or _jpeg_ok(path / rel)
+            ):
                 break
             n = int(i)
         if n < len(body):
@@ -966,7 +985,7 @@ class Session:
             dropped = True
         # Damage in the middle is not crash debris: keep the rows, but say so and never
         # call the session complete (training takes complete sessions only).
-        bad = _unusable_frames(data["image"], listed)
+        bad = _unusable_frames(data["image"], listing)
         if bad.size:
             notes.append(
                 f"{path / FRAMES_DIR}: {bad.size} frame(s) missing, symlinked or outside the "
