@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from ndst_app.data.publish import check_new_out, publishing
-from ndst_app.data.session import Session
+from ndst_app.data.session import POLICY_COLUMNS, Session
 from ndst_app.interop import InteropError
 
 __all__ = [
@@ -242,6 +242,10 @@ def export_lerobot(
             "nothing to export: every row is excluded (--include-excluded keeps them)"
         )
 
+    required = ("t_s", *ACTION_NAMES, *(POLICY_COLUMNS if policy else ()))
+    for e in episodes:
+        _check_finite(e, required)
+
     # A feature must mean the same in every episode; an unknown one (NaN) is left out.
     state_names = []
     for name in STATE_NAMES:
@@ -332,6 +336,21 @@ def export_lerobot(
             progress,
         )
     return dataclasses.replace(result, out_dir=out)
+
+
+def _check_finite(episode: _Episode, columns: Sequence[str]) -> None:
+    """InteropError naming the file, column and row of the first NaN or infinite value: the
+    dataset's statistics would otherwise fail deep in JSON with no file named."""
+    s = episode.session
+    for name in columns:
+        values = s.column(name)[episode.rows]
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            row = int(episode.rows[bad[0]])
+            raise InteropError(
+                f"{s.path / 'telemetry.csv'}: column {name} is {values[bad[0]]} at row {row} "
+                f"({bad.size} row(s) not finite): fix or exclude them before exporting"
+            )
 
 
 def _write_dataset(
