@@ -477,3 +477,19 @@ def test_scan_sessions_survives_values_no_check_foresaw(tmp_path, monkeypatch):
     sessions, broken = scan_sessions(tmp_path / "s")
     assert [s.path for s in sessions] == [good]
     assert broken[0].path == bad and "OverflowError" in broken[0].error
+
+
+def test_lerobot_export_names_a_non_finite_command(tmp_path, capsys):
+    session = make_session(tmp_path / "s", n=10)
+    csv_path = session / "telemetry.csv"
+    lines = csv_path.read_text().splitlines()
+    steering = lines[0].split(",").index("steering")
+    cells = lines[4].split(",")
+    cells[steering] = "inf"
+    lines[4] = ",".join(cells)
+    csv_path.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "ds"
+    code, _, err = run(capsys, "export", str(session), "--format", "lerobot", "--out", str(out))
+    line = one_error_line(err)
+    assert code == 2 and str(csv_path) in line and "steering" in line and "row 3" in line
+    assert not out.exists()
