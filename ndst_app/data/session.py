@@ -34,7 +34,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from datetime import UTC, datetime
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from types import TracebackType
 from typing import Any
 
@@ -54,10 +54,10 @@ __all__ = [
     "SessionError",
     "SessionMeta",
     "SessionWriter",
+    "frame_file",
     "list_sessions",
     "new_id_dir",
     "new_session_id",
-    "frame_file",
     "resolve_session",
     "scan_sessions",
     "update_meta",
@@ -788,15 +788,16 @@ def _jpeg_ok(path: Path) -> bool:
     return head == b"\xff\xd8" and tail == b"\xff\xd9"
 
 
-def _frame_name(rel: str) -> str | None:
-    """The file name if `rel` is `frames/<name>` (the only form the writer produces), else None.
+_FRAME_PREFIX = FRAMES_DIR + "/"
 
-    Anything else (absolute, `..`, a subfolder) could point outside the session.
-    """
-    parts = PurePosixPath(rel).parts
-    if len(parts) != 2 or parts[0] != FRAMES_DIR or parts[1] in (".", "..") or "\\" in rel:
+
+def _frame_name(rel: str) -> str | None:
+    """The file name if `rel` is exactly `frames/<name>` (the only form the writer produces),
+    else None. Anything else (absolute, `..`, a subfolder) could point outside the session."""
+    name = rel[len(_FRAME_PREFIX) :] if rel.startswith(_FRAME_PREFIX) else ""
+    if not name or name in (".", "..") or "/" in name or "\\" in name:
         return None
-    return parts[1]
+    return name
 
 
 def frame_file(session_dir: Path | str, rel: str, where: str = "") -> Path:
@@ -863,9 +864,18 @@ def _listed_frames(session_dir: Path) -> _FrameListing:
 
 def _unusable_frames(images: np.ndarray, listing: _FrameListing) -> np.ndarray:
     """Rows whose image cell names a frame that is missing, a symlink or outside frames/."""
-    regular = listing.regular
-    bad = [i for i, rel in enumerate(images.tolist()) if rel and _frame_name(rel) not in regular]
+    # Listed names are directory entries (no "/", never "." or ".."), so a plain prefix test
+    # is as strict as _frame_name and fast enough for 100k rows.
+    good = {_FRAME_PREFIX + name for name in listing.regular}
+    bad = [i for i, rel in enumerate(images.tolist()) if rel and rel not in good]
     return np.asarray(bad, dtype=np.int64)
+
+
+def _bad_frames_message(path: Path, bad: np.ndarray, images: np.ndarray) -> str:
+    return (
+        f"{path}: {bad.size} frame(s) are missing, symlinks or outside {FRAMES_DIR}/ "
+        f"({_describe_rows(bad)}, first {str(images[bad[0]])!r})"
+    )
 
 
 def _describe_rows(rows: np.ndarray) -> str:
@@ -987,10 +997,7 @@ class Session:
         # call the session complete (training takes complete sessions only).
         bad = _unusable_frames(data["image"], listing)
         if bad.size:
-            notes.append(
-                f"{path / FRAMES_DIR}: {bad.size} frame(s) missing, symlinked or outside the "
-                f"folder ({_describe_rows(bad)}, first {data['image'][bad[0]]!r})"
-            )
+            notes.append(_bad_frames_message(path, bad, data["image"]))
             dropped = True
         session = cls._finish(path, meta, columns, data, notes, dropped)
         session.bad_frames = bad
@@ -1068,14 +1075,9 @@ class Session:
     @property
     def frames_problem(self) -> str | None:
         """One line naming the rows whose frame cannot be read safely, or None."""
-        bad = self.bad_frames
-        if not bad.size:
+        if not self.bad_frames.size:
             return None
-        first = str(self._data["image"][bad[0]])
-        return (
-            f"{self.path}: {bad.size} frame(s) are missing, symlinks or outside "
-            f"{FRAMES_DIR}/ ({_describe_rows(bad)}, first {first!r})"
-        )
+        return _bad_frames_message(self.path, self.bad_frames, self._data["image"])
 
     def check_frames(self) -> None:
         """SessionError with `frames_problem`, if any: what an export or a viewer calls
