@@ -144,7 +144,9 @@ hostile = st.one_of(
 
 
 # Plausible values too, so that some generated files are valid and must read correctly.
-field_values = st.one_of(hostile, st.floats(0.5, 500.0), st.integers(1, 100))
+field_values = st.one_of(
+    hostile, st.sampled_from(HOSTILE_NUMBERS), st.floats(0.5, 500.0), st.integers(1, 100)
+)
 
 
 def nested(depth: int, opener: str = "[") -> str:

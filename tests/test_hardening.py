@@ -4,6 +4,7 @@ session never hides the others, no read outside a session, one line instead of a
 from __future__ import annotations
 
 import json
+import re
 import os
 import subprocess
 import sys
@@ -493,3 +494,33 @@ def test_lerobot_export_names_a_non_finite_command(tmp_path, capsys):
     line = one_error_line(err)
     assert code == 2 and str(csv_path) in line and "steering" in line and "row 3" in line
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("piece", "field", "value", "named"),
+    [
+        (1, "angle_deg", 5e-324, "pieces[1]: its length 0.0 m"),
+        (0, "length_m", 1e308, "pieces[2]: the track grows beyond the range of a float"),
+    ],
+)
+def test_track_geometry_at_the_ends_of_float_is_refused(tmp_path, piece, field, value, named):
+    # Found by tests/test_fuzz.py: each number is finite, the piece or the sum is not.
+    d = {
+        "name": "edge",
+        "road_width_m": 8.0,
+        "lane_offset_m": -2.0,
+        "closed": False,
+        "pieces": [
+            {"type": "straight", "length_m": 1e308},
+            {"type": "arc", "radius_m": 50.0, "angle_deg": 90.0, "direction": "left"},
+            {"type": "straight", "length_m": 1e308},
+        ],
+    }
+    d["pieces"][piece][field] = value
+    if field == "angle_deg":
+        d["pieces"][0]["length_m"] = d["pieces"][2]["length_m"] = 10.0
+    path = tmp_path / "edge.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(TrackError, match=re.escape(named)) as e:
+        load_track(path)
+    assert str(e.value).startswith(str(path))

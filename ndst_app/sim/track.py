@@ -310,10 +310,15 @@ def build_pieces(
             k = (1.0 if direction == "left" else -1.0) / radius
         else:
             raise TrackError(f"{here}: field 'type' must be 'straight' or 'arc', got {kind!r}")
+        if not (math.isfinite(length) and length > 0):
+            raise TrackError(f"{here}: its length {length!r} m must be a positive finite number")
         piece = Piece(kind, length, k, s, x, y, h)
         pieces.append(piece)
         x, y, h = _end_pose(piece)
         s += length
+        # Each piece finite is not enough: 1e308 m twice overflows the station or the pose.
+        if not all(math.isfinite(v) for v in (x, y, h, s)):
+            raise TrackError(f"{here}: the track grows beyond the range of a float there")
     return tuple(pieces)
 
 
