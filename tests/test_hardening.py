@@ -4,8 +4,8 @@ session never hides the others, no read outside a session, one line instead of a
 from __future__ import annotations
 
 import json
-import re
 import os
+import re
 import subprocess
 import sys
 import time
