@@ -16,7 +16,7 @@ import pytest
 
 from ndst_app.app.address import bind_problem
 from ndst_app.cli import main
-from ndst_app.data.publish import OutputError, publishing
+from ndst_app.data.publish import OutputError, publishing, publishing_file
 from ndst_app.data.session import (
     TELEMETRY_COLUMNS,
     Session,
@@ -524,3 +524,14 @@ def test_track_geometry_at_the_ends_of_float_is_refused(tmp_path, piece, field, 
     with pytest.raises(TrackError, match=re.escape(named)) as e:
         load_track(path)
     assert str(e.value).startswith(str(path))
+
+
+def test_an_interrupted_file_save_leaves_no_file(tmp_path):
+    target = tmp_path / "v.rrd"
+    with pytest.raises(KeyboardInterrupt), publishing_file(target, "--save") as tmp:
+        tmp.write_bytes(b"half a recording")
+        raise KeyboardInterrupt
+    assert list(tmp_path.iterdir()) == []
+    with publishing_file(target, "--save") as tmp:
+        tmp.write_bytes(b"whole")
+    assert target.read_bytes() == b"whole" and [p.name for p in tmp_path.iterdir()] == ["v.rrd"]
