@@ -83,7 +83,8 @@ def publishing(out: Path, flag: str = "--out") -> Iterator[Path]:
 
 
 def _publish(tmp: Path, out: Path, flag: str) -> None:
-    # rename() replaces an empty folder atomically; one that filled up meanwhile is refused.
+    # rename() replaces an empty folder atomically and fails on one that filled up meanwhile
+    # (a file created meanwhile under the same name is replaced: the race is not worth a lock).
     try:
         os.replace(tmp, out)
     except OSError as e:
