@@ -66,7 +66,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from ndst_app.data.publish import check_new_out
     from ndst_app.data.session import resolve_session
     from ndst_app.reproduce import compare_drives
 
@@ -76,7 +75,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
         paths.remove(ref)  # it is the first column already
     if not paths:
         raise ValueError("compare needs at least one drive besides the reference")
-    check_new_out(Path(args.out))
     results = compare_drives(paths, Path(args.out), ref, _stderr, _command())
     print(results["paths"]["report"])
     return 0

@@ -535,3 +535,16 @@ def test_an_interrupted_file_save_leaves_no_file(tmp_path):
     with publishing_file(target, "--save") as tmp:
         tmp.write_bytes(b"whole")
     assert target.read_bytes() == b"whole" and [p.name for p in tmp_path.iterdir()] == ["v.rrd"]
+
+
+def test_a_failed_compare_leaves_no_report_folder(tmp_path, monkeypatch):
+    from ndst_app.reproduce import compare
+
+    def half_written(sessions, out_dir, reference, command):
+        (out_dir / "table.md").write_text("half")
+        raise RuntimeError("figure failed")
+
+    monkeypatch.setattr(compare, "_write_comparison", half_written)
+    with pytest.raises(RuntimeError, match="figure failed"):
+        compare.compare_drives([tmp_path / "x"], tmp_path / "cmp")
+    assert list(tmp_path.iterdir()) == []

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ndst_app.analysis.metrics import Metrics, session_metrics
+from ndst_app.data.publish import check_new_out, publishing
 from ndst_app.data.session import Session
 from ndst_app.progress import ProgressBar
 from ndst_app.reproduce import figures as F
@@ -54,7 +55,23 @@ def compare_drives(
     log: Callable[[str], None] | None = None,
     command: str = "",
 ) -> dict[str, Any]:
-    """Write the comparison report of the sessions (the reference first) into out_dir."""
+    """Write the comparison report of the sessions (the reference first) into out_dir.
+
+    `out_dir` must be new or empty; the report appears there only once complete.
+    """
+    out = Path(out_dir)
+    check_new_out(out)
+    with publishing(out) as tmp:
+        results = _write_comparison(sessions, tmp, reference, command)
+    results["paths"] = {k: str(out / Path(v).relative_to(tmp)) for k, v in results["paths"].items()}
+    if log:
+        log(f"report: {results['paths']['report']}")
+    return results
+
+
+def _write_comparison(
+    sessions: Sequence[Path | str], out_dir: Path, reference: Path | str | None, command: str
+) -> dict[str, Any]:
     start = time.monotonic()
     opened = [Session.open(p) for p in sessions]
     ref = Session.open(reference) if reference is not None else None
@@ -168,6 +185,4 @@ def compare_drives(
         "footer": f"ndst-app {code_version()}; {command}",
     }
     results["paths"] = write_report(Path(out_dir), results)
-    if log:
-        log(f"report: {results['paths']['report']}")
     return results
