@@ -21,9 +21,9 @@ session into several episodes, wholly excluded sessions are left out (unless ask
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
-import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +32,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ndst_app.data.session import Session
+from ndst_app.data.publish import check_new_out, publishing
+from ndst_app.data.session import POLICY_COLUMNS, Session
 from ndst_app.interop import InteropError
 
 __all__ = [
@@ -195,8 +196,7 @@ def export_lerobot(
     if not session_paths:
         raise InteropError("no sessions to export")
     out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InteropError(f"{out} is not an empty folder: pick a new --out")
+    check_new_out(out)
     sessions = [Session.open(p) for p in session_paths]
     notes: list[str] = []
 
@@ -218,6 +218,9 @@ def export_lerobot(
             "frames: export them separately"
         )
     has_images = all(with_images)
+    if has_images:
+        for s in sessions:
+            s.check_frames()
     policy = all(s.policy_columns for s in sessions)
 
     episodes: list[_Episode] = []
@@ -238,6 +241,10 @@ def export_lerobot(
         raise InteropError(
             "nothing to export: every row is excluded (--include-excluded keeps them)"
         )
+
+    required = ("t_s", *ACTION_NAMES, *(POLICY_COLUMNS if policy else ()))
+    for e in episodes:
+        _check_finite(e, required)
 
     # A feature must mean the same in every episode; an unknown one (NaN) is left out.
     state_names = []
@@ -311,10 +318,11 @@ def export_lerobot(
     for e in episodes:
         tasks.setdefault(e.task, len(tasks))
 
-    created = not out.exists()
-    try:
-        return _write_dataset(
-            out,
+    # Written under a temporary name and renamed when complete: a half-written dataset would
+    # look complete to a reader that trusts info.json.
+    with publishing(out) as tmp:
+        result = _write_dataset(
+            tmp,
             episodes,
             features,
             schema,
@@ -327,17 +335,22 @@ def export_lerobot(
             notes,
             progress,
         )
-    except BaseException:
-        # A half-written dataset would look complete to a reader that trusts info.json.
-        if created:
-            shutil.rmtree(out, ignore_errors=True)
-        elif out.is_dir():
-            for child in out.iterdir():
-                if child.is_dir():
-                    shutil.rmtree(child)
-                else:
-                    child.unlink()
-        raise
+    return dataclasses.replace(result, out_dir=out)
+
+
+def _check_finite(episode: _Episode, columns: Sequence[str]) -> None:
+    """InteropError naming the file, column and row of the first NaN or infinite value: the
+    dataset's statistics would otherwise fail deep in JSON with no file named."""
+    s = episode.session
+    for name in columns:
+        values = s.column(name)[episode.rows]
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            row = int(episode.rows[bad[0]])
+            raise InteropError(
+                f"{s.path / 'telemetry.csv'}: column {name} is {values[bad[0]]} at row {row} "
+                f"({bad.size} row(s) not finite): fix or exclude them before exporting"
+            )
 
 
 def _write_dataset(
@@ -357,7 +370,6 @@ def _write_dataset(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    out.mkdir(parents=True, exist_ok=True)
     (out / "meta").mkdir()
     episode_lines, stats_lines, source_lines, all_stats = [], [], [], []
     index = 0
