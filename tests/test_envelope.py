@@ -28,14 +28,18 @@ def test_envelope_measures_top_speed_overshoot_and_curve_speeds():
     assert env.max_speed_mps == pytest.approx(22.0)
     assert env.overshoot_mps == pytest.approx(0.0)  # never above the target
     assert env.ay_max_mps2 == pytest.approx(1.44)
-    assert len(env.curve_speeds_mps) == len(CURVATURE_EDGES_PER_M) + 1
-    assert env.curve_speeds_mps[0] is None  # straight road: the top speed bounds it
-    assert env.curve_speeds_mps[5] == pytest.approx(12.0)  # 0.008-0.016 1/m: the arc
-    assert env.curve_speeds_mps[2] is None  # 500 m-1 km: never driven
+    assert len(env.curve_ay_mps2) == len(CURVATURE_EDGES_PER_M) + 1
+    assert env.curve_ay_mps2[0] is None  # straight road: the top speed bounds it
+    assert env.curve_ay_mps2[5] == pytest.approx(1.44)  # 0.008-0.016 1/m: 12 m/s on 100 m
+    assert env.curve_ay_mps2[2] is None  # 500 m-1 km: never driven
+    # Within a driven band the bound follows the curvature: the same accepted 1.44 m/s^2.
+    tighter = env.curve_speed_mps(np.array([0.015]), 20.0)[0]
+    assert tighter == pytest.approx(np.sqrt(1.44 / 0.015) * 1.03)
     # Never driven: the speed at which their own lateral limit would be reached.
-    bound = env.curve_speed_mps(np.array([0.0018]))[0]
-    assert bound == pytest.approx(np.sqrt(1.44 * 1.03 / 0.0018))
+    bound = env.curve_speed_mps(np.array([0.0018]), 20.0)[0]
+    assert bound == pytest.approx(np.sqrt(1.44 / 0.0018) * 1.03)
     assert env.target_speed_mps(20.0) == pytest.approx(20.5)
+    assert env.curve_ratio is None  # every curve row was at their lateral limit
 
 
 def test_envelope_round_trips_through_the_card_and_rejects_bad_values():
@@ -44,19 +48,39 @@ def test_envelope_round_trips_through_the_card_and_rejects_bad_values():
     bad = env.to_dict() | {"max_speed_mps": float("nan")}
     with pytest.raises(ValueError, match="max_speed_mps"):
         DriverEnvelope.from_dict(bad)
-    with pytest.raises(ValueError, match="curve_speeds_mps"):
-        DriverEnvelope.from_dict(env.to_dict() | {"curve_speeds_mps": [1.0]})
+    with pytest.raises(ValueError, match="curve_ay_mps2"):
+        DriverEnvelope.from_dict(env.to_dict() | {"curve_ay_mps2": [1.0]})
 
 
 def test_curves_ahead_start_braking_where_the_drivers_own_decel_needs_it():
     track = load_track("circuit-test")
     env = cruising_driver()
     stations = np.arange(0.0, track.length_m, 10.0)
-    bounds = np.array([env.curves_ahead_mps(track, s, 20.0) for s in stations])
+    bounds = np.array([env.curves_ahead_mps(track, s, 20.0, 20.0) for s in stations])
     k = np.abs(track.curvature_at(stations))
-    # In an arc the bound is the driver's curve speed there, on long straights it is higher.
-    assert np.all(bounds[k > 0.008] <= 12.0 * 1.03 + 1e-6)
+    # In an arc the bound is the speed of the driver's accepted lateral acceleration there,
+    # on long straights it is higher.
+    arc = k > 0.004
+    assert np.all(bounds[arc] <= np.sqrt(1.44 / k[arc]) * 1.03 + 1e-6)
     assert bounds.max() > 20.0
+
+
+def test_a_driver_who_slows_for_curves_as_such_is_held_to_it_in_curves_the_take_lacked():
+    # 300 m arcs at 15 of a 20 m/s target (0.75 m/s^2: grip is not why), a 100 m arc at 15.8.
+    n = 200
+    speed = np.concatenate([np.full(n, 20.0), np.full(n, 15.0), np.full(n, 15.8)])
+    target = np.full(3 * n, 20.0)
+    k = np.concatenate([np.zeros(n), np.full(n, 1 / 300), np.full(n, 0.01)])
+    ay = speed**2 * k
+    env = DriverEnvelope.measure(speed, target, np.zeros(3 * n), ay, k)
+    assert env.curve_ratio == pytest.approx(0.75)
+    # The paper's 550 m arcs, never driven: 75 % of the target, not the lateral limit's 39 m/s.
+    arc = env.curve_speed_mps(np.array([1 / 550]), 20.0)[0]
+    assert arc == pytest.approx(0.75 * 20.0 * 1.03)
+    assert env.curve_speed_mps(np.array([1 / 550]), 30.0)[0] == pytest.approx(0.75 * 30 * 1.03)
+    # Radii over 1 km are road, not curves.
+    assert env.curve_speed_mps(np.array([1 / 1500]), 20.0)[0] > 30.0
+    assert DriverEnvelope.from_dict(env.to_dict()) == env
 
 
 def make_driver(bdm, pb, env, **guard):

@@ -303,7 +303,7 @@ def test_the_default_recipe_and_the_papers_method_from_the_cli(world_dirs, capsy
     assert cfg["lookahead"] and cfg["retrain_all_rows"] and cfg["waits_target_zero"]
     assert cfg["pedal_window_s"] == 1.0
     env = card["envelope"]
-    assert env["max_speed_mps"] > 0 and len(env["curve_speeds_mps"]) == 7
+    assert env["max_speed_mps"] > 0 and len(env["curve_ay_mps2"]) == 7
     assert main(["personalize", *common, "--paper", *dirs]) == 0
     paper = Path(capsys.readouterr().out.strip().splitlines()[-1])
     _, card = load_pb(paper)

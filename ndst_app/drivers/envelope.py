@@ -11,10 +11,16 @@ Three bounds, the lowest applies:
 - top speed: the highest speed the driver drove, plus `speed_margin_frac`;
 - target: the target plus the driver's own overshoot (the 99th percentile of speed - target)
   plus `target_margin_mps`: a driver who always kept to the target is held to it;
-- curves: for each band of road curvature, the highest speed the driver drove there (plus the
-  margin); in a band they never drove, the speed at which their highest lateral acceleration
-  would be reached. Curves ahead count from where the driver's own braking, planned at
-  `plan_decel_frac` of their firm deceleration, would have to start.
+- curves: for each band of road curvature, the lateral acceleration the driver accepted there
+  (the `curve_quantile` of speed^2 x curvature over their rows in the band), as a speed bound
+  for each curvature in the band (plus the margin); in a band they never drove, their highest
+  lateral acceleration. And in any curve of radius under 1 km, their own curve ratio times the
+  target: people slow for a curve as such, not only for grip (the paper's drivers took the
+  550 m arcs at 15 of 20 m/s, at 0.4 m/s^2), so the share of the target a driver keeps in
+  the curves where grip did not limit them is a property of the driver, measured where they
+  drove and applied to curves a take did not show. Curves ahead count from where the
+  driver's own braking, planned at `plan_decel_frac` of their firm deceleration, would have
+  to start.
 
 Only numpy and the track: measured from arrays, so personalize, tests and scripts share it.
 """
@@ -48,6 +54,11 @@ class EnvelopeConfig:
     min_plan_decel_mps2: float = 1.0  # slowest braking assumed when planning for a curve
     plan_decel_frac: float = 0.7  # plans with this share of the driver's firm deceleration
     min_speed_mps: float = 3.0  # rows slower than this say nothing about curve speeds
+    curve_quantile: float = 0.98  # the lateral acceleration accepted in a band: this quantile
+    ratio_min_curvature_per_m: float = 0.001  # the curve ratio applies to radii under 1 km
+    ratio_grip_share: float = 0.8  # rows under this share of the lateral limit measure the ratio
+    ratio_quantile: float = 0.99  # the driver's curve ratio: this quantile of speed / target
+    min_ratio_target_mps: float = 5.0  # rows with a lower target say nothing about the ratio
 
 
 @dataclass(frozen=True)
@@ -58,8 +69,9 @@ class DriverEnvelope:
     overshoot_mps: float  # the driver's overshoot above the target (>= 0)
     ay_max_mps2: float  # the driver's lateral limit
     decel_mps2: float  # the driver's firm deceleration (90th percentile while braking)
-    curve_speeds_mps: tuple[float | None, ...]  # per curvature band; None = not driven (and
-    # always for the first band, straight road, which the top speed bounds)
+    curve_ay_mps2: tuple[float | None, ...]  # per curvature band, speed^2 x curvature accepted;
+    # None = not driven (and always for the first band, straight road: the top speed bounds it)
+    curve_ratio: float | None = None  # speed / target kept in curves; None = not measured
     config: EnvelopeConfig = field(default_factory=EnvelopeConfig)
 
     # -- measuring ------------------------------------------------------------------------------
@@ -93,35 +105,48 @@ class DriverEnvelope:
         band = np.digitize(k, cfg.curvature_edges_per_m)
         fast = ok & np.isfinite(k) & (v >= cfg.min_speed_mps)
         # The first band is straight road: the top-speed bound covers it.
-        speeds: list[float | None] = [None]
+        accepted: list[float | None] = [None]
         for b in range(1, len(cfg.curvature_edges_per_m) + 1):
             sel = fast & (band == b)
             enough = np.count_nonzero(sel) >= cfg.min_seconds_per_band * cfg.control_hz
-            speeds.append(float(np.max(v[sel])) if enough else None)
+            road_ay = v[sel] ** 2 * k[sel]
+            accepted.append(float(np.quantile(road_ay, cfg.curve_quantile)) if enough else None)
+        # The curve ratio: in curves where grip did not bind (well under their lateral limit).
+        curved = fast & np.isfinite(k) & (k >= cfg.ratio_min_curvature_per_m)
+        free = (
+            curved
+            & (target >= cfg.min_ratio_target_mps)
+            & (v * v * k < cfg.ratio_grip_share * max(ay_max, 0.5))
+        )
+        ratio = None
+        if np.count_nonzero(free) >= cfg.min_seconds_per_band * cfg.control_hz:
+            ratio = float(np.quantile(v[free] / target[free], cfg.ratio_quantile))
         return cls(
             max_speed_mps=float(np.max(v[ok])),
             overshoot_mps=max(0.0, overshoot),
             ay_max_mps2=ay_max,
             decel_mps2=decel,
-            curve_speeds_mps=tuple(speeds),
+            curve_ay_mps2=tuple(accepted),
+            curve_ratio=ratio,
             config=cfg,
         )
 
     # -- reading --------------------------------------------------------------------------------
-    def curve_speed_mps(self, curvature_per_m: np.ndarray) -> np.ndarray:
-        """The speed bound of each |curvature| (inf on a straight the driver never drove)."""
+    def curve_speed_mps(self, curvature_per_m: np.ndarray, target_mps: float) -> np.ndarray:
+        """The speed bound of each |curvature| at this target (inf on straight road)."""
         cfg = self.config
         k = np.abs(np.asarray(curvature_per_m, float))
         band = np.digitize(k, cfg.curvature_edges_per_m)
-        measured = np.array(
-            [math.inf if s is None else s for s in self.curve_speeds_mps], dtype=float
-        )
+        # A band they never drove: their highest lateral acceleration.
+        fallback = max(self.ay_max_mps2, 0.5)
+        accepted = np.array([fallback if a is None else a for a in self.curve_ay_mps2])
         room = 1.0 + cfg.speed_margin_frac
-        out = measured[band] * room
-        # A band they never drove: where their own lateral limit would be reached.
-        lateral = np.sqrt(max(self.ay_max_mps2, 0.5) * room / np.maximum(k, 1e-9))
-        unmeasured = ~np.isfinite(out) & (band > 0)
-        out[unmeasured] = lateral[unmeasured]
+        out = np.sqrt(accepted[band] / np.maximum(k, 1e-9)) * room
+        out[band == 0] = math.inf
+        if self.curve_ratio is not None and target_mps > 0:
+            ratio_bound = self.curve_ratio * target_mps * room
+            curve = k >= cfg.ratio_min_curvature_per_m
+            out[curve] = np.minimum(out[curve], ratio_bound)
         return out
 
     def top_speed_mps(self) -> float:
@@ -130,7 +155,9 @@ class DriverEnvelope:
     def target_speed_mps(self, target_mps: float) -> float:
         return target_mps + self.overshoot_mps + self.config.target_margin_mps
 
-    def curves_ahead_mps(self, track: Track, station_m: float, speed_mps: float) -> float:
+    def curves_ahead_mps(
+        self, track: Track, station_m: float, speed_mps: float, target_mps: float
+    ) -> float:
         """The highest speed here from which the driver's own braking meets every curve bound
         ahead (inf when none binds)."""
         cfg = self.config
@@ -140,13 +167,13 @@ class DriverEnvelope:
         k = np.abs(track.curvature_at(station_m + ds))
         if not track.closed:
             k = np.where(station_m + ds > track.length_m, 0.0, k)
-        bound = self.curve_speed_mps(k)
+        bound = self.curve_speed_mps(k, target_mps)
         return float(np.min(np.sqrt(bound**2 + 2.0 * decel * ds)))
 
     # -- the card -------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d["curve_speeds_mps"] = list(self.curve_speeds_mps)
+        d["curve_ay_mps2"] = list(self.curve_ay_mps2)
         d["config"]["curvature_edges_per_m"] = list(self.config.curvature_edges_per_m)
         return d
 
@@ -163,26 +190,34 @@ class DriverEnvelope:
         if "curvature_edges_per_m" in cfg_kw:
             cfg_kw["curvature_edges_per_m"] = tuple(_numbers(cfg_kw["curvature_edges_per_m"]))
         cfg = EnvelopeConfig(**cfg_kw)
-        speeds = d.get("curve_speeds_mps")
-        if not isinstance(speeds, list) or len(speeds) != len(cfg.curvature_edges_per_m) + 1:
-            raise ValueError("envelope.curve_speeds_mps must list one value per curvature band")
-        curve = tuple(None if s is None else _number(s, "curve_speeds_mps") for s in speeds)
+        bands = d.get("curve_ay_mps2")
+        if not isinstance(bands, list) or len(bands) != len(cfg.curvature_edges_per_m) + 1:
+            raise ValueError("envelope.curve_ay_mps2 must list one value per curvature band")
+        curve = tuple(None if a is None else _number(a, "curve_ay_mps2") for a in bands)
         return cls(
             max_speed_mps=_number(d.get("max_speed_mps"), "max_speed_mps"),
             overshoot_mps=_number(d.get("overshoot_mps"), "overshoot_mps"),
             ay_max_mps2=_number(d.get("ay_max_mps2"), "ay_max_mps2"),
             decel_mps2=_number(d.get("decel_mps2"), "decel_mps2"),
-            curve_speeds_mps=curve,
+            curve_ay_mps2=curve,
+            curve_ratio=None
+            if d.get("curve_ratio") is None
+            else _number(d.get("curve_ratio"), "curve_ratio"),
             config=cfg,
         )
 
     def describe(self) -> str:
         """One line for logs and the app."""
-        curves = ", ".join("-" if s is None else f"{s:.1f}" for s in self.curve_speeds_mps)
+        curves = ", ".join("-" if a is None else f"{a:.2f}" for a in self.curve_ay_mps2)
         return (
             f"top speed {self.max_speed_mps:.1f} m/s, {self.overshoot_mps:.1f} m/s over the "
-            f"target at most, lateral {self.ay_max_mps2:.2f} m/s^2, curve speeds by band "
-            f"[{curves}] m/s"
+            f"target at most, lateral {self.ay_max_mps2:.2f} m/s^2, accepted in curves by "
+            f"band [{curves}] m/s^2, "
+            + (
+                f"{self.curve_ratio:.0%} of the target in curves"
+                if self.curve_ratio is not None
+                else "curve ratio not measured"
+            )
         )
 
 

@@ -154,7 +154,12 @@ class NeuralDriver:
         ]
         if self.track is not None:
             bounds.append(
-                (env.curves_ahead_mps(self.track, obs.station_m, obs.speed_mps), "curve_speed")
+                (
+                    env.curves_ahead_mps(
+                        self.track, obs.station_m, obs.speed_mps, obs.target_speed_mps
+                    ),
+                    "curve_speed",
+                )
             )
         return min(bounds)
 
