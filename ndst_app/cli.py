@@ -93,16 +93,16 @@ def _run_headless(args, out_dir: Path, label: str, source: str, make, extra: dic
 
 def cmd_record(args: argparse.Namespace) -> int:
     from ndst_app.data.names import validate_driver_name
-    from ndst_app.drivers.scripted import ScriptedDriver, parse_style
+    from ndst_app.drivers.autodrive import make_autodriver, validate_autodrive
     from ndst_app.sim.track import load_track
 
     driver_name = validate_driver_name(args.driver)
-    style = parse_style(args.autodrive)
+    validate_autodrive(args.autodrive)
     track = load_track(args.track)
     described: dict = {}
 
     def make(config):
-        driver = ScriptedDriver(track, style, config.vehicle, config.dt_s, seed=args.seed)
+        driver = make_autodriver(args.autodrive, track, config.vehicle, config.dt_s, args.seed)
         described.update(driver.describe())
         return driver, None
 
@@ -410,7 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         metavar="SPEC",
         help="PRESET or PRESET:key=value,... with PRESET standard|style-a|style-b and keys "
-        "accel, decel, jerk, curve_ay, noise, ... e.g. style-b:accel=1.4,decel=2.5",
+        "accel, decel, jerk, curve_ay, noise, ... e.g. style-b:accel=1.4,decel=2.5; or a "
+        "keyboard persona persona:NAME[:key=value,...] with NAME calm|sporty, e.g. "
+        "persona:calm:throttle_duty=0.3 (docs/personas.md)",
     )
     _limit_and_target_args(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the driver's noise (0)")
@@ -460,7 +462,11 @@ def build_parser() -> argparse.ArgumentParser:
         "write metrics.json in the session folder (printed as the last line).",
     )
     p.add_argument("--track", required=True, help="bundled track name or path to a track file")
-    p.add_argument("--policy", required=True, help="baseline | personal:NAME[/ID] | scripted:SPEC")
+    p.add_argument(
+        "--policy",
+        required=True,
+        help="baseline | personal:NAME[/ID] | scripted:SPEC (a style or persona:NAME[:k=v,...])",
+    )
     p.add_argument("--pb", choices=("on", "off"), help="personal policies: PB on (default) or off")
     _limit_and_target_args(p)
     p.add_argument("--start-speed", type=float, default=0.0, metavar="V", help="m/s (0)")

@@ -1,4 +1,4 @@
-"""Policy specs -> drivers: `baseline`, `personal:NAME[/ID]`, `scripted:SPEC`.
+"""Policy specs -> drivers: `baseline`, `personal:NAME[/ID]`, `scripted:SPEC` (style or persona).
 
 Model folders: `<models>/baseline/` (shipped) and `<models>/personal/<driver>/<id>/`, each a
 `model.pt` + `card.json` (see `ndst_app.nn.checkpoint`). A personal model names the BDM it was
@@ -31,7 +31,9 @@ class PolicySpec:
         if self.kind == "personal":
             return f"personal-{self.driver}"
         if self.kind == "scripted":
-            return "scripted-" + self.style.split(":")[0]
+            from ndst_app.drivers.autodrive import autodrive_label
+
+            return "scripted-" + autodrive_label(self.style)
         return "baseline"
 
 
@@ -40,9 +42,9 @@ def parse_policy(text: str) -> PolicySpec:
     if kind == "baseline" and not rest:
         return PolicySpec("baseline")
     if kind == "scripted" and rest:
-        from ndst_app.drivers.scripted import parse_style
+        from ndst_app.drivers.autodrive import validate_autodrive
 
-        parse_style(rest)  # validate now, with its own message
+        validate_autodrive(rest)  # now, with its own message
         return PolicySpec("scripted", style=rest)
     if kind == "personal" and rest:
         driver, _, model_id = rest.partition("/")
@@ -122,9 +124,9 @@ def lookahead_of(cards: dict[str, Any]):
 def make_driver(spec: PolicySpec, models_dir: Path, track: Track, config: WorldConfig, seed=0):
     """A driver for the spec, and a description for the session's metadata."""
     if spec.kind == "scripted":
-        from ndst_app.drivers.scripted import ScriptedDriver, parse_style
+        from ndst_app.drivers.autodrive import make_autodriver
 
-        driver = ScriptedDriver(track, parse_style(spec.style), config.vehicle, config.dt_s, seed)
+        driver = make_autodriver(spec.style, track, config.vehicle, config.dt_s, seed)
         return driver, driver.describe()
     import torch
 
