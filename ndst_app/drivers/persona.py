@@ -69,7 +69,7 @@ PERSONAS: dict[str, Persona] = {
         reaction_max_s=0.3,
         target_offset_mps=-1.0,
         hysteresis_mps=1.0,
-        anticipation_s=1.0,
+        anticipation_s=0.5,
         throttle_duty=0.45,
         brake_decel_mps2=1.5,
         curve_ay_mps2=2.0,
@@ -193,6 +193,7 @@ class PersonaKeys:
         self._history.clear()
         self._mode = "coast"  # "accel", "coast" or "brake"
         self._accel_since_s = 0.0
+        self._stopping = False  # braking for a zero target
         self._stopped_at_s: float | None = None
         self._hold_s = 0.0
         self.delay_s = 0.0  # reaction delay of the last decision, for tests and plots
@@ -219,6 +220,11 @@ class PersonaKeys:
         p, v, t = self.persona, seen.speed_mps, seen.t_s
         if seen.target_speed_mps < 0.5:
             return False, self._stop(seen)
+        if self._stopping:
+            self._stopping = False
+            # The target rose as the car came to rest: still a stop, and held as one.
+            if self._stopped_at_s is None and v < _CREEP_MPS:
+                self._start_hold(t)
         if self._stopped_at_s is not None:
             if t - self._stopped_at_s < self._hold_s:
                 return False, True
@@ -257,14 +263,17 @@ class PersonaKeys:
 
     def _stop(self, seen: Observation) -> bool:
         self._mode = "coast"
+        self._stopping = True
         if seen.speed_mps < _STOPPED_MPS and self._stopped_at_s is None:
-            self._stopped_at_s = seen.t_s
-            self._hold_s = self._rng.uniform(
-                self.persona.stop_hold_min_s, self.persona.stop_hold_max_s
-            )
+            self._start_hold(seen.t_s)
         if seen.speed_mps < _CREEP_MPS:
             return True
         return self._feather_brake(seen.speed_mps)
+
+    def _start_hold(self, t_s: float) -> None:
+        p = self.persona
+        self._stopped_at_s = t_s
+        self._hold_s = self._rng.uniform(p.stop_hold_min_s, p.stop_hold_max_s)
 
     # -- lateral ------------------------------------------------------------------------------
     def wanted_steering(self, seen: Observation, delay_s: float) -> float:
