@@ -35,7 +35,7 @@ from ndst_app.types import Control, Observation
 
 SPEC_PREFIX = "persona:"
 _STOPPED_MPS = 0.1  # below this the car stands still
-_CREEP_MPS = 2.0  # at a stop, below this a person just holds the brake down
+_CREEP_MPS = 0.5  # at a stop, below this it holds S down (feathered until then: no jolt)
 
 
 @dataclass(frozen=True)
@@ -193,6 +193,7 @@ class PersonaKeys:
         self._history.clear()
         self._mode = "coast"  # "accel", "coast" or "brake"
         self._accel_since_s = 0.0
+        self._now_s = 0.0  # its own clock, one step per decision
         self._stopping = False  # braking for a zero target
         self._stopped_at_s: float | None = None
         self._hold_s = 0.0
@@ -213,11 +214,13 @@ class PersonaKeys:
         left, right = self._steer(seen, self.delay_s)
         keys = Keys(throttle=throttle, brake=brake, left=left, right=right)
         self.mirror.update(keys, self.dt_s, obs.speed_mps)
+        self._now_s += self.dt_s
         return keys
 
     # -- longitudinal -------------------------------------------------------------------------
     def _pedals(self, seen: Observation) -> tuple[bool, bool]:
-        p, v, t = self.persona, seen.speed_mps, seen.t_s
+        # Taps and holds are timed by its own clock: fingers act now, whatever the eyes lag.
+        p, v, t = self.persona, seen.speed_mps, self._now_s
         if seen.target_speed_mps < 0.5:
             return False, self._stop(seen)
         if self._stopping:
@@ -265,7 +268,7 @@ class PersonaKeys:
         self._mode = "coast"
         self._stopping = True
         if seen.speed_mps < _STOPPED_MPS and self._stopped_at_s is None:
-            self._start_hold(seen.t_s)
+            self._start_hold(self._now_s)
         if seen.speed_mps < _CREEP_MPS:
             return True
         return self._feather_brake(seen.speed_mps)
