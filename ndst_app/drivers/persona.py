@@ -47,7 +47,7 @@ class Persona:
     reaction_max_s: float = 0.30  # longest; each decision draws uniformly in between
     target_offset_mps: float = 0.0  # own speed relative to the target (negative: under it)
     hysteresis_mps: float = 0.6  # W again only this far below its own speed
-    anticipation_s: float = 0.8  # reads the speed this far ahead from its trend
+    anticipation_s: float = 0.8  # lifts W when the speed, extrapolated this far, reaches its own
     throttle_duty: float = 1.0  # fraction of each tap period W is held while speeding up
     tap_period_s: float = 0.8  # period of the W taps (irrelevant at duty 1)
     brake_decel_mps2: float = 2.0  # deceleration it feathers S to, for speed and for curves
