@@ -68,6 +68,45 @@ def test_record_target_profile_and_distance(tmp_path, capsys):
     assert s.column("station_m")[-1] >= 30 and s.meta.extra["target_profile"] == "random:3"
 
 
+def test_record_and_drive_a_keyboard_persona(tmp_path, capsys):
+    code, out, err = run(
+        capsys,
+        "record",
+        "--driver",
+        "kay",
+        "--track",
+        "circuit-train",
+        "--autodrive",
+        "persona:calm:throttle_duty=0.6",
+        "--duration",
+        "3",
+        "--sessions-dir",
+        str(tmp_path),
+    )
+    assert code == 0, err
+    s = Session.open(out.strip().splitlines()[-1])
+    assert s.meta.complete and len(s) == 60 and s.meta.source == "scripted"
+    model = s.meta.extra["driver_model"]
+    assert model["kind"] == "persona" and model["persona"]["throttle_duty"] == 0.6
+    assert s.column("speed_mps")[-1] > 0.5  # it pressed W
+    code, out, err = run(
+        capsys,
+        "drive",
+        "--track",
+        "circuit-test",
+        "--policy",
+        "scripted:persona:sporty",
+        "--duration",
+        "2",
+        "--out",
+        str(tmp_path / "drive"),
+    )
+    assert code == 0, err
+    s = Session.open(out.strip().splitlines()[-1])
+    assert s.path.parent.name == "scripted-persona-sporty" and len(s) == 40
+    assert s.meta.extra["driver_model"]["persona"]["name"] == "sporty"
+
+
 def test_tracks_listing(capsys):
     code, out, _ = run(capsys, "tracks", "--json")
     rows = {r["name"]: r for r in json.loads(out)}
@@ -88,6 +127,11 @@ def test_tracks_listing(capsys):
         (["--driver", "a", "--track", "/tmp/does-not-exist.json"], "not found"),
         (["--driver", "a", "--track", "straight-10km", "--laps", "1"], "open"),
         (["--driver", "a", "--track", "circuit-train", "--autodrive", "fast"], "preset"),
+        (["--driver", "a", "--track", "circuit-train", "--autodrive", "persona:x"], "persona"),
+        (
+            ["--driver", "a", "--track", "circuit-train", "--autodrive", "persona:calm:w=1"],
+            "bad persona parameter 'w=1'",
+        ),
         (["--driver", "a", "--track", "circuit-train", "--target-profile", "wavy"], "profile"),
     ],
 )
