@@ -56,8 +56,13 @@ def keys_from_codes(codes: Iterable[str]) -> Keys:
 
 def codes_of(keys: Keys) -> list[str]:
     """KeyboardEvent codes (WASD) a browser would report for these keys."""
-    held = [(keys.throttle, "KeyW"), (keys.left, "KeyA"), (keys.brake, "KeyS")]
-    return [code for down, code in held + [(keys.right, "KeyD")] if down]
+    held = (
+        (keys.throttle, "KeyW"),
+        (keys.left, "KeyA"),
+        (keys.brake, "KeyS"),
+        (keys.right, "KeyD"),
+    )
+    return [code for down, code in held if down]
 
 
 @dataclass(frozen=True)
