@@ -75,8 +75,9 @@ def hand_trace() -> tuple[np.ndarray, np.ndarray]:
     return join(ramp(0.0, 25.0, 2.5), hold(25.0, 20.0), ramp(25.0, 0.0, 5.0), hold(0.0, 1.0))
 
 
-# Each row judged by its own ax: the hand-made traces' counts below are row counts.
-ROWWISE = CoverageConfig(phase_window_s=0.0)
+# Each row judged by its own ax (no averaging, no held-speed rule): the hand-made traces'
+# counts below are row counts.
+ROWWISE = CoverageConfig(phase_window_s=0.0, hold_window_s=0.0)
 
 HAND_CELLS = {
     "0.5-8": {"accelerating": 3.0, "cruising": 0.0, "braking": 1.5},
@@ -254,6 +255,43 @@ def test_phase_is_read_from_the_averaged_ax():
     ] == pytest.approx(9.95)
     with pytest.raises(ValueError, match="phase_window_s"):
         CoverageConfig(phase_window_s=-1.0)
+    with pytest.raises(ValueError, match="trend_window_s"):
+        CoverageConfig(trend_window_s=math.nan)
+
+
+def keyboard_hold(seconds: float, v0: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A person holding about v0 with the throttle key: on for 0.7-1.3 s (+0.8 m/s^2), off
+    for as long (drag and rolling resistance, -0.5 m/s^2 at 25 m/s), the key pressed again
+    once the speed has sagged below v0; the speed follows ax."""
+    rng = np.random.default_rng(seed)
+    ax, v, on, left = [], v0, True, rng.uniform(0.7, 1.3)
+    for _ in range(round(seconds * HZ)):
+        a = 0.8 if on else -0.5
+        ax.append(a)
+        v += a * DT
+        left -= DT
+        if left <= 0:
+            on = not on if on else v < v0  # lift off after the pulse; press again when slow
+            left = rng.uniform(0.7, 1.3)
+    ax = np.asarray(ax)
+    return v0 + integrate(ax), ax
+
+
+def test_keyboard_pulses_around_a_held_speed_are_cruising():
+    for seed in range(3):
+        v, ax = keyboard_hold(60.0, 25.0, seed)
+        assert np.ptp(v) < 1.6 and abs(v[-1] - v[0]) < 0.5  # held, with a sawtooth on it
+        # The 2 s mean swings past the threshold: the averaged ax alone calls most of it
+        # accelerating or braking, as it did for keyboard takes.
+        before = coverage_of_arrays(v, ax, cfg=CoverageConfig(hold_window_s=0.0)).cells
+        assert before["22-28"]["cruising"] < 12.0
+        after = coverage_of_arrays(v, ax).cells["22-28"]
+        assert after["cruising"] >= 35.0, seed
+        # The same pulses on a slow climb of 0.06 m/s^2 (style A near 30 m/s) stay mostly
+        # accelerating.
+        t = np.arange(len(ax)) * DT
+        climb = coverage_of_arrays(v + 0.06 * t, ax + 0.06).cells
+        assert climb["22-28"]["accelerating"] + climb["28-60"]["accelerating"] >= 35.0, seed
 
 
 def test_gap_seconds_round_down():

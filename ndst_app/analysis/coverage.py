@@ -6,6 +6,16 @@ reached 30 m/s). So before personalizing, the data is binned by speed band and p
 (accelerating, cruising, braking) and the launches from standstill and curve approaches are
 counted; every cell or count below its minimum is named as a gap.
 
+The phase is read the way a person drives, not from each row's ax: a keyboard driver holds a
+speed with throttle pulses, so ax swings by +-1 m/s^2 while the speed stays put. A row is
+cruising when ax averaged over `phase_window_s` is within the acceleration threshold, or when
+the speed is held: over `hold_window_s` around it the speed (integrated from ax, so that
+speed and phase come from one signal) stays within `hold_range_mps`, and its least-squares
+trend over `trend_window_s` is within the threshold. The trend sees through pulses (a 2-3 s
+pulse cycle barely tilts a 12 s fit) but not through a gentle driver's steady slow
+acceleration near the top speed, which stays accelerating. Otherwise the sign of the
+averaged ax (of the trend, for a held speed) says accelerating or braking.
+
 Every band is judged alike: a band above the highest target speed of the drives is still a
 gap when empty, because the PB will be asked for those speeds on other tracks. Nothing here
 reads the target speed, which keeps the rule explicit.
@@ -50,14 +60,22 @@ class CoverageConfig:
     # Band edges, increasing; below the first is standstill (not a band), at or above the
     # last falls in no band.
     speed_bands_mps: tuple[float, ...] = (0.5, 8.0, 15.0, 22.0, 28.0, 60.0)
-    # The phase is read from ax averaged over this centred window (within one drive; 0 = each
-    # row's own ax): a keyboard driver's throttle pulses around a held speed are cruising,
-    # while a gentle driver's steady 0.05 m/s^2 near 30 m/s stays acceleration.
+    # Where the speed is not held, the phase is read from ax averaged over this centred
+    # window (within one drive; 0 = each row's own ax).
     phase_window_s: float = 2.0
-    # Averaged ax above this is accelerating, below its negative braking, in between
-    # cruising. Low on purpose: style A accelerates at 0.04-0.08 m/s^2 from 25 to 30 m/s, and
-    # a scripted cruise's averaged ax stays near 0.02.
+    # Averaged ax (or a held speed's trend) above this is accelerating, below its negative
+    # braking, in between cruising. Low on purpose: style A accelerates at 0.04-0.08 m/s^2
+    # from 25 to 30 m/s, and a scripted cruise's averaged ax stays near 0.02.
     accel_threshold_mps2: float = 0.03
+    # The speed is held where, over this centred window, it stays within hold_range_mps ...
+    hold_window_s: float = 4.0
+    # ... of its own range (max - min): a keyboard driver's throttle pulses (about 1 s of
+    # key, then coasting) make a sawtooth of about this much.
+    hold_range_mps: float = 1.5
+    # A held speed's phase is the sign of its least-squares trend over this centred window:
+    # long enough that pulses of a few seconds average out, short enough to follow a
+    # driver's change of mind. 0 = a held speed is always cruising.
+    trend_window_s: float = 12.0
     # A (band, phase) cell with less time than this is a gap.
     min_seconds_per_cell: float = 10.0
     # Launches needed: a standstill followed, in the same drive, by reaching launch_speed_mps.
@@ -77,15 +95,16 @@ class CoverageConfig:
             raise ValueError(
                 f"CoverageConfig: speed_bands_mps must be positive and increasing: {edges}"
             )
+        windows = (self.phase_window_s, self.hold_window_s, self.trend_window_s)
         if not (
             self.accel_threshold_mps2 >= 0
             and self.min_seconds_per_cell >= 0
-            and math.isfinite(self.phase_window_s)
-            and self.phase_window_s >= 0
+            and self.hold_range_mps >= 0
+            and all(math.isfinite(w) and w >= 0 for w in windows)
         ):
             raise ValueError(
-                "CoverageConfig: accel_threshold_mps2, min_seconds_per_cell and "
-                "phase_window_s must be finite and >= 0"
+                "CoverageConfig: accel_threshold_mps2, min_seconds_per_cell, hold_range_mps, "
+                "phase_window_s, hold_window_s and trend_window_s must be finite and >= 0"
             )
         if self.min_launches < 0 or self.min_curve_approaches < 0:
             raise ValueError("CoverageConfig: min_launches and min_curve_approaches must be >= 0")
@@ -238,6 +257,54 @@ def _window_mean(ax: np.ndarray, runs: np.ndarray, half_rows: int) -> np.ndarray
     return np.where(finite, mean, np.nan)
 
 
+def _run_bounds(runs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each row's run (start, end) bounds, and the bounds of all runs."""
+    n = len(runs)
+    bounds = np.concatenate([[0], np.flatnonzero(runs[1:] != runs[:-1]) + 1, [n]])
+    run_of = np.searchsorted(bounds, np.arange(n), side="right") - 1
+    return bounds[run_of], bounds[run_of + 1], bounds
+
+
+def _held_speed(
+    ax: np.ndarray, runs: np.ndarray, dt_s: float, cfg: CoverageConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where the speed is held (bool per row) and its trend there (m/s^2).
+
+    The speed is ax integrated within each run (a NaN row adds nothing), so its level is
+    arbitrary and only its changes count.
+    """
+    n = len(ax)
+    half_hold = round(cfg.hold_window_s / dt_s / 2)
+    if n == 0 or half_hold <= 0:
+        return np.zeros(n, dtype=bool), np.zeros(n)
+    v = np.cumsum(np.where(np.isfinite(ax), ax, 0.0)) * dt_s
+    first, end, bounds = _run_bounds(runs)
+    # Range over the window clipped to the run: padding each run with its edge values keeps
+    # the clipped window's max and min.
+    span = np.empty(n)
+    w = 2 * half_hold + 1
+    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
+        padded = np.pad(v[a:b], half_hold, mode="edge")
+        view = np.lib.stride_tricks.sliding_window_view(padded, w)
+        span[a:b] = view.max(axis=1) - view.min(axis=1)
+    held = span <= cfg.hold_range_mps
+    half_trend = round(cfg.trend_window_s / dt_s / 2)
+    if half_trend <= 0:
+        return held, np.zeros(n)
+    # Least-squares slope over the clipped window, from prefix sums of t, v, t*v and t^2.
+    t = np.arange(n, dtype=float) * dt_s
+    t = t - t.mean()  # conditioning: the sums of t^2 stay small
+    sums = [np.concatenate([[0.0], np.cumsum(x)]) for x in (np.ones(n), t, v, t * v, t * t)]
+    i = np.arange(n)
+    lo = np.maximum(i - half_trend, first)
+    hi = np.minimum(i + half_trend + 1, end)
+    c, st, sv, stv, stt = (s[hi] - s[lo] for s in sums)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        den = c * stt - st * st
+        slope = np.where(den > 1e-12, (c * stv - st * sv) / np.where(den > 1e-12, den, 1.0), 0.0)
+    return held, slope
+
+
 def _count_launches(speed: np.ndarray, runs: np.ndarray, cfg: CoverageConfig) -> int:
     # Only standstill (-1) and launched (+1) rows matter; a launch is a -1 whose next such
     # row is a +1 of the same run. Mid speeds and NaN between them neither end nor break it.
@@ -325,7 +392,11 @@ def _tally(
     t.unclassified_s = float(np.count_nonzero(~finite_v | (in_band & ~ok))) * dt_s
     thr = cfg.accel_threshold_mps2
     mean_ax = _window_mean(ax, runs, round(cfg.phase_window_s / dt_s / 2))
-    phase = np.where(mean_ax > thr, 0, np.where(mean_ax < -thr, 2, 1))
+    held, trend = _held_speed(ax, runs, dt_s, cfg)
+    # A held speed whose averaged ax already reads cruising stays so (the trend window may
+    # reach into a launch next to it); otherwise its trend decides.
+    rate = np.where(held & (np.abs(mean_ax) > thr), trend, mean_ax)
+    phase = np.where(rate > thr, 0, np.where(rate < -thr, 2, 1))
     counts = np.bincount(band[ok] * len(PHASES) + phase[ok], minlength=n_bands * len(PHASES))
     t.cell_s = counts.reshape(n_bands, len(PHASES)) * dt_s
     t.launches = _count_launches(speed, runs, cfg)

@@ -12,7 +12,18 @@ from typing import Protocol
 
 import numpy as np
 
+from ndst_app.sim.guided import GuidedTake
 from ndst_app.sim.track import Track
+
+__all__ = [
+    "DEFAULT_TARGET_MPS",
+    "ConstantTarget",
+    "GuidedTake",
+    "RandomZones",
+    "TargetProfile",
+    "TrackZones",
+    "parse_target_profile",
+]
 
 DEFAULT_TARGET_MPS = 20.0
 
@@ -118,16 +129,26 @@ class RandomZones:
         return self._speed
 
 
-def parse_target_profile(spec: str | None, track: Track, target_speed_mps: float | None):
-    """`--target-speed V` / `--target-profile random[:seed]` / the track's zones / 20 m/s."""
+def parse_target_profile(
+    spec: str | None,
+    track: Track,
+    target_speed_mps: float | None,
+    start_station_m: float = 0.0,
+) -> TargetProfile:
+    """`--target-speed V` / `--target-profile random[:SEED]|guided[:SEED]` / the track's
+    zones / 20 m/s. A guided take is planned from `start_station_m` on."""
     if spec:
         kind, _, arg = spec.partition(":")
-        if kind != "random":
-            raise ValueError(f"unknown target profile '{spec}' (expected random or random:SEED)")
+        if kind not in ("random", "guided"):
+            raise ValueError(
+                f"unknown target profile '{spec}' (expected random[:SEED] or guided[:SEED])"
+            )
         try:
             seed = int(arg) if arg else 0
         except ValueError:
             raise ValueError(f"target profile seed must be an integer, got '{arg}'") from None
+        if kind == "guided":
+            return GuidedTake(track, seed=seed, start_station_m=start_station_m)
         return RandomZones(seed=seed)
     if target_speed_mps is not None:
         if not 0 <= target_speed_mps <= 60:

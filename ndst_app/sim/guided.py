@@ -1,0 +1,388 @@
+"""A guided take: a target-speed programme laid over the track, for a person to follow.
+
+A free take rarely holds what a Personalized Block needs (launches from standstill, the top
+speed band, stops, slowing at many speeds, curves approached at several speeds). The
+programme asks for each of them where the track allows it: fast stretches begin at the curve
+before a straight long enough to get above 28 m/s, stops fall on straights with room to brake
+and launch, and the other straights get zones at varied speeds.
+
+The plan is a list of legs along progress (metres driven since the reset), one or more per
+straight, each starting where the curve before its straight starts, so that a leg's target
+is also the speed the curve is approached at. A stop is the one leg that ends on an event:
+target 0 until the car has stood still for `stop_hold_s`, then a short crawl, then the leg's
+onward speed. Everything is drawn from a seeded generator while planning, so a seed and a
+track give the same programme whatever the car does.
+
+Reachability uses a point-mass reference driver (its acceleration fading with speed, the
+curve speed of the scripted styles: the lower of `curve_ratio` times the target and the grip
+speed at `curve_ay`), not the car a person drives: it only decides where the programme asks
+for speed, and what the `notes` warn about.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ndst_app.sim.track import Track
+
+TOP_BAND_MPS = 28.0  # the coverage's top speed band starts here
+
+
+@dataclass(frozen=True)
+class ReferenceDriver:
+    """A point-mass driver used to judge what a straight allows."""
+
+    name: str  # "brisk" or "gentle", for the notes
+    accel_mps2: float  # acceleration at low speed
+    accel_at_30_mps2: float  # acceleration left at 30 m/s (geometric fade from fade_from)
+    fade_from_mps: float  # speed where the acceleration starts to fade
+    decel_mps2: float  # braking planned for a curve ahead
+    curve_ay_mps2: float  # lateral acceleration accepted in curves
+    curve_ratio: float = 0.75  # curve speed at most this fraction of the target
+
+    def accel(self, v_mps: np.ndarray) -> np.ndarray:
+        span = max(30.0 - self.fade_from_mps, 1e-6)
+        x = np.clip((v_mps - self.fade_from_mps) / span, 0.0, None)
+        return self.accel_mps2 * (self.accel_at_30_mps2 / self.accel_mps2) ** x
+
+    def curve_mps(self, curvature_1pm: float, target_mps: float) -> float:
+        grip = math.sqrt(self.curve_ay_mps2 / max(abs(curvature_1pm), 1e-9))
+        return min(self.curve_ratio * target_mps, grip)
+
+    def peak_mps(self, v0_mps: float, length_m: float, v_end_mps: float, top_mps: float) -> float:
+        """Highest speed on a straight entered at v0 that still slows to v_end at its end."""
+        ds = 1.0
+        v, best = v0_mps, v0_mps
+        for s in np.arange(0.0, length_m, ds):
+            room = length_m - s
+            # The braking this speed needs before the end must still fit.
+            if v > v_end_mps and (v * v - v_end_mps**2) / (2 * self.decel_mps2) >= room:
+                break
+            best = max(best, v)
+            if v < top_mps:
+                v = math.sqrt(v * v + 2 * float(self.accel(np.asarray(v))) * ds)
+        return min(best, top_mps)
+
+
+# Near the scripted styles B and A (ndst_app.drivers.scripted), planned at 0.7 of peak braking.
+BRISK = ReferenceDriver("brisk", 1.15, 0.46, 15.0, 2.1, 3.5)
+GENTLE = ReferenceDriver("gentle", 0.6, 0.042, 17.0, 0.7, 2.0)
+
+
+@dataclass(frozen=True)
+class Straight:
+    """A run of straight road and the curves around it (stations on the first lap)."""
+
+    curve_start_m: float  # where the curve before it starts (= start_m without one)
+    start_m: float  # where the straight starts
+    length_m: float  # its length
+    curvature_before_1pm: float  # sharpest |curvature| of the curve before it
+    curvature_after_1pm: float  # sharpest |curvature| of the curve after it
+
+
+def straights_of(track: Track, step_m: float = 1.0) -> list[Straight]:
+    """The track's straights in driving order; on a closed track one across the start line
+    is one straight."""
+    s = np.arange(0.0, track.length_m, step_m)
+    k = np.abs(track.curvature_at(s))
+    straight = k == 0
+    if straight.all() or not straight.any():
+        return [Straight(0.0, 0.0, track.length_m, 0.0, 0.0)] if straight.all() else []
+    n = len(s)
+    # Rotate a closed track so that it begins at a curve: no run is cut at the start line.
+    shift = int(np.flatnonzero(~straight)[0]) if track.closed else 0
+    idx = (np.arange(n) + shift) % n if track.closed else np.arange(n)
+    st, kk = straight[idx], k[idx]
+    edges = np.flatnonzero(np.diff(st.astype(np.int8)))
+    bounds = np.concatenate([[0], edges + 1, [n]])
+    runs = [(a, b, bool(st[a])) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    out = []
+    for j, (a, b, is_straight) in enumerate(runs):
+        if not is_straight:
+            continue
+        before = runs[j - 1] if j > 0 else (runs[-1] if track.closed else None)
+        after = runs[j + 1] if j + 1 < len(runs) else (runs[0] if track.closed else None)
+        k_before = float(kk[before[0] : before[1]].max()) if before and not before[2] else 0.0
+        k_after = float(kk[after[0] : after[1]].max()) if after and not after[2] else 0.0
+        curve_start = before[0] if before and not before[2] else a
+        start = float(s[idx[a]])
+        c0 = float(s[idx[curve_start]])
+        if track.closed and c0 > start:
+            c0 -= track.length_m  # the curve before lies across the start line
+        out.append(Straight(c0, start, (b - a) * step_m, k_before, k_after))
+    return sorted(out, key=lambda x: x.start_m)
+
+
+@dataclass(frozen=True)
+class Leg:
+    """From `start_m` of progress on, the target is `target_mps` (a stop: see below)."""
+
+    start_m: float  # progress where the leg begins
+    target_mps: float  # its target; 0 for a stop
+    kind: str = "zone"  # "fast", "zone", "approach" (to a stop), "stop"
+    launch_mps: float = 0.0  # a stop: the crawl target once the car has stood still long enough
+    launch_m: float = 0.0  # a stop: how far the crawl lasts
+    after_mps: float = 0.0  # a stop: the target after the crawl, until the next leg
+
+
+@dataclass
+class GuidedTake:
+    """The guided take's programme on one track; a TargetProfile (ndst_app.sim.targets)."""
+
+    track: Track  # whose geometry the programme follows
+    seed: int = 0  # the same seed and track give the same programme
+    start_station_m: float = 0.0  # where progress 0 lies (the car's reset station)
+    fast_min_mps: float = 30.0  # lowest target of a fast stretch
+    # Above 30 on purpose: a curve caps the speed at 0.75 x target, and far below its target a
+    # driver's acceleration depends on its speed only, so a higher target shows more of it.
+    fast_max_mps: float = 34.0  # highest target of a fast stretch
+    fast_share: float = 0.34  # at most this fraction of the straights are fast
+    ease_min_mps: float = 28.6  # lowest target a fast stretch eases off to before its end
+    ease_max_mps: float = 29.6  # highest one: slowing a little above 28 m/s is braking there
+    ease_fraction: float = 0.55  # a fast straight eases off after this fraction of its length
+    zone_min_mps: float = 12.0  # lowest zone target
+    zone_max_mps: float = 25.0  # highest zone target
+    split_min_m: float = 260.0  # a zone straight at least this long gets two speeds
+    approach_min_mps: float = 12.0  # slowest approach to a stop
+    approach_max_mps: float = 16.0  # fastest approach to a stop
+    stop_min_straight_m: float = 180.0  # shortest straight a stop is placed on
+    stop_offset_m: float = 15.0  # a stop's target 0 begins this far into its straight
+    stop_hold_s: float = 3.0  # standstill time before the launch
+    crawl_min_mps: float = 5.0  # slowest crawl after a launch
+    crawl_max_mps: float = 7.0  # fastest crawl after a launch: cruising below 8 m/s
+    crawl_m: float = 70.0  # how far the crawl lasts
+    stop_preview_m: float = 30.0  # the plot shows a stop ahead as this much of target 0
+    stop_every: int = 2  # of the straights that are neither fast nor eased, every Nth a stop
+    plan_ahead_m: float = 20000.0  # the plan is extended this far ahead of the car
+    notes: list[str] = field(default_factory=list, init=False)  # what the track cannot give
+
+    def __post_init__(self) -> None:
+        self._straights = straights_of(self.track)
+        self._fast = self._fast_straights()
+        self.notes = self._judge()
+        self.reset()
+
+    # -- planning -----------------------------------------------------------------------
+    @property
+    def spec(self) -> str:
+        """The `--target-profile` that gives this programme."""
+        return f"guided:{self.seed}"
+
+    def _peak(self, ref: ReferenceDriver, s: Straight) -> float:
+        v0 = (
+            ref.curve_mps(s.curvature_before_1pm, self.fast_max_mps)
+            if s.curvature_before_1pm
+            else 0
+        )
+        v_end = (
+            ref.curve_mps(s.curvature_after_1pm, self.fast_max_mps) if s.curvature_after_1pm else 60
+        )
+        return ref.peak_mps(v0, s.length_m, v_end, self.fast_max_mps)
+
+    def _fast_straights(self) -> set[int]:
+        """The straights for fast stretches: where the gentle, then the brisk driver gets
+        furthest into the top band, at most `fast_share` of them (one at least), so that the
+        others are left for stops and zones."""
+        if not self._straights:
+            return set()
+        rank = sorted(
+            range(len(self._straights)),
+            key=lambda i: (
+                -round(self._peak(GENTLE, self._straights[i]), 1),
+                -round(self._peak(BRISK, self._straights[i]), 1),
+                -self._straights[i].length_m,
+            ),
+        )
+        n = max(1, round(self.fast_share * len(rank)))
+        return set(rank[:n])
+
+    def _judge(self) -> list[str]:
+        if not self._straights:
+            return [f"track {self.track.name!r} has no straight: no fast stretch, no stop"]
+        notes = []
+        best = {
+            ref.name: max(self._peak(ref, self._straights[i]) for i in self._fast)
+            for ref in (BRISK, GENTLE)
+        }
+        longest = max(s.length_m for s in self._straights)
+        for ref in (BRISK, GENTLE):
+            if best[ref.name] < TOP_BAND_MPS:
+                notes.append(
+                    f"track {self.track.name!r}: a {ref.name} driver reaches about "
+                    f"{best[ref.name]:.0f} m/s on its straights (the longest {longest:.0f} m), "
+                    f"never {TOP_BAND_MPS:g} m/s: record the fast part on ndst-train "
+                    "(2 km straights)"
+                )
+        if not any(s.length_m >= self.stop_min_straight_m for s in self._straights):
+            notes.append(
+                f"track {self.track.name!r}: no straight of {self.stop_min_straight_m:g} m "
+                "for a stop: the programme stops on the longest one"
+            )
+        return notes
+
+    def _plan_lap(self, lap: int) -> None:
+        """Append the legs of one more lap (or of the whole open track)."""
+        rng, L = self._rng, self.track.length_m
+        base = lap * L - self.start_station_m
+        stop_ok = [s.length_m >= self.stop_min_straight_m for s in self._straights]
+        if not any(stop_ok):
+            longest = max(range(len(self._straights)), key=lambda i: self._straights[i].length_m)
+            stop_ok[longest] = True
+        for i, s in enumerate(self._straights):
+            c0, s0 = base + s.curve_start_m, base + s.start_m
+            end = s0 + s.length_m
+            if end <= 0:
+                continue  # behind the car's start
+            if i in self._fast:
+                fast = float(rng.uniform(self.fast_min_mps, self.fast_max_mps))
+                self._legs.append(Leg(max(c0, 0.0), fast, "fast"))
+                if rng.random() < 0.5:
+                    ease = float(rng.uniform(self.ease_min_mps, self.ease_max_mps))
+                    self._legs.append(Leg(s0 + self.ease_fraction * s.length_m, ease, "fast"))
+                continue
+            self._since_stop += 1
+            # Not where the car starts: it stands there already, and would stop at once.
+            room = s0 + self.stop_offset_m > 0 if lap == 0 else True
+            if stop_ok[i] and room and self._since_stop >= self.stop_every:
+                self._since_stop = 0
+                approach = float(rng.uniform(self.approach_min_mps, self.approach_max_mps))
+                self._legs.append(Leg(max(c0, 0.0), approach, "approach"))
+                self._legs.append(
+                    Leg(
+                        max(s0 + self.stop_offset_m, 0.0),
+                        0.0,
+                        "stop",
+                        float(rng.uniform(self.crawl_min_mps, self.crawl_max_mps)),
+                        self.crawl_m,
+                        float(rng.uniform(self.zone_min_mps, self.zone_max_mps)),
+                    )
+                )
+                continue
+            v = float(rng.uniform(self.zone_min_mps, self.zone_max_mps))
+            self._legs.append(Leg(max(c0, 0.0), v, "zone"))
+            if s.length_m >= self.split_min_m:
+                w = float(rng.uniform(self.zone_min_mps, self.zone_max_mps))
+                self._legs.append(Leg(s0 + 0.5 * s.length_m, w, "zone"))
+        self._legs.sort(key=lambda g: g.start_m)
+        self._starts = [g.start_m for g in self._legs]
+        self._laps_planned = lap + 1
+
+    def _extend(self, progress_m: float) -> None:
+        if not self._straights:
+            return
+        open_done = not self.track.closed and self._laps_planned >= 1
+        while not open_done and (
+            not self._legs or self._legs[-1].start_m < progress_m + self.plan_ahead_m
+        ):
+            self._plan_lap(self._laps_planned)
+            open_done = not self.track.closed
+
+    # -- the TargetProfile protocol -----------------------------------------------------
+    def reset(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+        self._legs: list[Leg] = []
+        self._starts: list[float] = []
+        self._laps_planned = 0
+        self._since_stop = self.stop_every - 1  # the first straight that may stop, does
+        self._done_stops: set[int] = set()
+        self._stopping: int | None = None  # the stop leg in force
+        self._still_since_s: float | None = None
+        self._crawl_until_m = -math.inf
+        self._crawl_mps = 0.0
+        self._extend(0.0)
+
+    def _leg_index(self, progress_m: float) -> int:
+        return bisect.bisect_right(self._starts, progress_m) - 1
+
+    def target(self, progress_m: float, station_m: float, t_s: float, speed_mps: float) -> float:
+        self._extend(progress_m)
+        i = self._leg_index(progress_m)
+        if i < 0:
+            return self._legs[0].target_mps if self._legs else 0.0
+        leg = self._legs[i]
+        if leg.kind == "stop" and i not in self._done_stops and self._stopping is None:
+            self._stopping, self._still_since_s = i, None
+        if self._stopping is not None:
+            if speed_mps >= 0.1:
+                self._still_since_s = None
+            elif self._still_since_s is None:
+                self._still_since_s = t_s
+            elif t_s - self._still_since_s >= self.stop_hold_s:
+                stop = self._legs[self._stopping]
+                self._done_stops.add(self._stopping)
+                self._stopping = None
+                self._crawl_until_m, self._crawl_mps = progress_m + stop.launch_m, stop.launch_mps
+                return self._effective(i, progress_m)
+            return 0.0
+        return self._effective(i, progress_m)
+
+    def _effective(self, i: int, progress_m: float) -> float:
+        """The target at progress in leg i with no stop in force."""
+        if progress_m < self._crawl_until_m:
+            return self._crawl_mps
+        leg = self._legs[i]
+        return leg.after_mps if leg.kind == "stop" else leg.target_mps
+
+    # -- guidance for the HUD and the plot ----------------------------------------------
+    @property
+    def stopping(self) -> bool:
+        """A stop is in force: the target is 0 until the car has stood still long enough."""
+        return self._stopping is not None
+
+    def upcoming(self, progress_m: float) -> tuple[float, float] | None:
+        """The next change of target (its value, metres ahead), or None when none is planned.
+
+        During a stop it is the launch, 0 m ahead (it comes after the hold, not a distance).
+        """
+        self._extend(progress_m)
+        if self._stopping is not None:
+            return self._legs[self._stopping].launch_mps, 0.0
+        offsets, targets = self.ahead(progress_m, self.plan_ahead_m, 1.0)
+        now = targets[0]
+        change = np.flatnonzero(targets != now)
+        if not len(change):
+            return None
+        j = int(change[0])
+        return float(targets[j]), float(offsets[j])
+
+    def ahead(
+        self, progress_m: float, distance_m: float, step_m: float = 5.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Targets over the next `distance_m` (offsets from progress, targets), as planned.
+
+        A stop ahead reads 0 for `stop_preview_m` from where it begins, then its crawl and
+        onward speed, as if the car stopped there; the current state (a stop in force, a
+        crawl) is taken as it is.
+        """
+        self._extend(progress_m + distance_m)
+        d = np.arange(0.0, distance_m + step_m / 2, step_m)
+        p = progress_m + d
+        idx = np.searchsorted(np.asarray(self._starts), p, side="right") - 1
+        out = np.empty(len(d))
+        for n, (pn, i) in enumerate(zip(p.tolist(), idx.tolist(), strict=True)):
+            if i < 0:
+                out[n] = self._legs[0].target_mps if self._legs else 0.0
+                continue
+            leg = self._legs[i]
+            if self._stopping is not None and i <= self._stopping:
+                out[n] = 0.0
+            elif leg.kind == "stop" and i not in self._done_stops:
+                u = pn - leg.start_m - self.stop_preview_m
+                out[n] = 0.0 if u < 0 else leg.launch_mps if u < leg.launch_m else leg.after_mps
+            elif pn < self._crawl_until_m:
+                out[n] = self._crawl_mps
+            else:
+                out[n] = leg.after_mps if leg.kind == "stop" else leg.target_mps
+        if self._stopping is not None:
+            # Stood still: the whole preview waits for the launch.
+            out[:] = np.where(idx <= self._stopping, 0.0, out)
+        return d, out
+
+    def legs(self, until_m: float) -> list[Leg]:
+        """The planned legs that begin before `until_m` of progress."""
+        self._extend(until_m)
+        return [g for g in self._legs if g.start_m < until_m]
