@@ -49,11 +49,18 @@ def _drive_setup(args: argparse.Namespace):
     track = load_track(args.track)
     if args.laps is not None and not track.closed:
         raise UserError(f"track '{track.name}' is open: use --duration or --distance, not --laps")
-    profile = parse_target_profile(args.target_profile, track, args.target_speed)
-    stop = StopRule(duration_s=args.duration, laps=args.laps, distance_m=args.distance)
-    target = args.target_profile or (
-        f"constant:{args.target_speed}" if args.target_speed is not None else "track"
+    profile = parse_target_profile(
+        args.target_profile, track, args.target_speed, args.start_station
     )
+    stop = StopRule(duration_s=args.duration, laps=args.laps, distance_m=args.distance)
+    # A guided take names its seed, so that the session says which programme it followed.
+    target = (
+        getattr(profile, "spec", None)
+        or args.target_profile
+        or (f"constant:{args.target_speed}" if args.target_speed is not None else "track")
+    )
+    for note in getattr(profile, "notes", ()):
+        print(f"note: {note}", file=sys.stderr)
     extra = {
         "seed": args.seed,
         "target_profile": target,
@@ -367,9 +374,10 @@ def _limit_and_target_args(p: argparse.ArgumentParser) -> None:
     )
     target.add_argument(
         "--target-profile",
-        metavar="random[:SEED]",
-        help="targets of 12-30 m/s in 200-450 m zones (a fifth: 2-4 km at 28-34 m/s), with "
-        "stops and launches",
+        metavar="random[:SEED]|guided[:SEED]",
+        help="random: targets of 12-30 m/s in 200-450 m zones (a fifth: 2-4 km at 28-34 m/s), "
+        "with stops and launches; guided: the guided take's programme laid over the track "
+        "(fast stretches before the long straights, stops on straights, zones of 12-25 m/s)",
     )
 
 

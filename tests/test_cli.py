@@ -68,6 +68,19 @@ def test_record_target_profile_and_distance(tmp_path, capsys):
     assert s.column("station_m")[-1] >= 30 and s.meta.extra["target_profile"] == "random:3"
 
 
+def test_record_a_guided_take_names_its_seed_and_the_better_track(tmp_path, capsys):
+    args = ["record", "--driver", "g", "--track", "circuit-train", "--autodrive", "style-b"]
+    args += ["--duration", "20", "--target-profile", "guided", "--sessions-dir", str(tmp_path)]
+    code, out, err = run(capsys, *args)
+    assert code == 0, err
+    s = Session.open(out.strip().splitlines()[-1])
+    assert s.meta.extra["target_profile"] == "guided:0"
+    # circuit-train's straights are too short for a gentle driver's top speed band.
+    assert "ndst-train" in err and "gentle" in err
+    code, _, err = run(capsys, *args[:-4], "--target-profile", "guided:x", *args[-2:])
+    assert code != 0 and "seed must be an integer" in err
+
+
 def test_tracks_listing(capsys):
     code, out, _ = run(capsys, "tracks", "--json")
     rows = {r["name"]: r for r in json.loads(out)}
