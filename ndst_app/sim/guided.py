@@ -141,20 +141,23 @@ class GuidedTake:
     # driver's acceleration depends on its speed only, so a higher target shows more of it.
     fast_max_mps: float = 34.0  # highest target of a fast stretch
     fast_share: float = 0.34  # at most this fraction of the straights are fast
+    fast_peak_mps: float = 29.0  # a straight is fast only if a brisk driver gets this fast
+    curve_ratio: float = 0.75  # drivers take a curve at up to this fraction of the target
     ease_min_mps: float = 28.6  # lowest target a fast stretch eases off to before its end
     ease_max_mps: float = 29.6  # highest one: slowing a little above 28 m/s is braking there
     ease_fraction: float = 0.55  # a fast straight eases off after this fraction of its length
     zone_min_mps: float = 12.0  # lowest zone target
     zone_max_mps: float = 25.0  # highest zone target
+    zone_bands: int = 4  # zone targets are drawn from this many slices in turn
     split_min_m: float = 260.0  # a zone straight at least this long gets two speeds
     approach_min_mps: float = 12.0  # slowest approach to a stop
     approach_max_mps: float = 16.0  # fastest approach to a stop
     stop_min_straight_m: float = 180.0  # shortest straight a stop is placed on
-    stop_offset_m: float = 15.0  # a stop's target 0 begins this far into its straight
+    stop_offset_m: float = 40.0  # a stop's target 0 begins this far into its straight
     stop_hold_s: float = 3.0  # standstill time before the launch
-    crawl_min_mps: float = 5.0  # slowest crawl after a launch
-    crawl_max_mps: float = 7.0  # fastest crawl after a launch: cruising below 8 m/s
-    crawl_m: float = 70.0  # how far the crawl lasts
+    crawl_min_mps: float = 5.5  # slowest crawl after a launch
+    crawl_max_mps: float = 7.5  # fastest crawl after a launch: cruising below 8 m/s
+    crawl_m: float = 100.0  # how far the crawl lasts
     stop_preview_m: float = 30.0  # the plot shows a stop ahead as this much of target 0
     stop_every: int = 2  # of the straights that are neither fast nor eased, every Nth a stop
     plan_ahead_m: float = 20000.0  # the plan is extended this far ahead of the car
@@ -185,8 +188,9 @@ class GuidedTake:
 
     def _fast_straights(self) -> set[int]:
         """The straights for fast stretches: where the gentle, then the brisk driver gets
-        furthest into the top band, at most `fast_share` of them (one at least), so that the
-        others are left for stops and zones."""
+        furthest into the top band, at most `fast_share` of them, only those where the brisk
+        one gets to `fast_peak_mps` (the best one at least), so that the others are left for
+        stops and zones."""
         if not self._straights:
             return set()
         rank = sorted(
@@ -198,7 +202,8 @@ class GuidedTake:
             ),
         )
         n = max(1, round(self.fast_share * len(rank)))
-        return set(rank[:n])
+        reach = [i for i in rank[:n] if self._peak(BRISK, self._straights[i]) >= self.fast_peak_mps]
+        return set(reach or rank[:1])
 
     def _judge(self) -> list[str]:
         if not self._straights:
@@ -232,13 +237,19 @@ class GuidedTake:
         if not any(stop_ok):
             longest = max(range(len(self._straights)), key=lambda i: self._straights[i].length_m)
             stop_ok[longest] = True
+        n = len(self._straights)
+        # The curve before a fast straight is taken at the fast target (a long cruise at
+        # 0.75 of it), which a stop just before would spoil.
+        before_fast = (
+            {(i - 1) % n for i in self._fast} if self.track.closed else {i - 1 for i in self._fast}
+        )
         for i, s in enumerate(self._straights):
             c0, s0 = base + s.curve_start_m, base + s.start_m
             end = s0 + s.length_m
             if end <= 0:
                 continue  # behind the car's start
             if i in self._fast:
-                fast = float(rng.uniform(self.fast_min_mps, self.fast_max_mps))
+                fast = self._fast_speed(lap, i)
                 self._legs.append(Leg(max(c0, 0.0), fast, "fast"))
                 if rng.random() < 0.5:
                     ease = float(rng.uniform(self.ease_min_mps, self.ease_max_mps))
@@ -247,10 +258,12 @@ class GuidedTake:
             self._since_stop += 1
             # Not where the car starts: it stands there already, and would stop at once.
             room = s0 + self.stop_offset_m > 0 if lap == 0 else True
-            if stop_ok[i] and room and self._since_stop >= self.stop_every:
+            if stop_ok[i] and room and i not in before_fast and self._since_stop >= self.stop_every:
                 self._since_stop = 0
+                # From the straight on, not the curve before: that curve is taken at the
+                # previous leg's speed, and a stop is not approached at a crawl through it.
                 approach = float(rng.uniform(self.approach_min_mps, self.approach_max_mps))
-                self._legs.append(Leg(max(c0, 0.0), approach, "approach"))
+                self._legs.append(Leg(max(s0, 0.0), approach, "approach"))
                 self._legs.append(
                     Leg(
                         max(s0 + self.stop_offset_m, 0.0),
@@ -262,14 +275,37 @@ class GuidedTake:
                     )
                 )
                 continue
-            v = float(rng.uniform(self.zone_min_mps, self.zone_max_mps))
-            self._legs.append(Leg(max(c0, 0.0), v, "zone"))
+            if i in before_fast:
+                # The curve before the fast straight caps the speed at curve_ratio x the fast
+                # target: arriving at that speed, the car holds it through the whole curve.
+                nxt = (lap + (i + 1) // n, (i + 1) % n)
+                hold = self.curve_ratio * self._fast_speed(*nxt)
+                v = min(max(hold, self.zone_min_mps), self.zone_max_mps)
+                self._legs.append(Leg(max(c0, 0.0), v, "zone"))
+                continue
+            self._legs.append(Leg(max(c0, 0.0), self._zone_speed(), "zone"))
             if s.length_m >= self.split_min_m:
-                w = float(rng.uniform(self.zone_min_mps, self.zone_max_mps))
-                self._legs.append(Leg(s0 + 0.5 * s.length_m, w, "zone"))
+                self._legs.append(Leg(s0 + 0.5 * s.length_m, self._zone_speed(), "zone"))
         self._legs.sort(key=lambda g: g.start_m)
         self._starts = [g.start_m for g in self._legs]
         self._laps_planned = lap + 1
+
+    def _fast_speed(self, lap: int, i: int) -> float:
+        """The fast target of straight i in a lap, drawn when first asked for."""
+        key = (lap, i)
+        if key not in self._fast_drawn:
+            self._fast_drawn[key] = float(self._rng.uniform(self.fast_min_mps, self.fast_max_mps))
+        return self._fast_drawn[key]
+
+    def _zone_speed(self) -> float:
+        """A zone target from the next of `zone_bands` slices of the zone range, in a shuffled
+        order: over a few zones every part of the range comes up, not just its middle."""
+        if not self._zone_order:
+            self._zone_order = list(self._rng.permutation(self.zone_bands))
+        k = self._zone_order.pop()
+        width = (self.zone_max_mps - self.zone_min_mps) / self.zone_bands
+        lo = self.zone_min_mps + k * width
+        return float(self._rng.uniform(lo, lo + width))
 
     def _extend(self, progress_m: float) -> None:
         if not self._straights:
@@ -287,6 +323,8 @@ class GuidedTake:
         self._legs: list[Leg] = []
         self._starts: list[float] = []
         self._laps_planned = 0
+        self._zone_order: list[int] = []
+        self._fast_drawn: dict[tuple[int, int], float] = {}
         self._since_stop = self.stop_every - 1  # the first straight that may stop, does
         self._done_stops: set[int] = set()
         self._stopping: int | None = None  # the stop leg in force
