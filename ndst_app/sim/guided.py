@@ -142,6 +142,7 @@ class GuidedTake:
     fast_max_mps: float = 34.0  # highest target of a fast stretch
     fast_share: float = 0.34  # at most this fraction of the straights are fast
     fast_peak_mps: float = 29.0  # a straight is fast only if a brisk driver gets this fast
+    top_hold_min_s: float = 10.0  # a note says so when the top band cannot be held this long
     curve_ratio: float = 0.75  # drivers take a curve at up to this fraction of the target
     ease_min_mps: float = 28.6  # lowest target a fast stretch eases off to before its end
     ease_max_mps: float = 29.6  # highest one: slowing a little above 28 m/s is braking there
@@ -150,6 +151,7 @@ class GuidedTake:
     zone_max_mps: float = 25.0  # highest zone target
     zone_bands: int = 4  # zone targets are drawn from this many slices in turn
     split_min_m: float = 260.0  # a zone straight at least this long gets two speeds
+    part_max_m: float = 600.0  # a straight that is not fast is planned in parts this long
     approach_min_mps: float = 12.0  # slowest approach to a stop
     approach_max_mps: float = 16.0  # fastest approach to a stop
     stop_min_straight_m: float = 180.0  # shortest straight a stop is placed on
@@ -185,6 +187,23 @@ class GuidedTake:
             ref.curve_mps(s.curvature_after_1pm, self.fast_max_mps) if s.curvature_after_1pm else 60
         )
         return ref.peak_mps(v0, s.length_m, v_end, self.fast_max_mps)
+
+    def _top_hold_s(self, ref: ReferenceDriver, s: Straight) -> float:
+        """How long a straight lets the driver hold the top band's edge (+1 m/s), entered at
+        its curve speed and leaving at the next curve's."""
+        v0 = (
+            ref.curve_mps(s.curvature_before_1pm, self.fast_max_mps)
+            if s.curvature_before_1pm
+            else 0
+        )
+        v_end = (
+            ref.curve_mps(s.curvature_after_1pm, self.fast_max_mps) if s.curvature_after_1pm else 0
+        )
+        top = TOP_BAND_MPS + 1.0
+        v = np.arange(min(v0, top), top, 0.05)
+        accel_m = float(np.sum(v / ref.accel(v)) * 0.05)
+        brake_m = max(top**2 - v_end**2, 0.0) / (2 * ref.decel_mps2)
+        return max(s.length_m - accel_m - brake_m, 0.0) / top
 
     def _fast_straights(self) -> set[int]:
         """The straights for fast stretches: where the gentle, then the brisk driver gets
@@ -222,6 +241,14 @@ class GuidedTake:
                     f"never {TOP_BAND_MPS:g} m/s: record the fast part on ndst-train "
                     "(2 km straights)"
                 )
+        hold_s = max(self._top_hold_s(BRISK, self._straights[i]) for i in self._fast)
+        if best["brisk"] >= TOP_BAND_MPS and hold_s < self.top_hold_min_s:
+            notes.append(
+                f"track {self.track.name!r}: even a brisk driver holds a speed above "
+                f"{TOP_BAND_MPS:g} m/s for only about {hold_s:.0f} s a lap here, so the top "
+                "band's cruising and braking fill slowly: ndst-train (2 km straights) fills "
+                "them in one lap"
+            )
         if not any(s.length_m >= self.stop_min_straight_m for s in self._straights):
             notes.append(
                 f"track {self.track.name!r}: no straight of {self.stop_min_straight_m:g} m "
@@ -237,12 +264,6 @@ class GuidedTake:
         if not any(stop_ok):
             longest = max(range(len(self._straights)), key=lambda i: self._straights[i].length_m)
             stop_ok[longest] = True
-        n = len(self._straights)
-        # The curve before a fast straight is taken at the fast target (a long cruise at
-        # 0.75 of it), which a stop just before would spoil.
-        before_fast = (
-            {(i - 1) % n for i in self._fast} if self.track.closed else {i - 1 for i in self._fast}
-        )
         for i, s in enumerate(self._straights):
             c0, s0 = base + s.curve_start_m, base + s.start_m
             end = s0 + s.length_m
@@ -255,40 +276,59 @@ class GuidedTake:
                     ease = float(rng.uniform(self.ease_min_mps, self.ease_max_mps))
                     self._legs.append(Leg(s0 + self.ease_fraction * s.length_m, ease, "fast"))
                 continue
-            self._since_stop += 1
-            # Not where the car starts: it stands there already, and would stop at once.
-            room = s0 + self.stop_offset_m > 0 if lap == 0 else True
-            if stop_ok[i] and room and i not in before_fast and self._since_stop >= self.stop_every:
-                self._since_stop = 0
-                # From the straight on, not the curve before: that curve is taken at the
-                # previous leg's speed, and a stop is not approached at a crawl through it.
-                approach = float(rng.uniform(self.approach_min_mps, self.approach_max_mps))
-                self._legs.append(Leg(max(s0, 0.0), approach, "approach"))
-                self._legs.append(
-                    Leg(
-                        max(s0 + self.stop_offset_m, 0.0),
-                        0.0,
-                        "stop",
-                        float(rng.uniform(self.crawl_min_mps, self.crawl_max_mps)),
-                        self.crawl_m,
-                        float(rng.uniform(self.zone_min_mps, self.zone_max_mps)),
-                    )
-                )
-                continue
-            if i in before_fast:
-                # The curve before the fast straight caps the speed at curve_ratio x the fast
-                # target: arriving at that speed, the car holds it through the whole curve.
-                nxt = (lap + (i + 1) // n, (i + 1) % n)
-                hold = self.curve_ratio * self._fast_speed(*nxt)
-                v = min(max(hold, self.zone_min_mps), self.zone_max_mps)
-                self._legs.append(Leg(max(c0, 0.0), v, "zone"))
-                continue
-            self._legs.append(Leg(max(c0, 0.0), self._zone_speed(), "zone"))
-            if s.length_m >= self.split_min_m:
-                self._legs.append(Leg(s0 + 0.5 * s.length_m, self._zone_speed(), "zone"))
+            # A long straight is planned in parts, so that a lap of long straights still has
+            # stops and zones every few hundred metres.
+            k = max(1, math.ceil(s.length_m / self.part_max_m))
+            part = s.length_m / k
+            for j in range(k):
+                p0 = s0 + j * part
+                last = j == k - 1
+                self._plan_part(lap, i, c0 if j == 0 else p0, p0, part, stop_ok[i], last)
         self._legs.sort(key=lambda g: g.start_m)
         self._starts = [g.start_m for g in self._legs]
         self._laps_planned = lap + 1
+
+    def _plan_part(
+        self, lap: int, i: int, c0: float, s0: float, length_m: float, stop_ok: bool, last: bool
+    ) -> None:
+        """The legs of a part of a straight that is not fast: a stop or one or two zones."""
+        rng, n = self._rng, len(self._straights)
+        if s0 + length_m <= 0:
+            return  # behind the car's start
+        nxt = (lap + (i + 1) // n, (i + 1) % n)
+        before_fast = last and (self.track.closed or i + 1 < n) and nxt[1] in self._fast
+        self._since_stop += 1
+        # Not where the car starts: it stands there already, and would stop at once. Not
+        # right before a fast straight: the curve between is taken at the fast target (a
+        # long cruise at 0.75 of it), which a stop would spoil.
+        room = s0 + self.stop_offset_m > 0 and length_m >= self.stop_min_straight_m
+        if stop_ok and room and not before_fast and self._since_stop >= self.stop_every:
+            self._since_stop = 0
+            # From the straight on, not the curve before: that curve is taken at the
+            # previous leg's speed, and a stop is not approached at a crawl through it.
+            approach = float(rng.uniform(self.approach_min_mps, self.approach_max_mps))
+            self._legs.append(Leg(max(s0, 0.0), approach, "approach"))
+            self._legs.append(
+                Leg(
+                    max(s0 + self.stop_offset_m, 0.0),
+                    0.0,
+                    "stop",
+                    float(rng.uniform(self.crawl_min_mps, self.crawl_max_mps)),
+                    self.crawl_m,
+                    float(rng.uniform(self.zone_min_mps, self.zone_max_mps)),
+                )
+            )
+            return
+        if before_fast:
+            # The curve before the fast straight caps the speed at curve_ratio x the fast
+            # target: arriving at that speed, the car holds it through the whole curve.
+            hold = self.curve_ratio * self._fast_speed(*nxt)
+            v = min(max(hold, self.zone_min_mps), self.zone_max_mps)
+            self._legs.append(Leg(max(c0, 0.0), v, "zone"))
+            return
+        self._legs.append(Leg(max(c0, 0.0), self._zone_speed(), "zone"))
+        if length_m >= self.split_min_m:
+            self._legs.append(Leg(s0 + 0.5 * length_m, self._zone_speed(), "zone"))
 
     def _fast_speed(self, lap: int, i: int) -> float:
         """The fast target of straight i in a lap, drawn when first asked for."""
