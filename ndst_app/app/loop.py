@@ -37,7 +37,7 @@ from ndst_app.app.library import (
     load_policy,
     warm_up,
 )
-from ndst_app.app.panels import NO_MODEL, NO_SESSION, Panels
+from ndst_app.app.panels import NO_MODEL, NO_SESSION, TARGET_GUIDED, Panels
 from ndst_app.app.plots import GGCloud, TimeWindow
 from ndst_app.app.recorder import Recorder
 from ndst_app.app.rerun_switch import RerunSwitch, open_live
@@ -121,13 +121,20 @@ class SimLoop:
 
         self.track = load_track(cfg.track)
         self.renderer = Renderer(self.track, self.world_cfg.camera)
-        self.target = st.SetSpeedTarget(self.track, True, float(self.h.set_speed.value))
+        self.target = st.SetSpeedTarget(
+            self.track,
+            True,
+            float(self.h.set_speed.value),
+            guided=self.h.target_mode.value == TARGET_GUIDED,
+            seed=int(self.h.guided_seed.value),
+        )
         self.world = World(self.track, self.world_cfg, 1, [self.target])
         self.obs: list[Observation] = [self.world.observe(0)]
         self.views = Views(self)
         self.scene.show_track(self.track)
         self.scene.set_cars(None)
         self.h.zones.visible = bool(self.track.speed_zones)
+        self.views.guided_note()
         self.views.buttons()
         self.views.models()
         if not self.baseline_ok:
@@ -323,8 +330,11 @@ class SimLoop:
                 self._set_driver(name)
             case st.SetTrack(name=name):
                 self._set_track(name, cmd.client_id)
-            case st.SetTarget(use_zones=zones, speed_mps=v):
+            case st.SetTarget(use_zones=zones, speed_mps=v, guided=guided, seed=seed):
                 self.target.use_zones, self.target.speed_mps = zones, float(v)
+                self.target.set_guided(guided, int(seed))
+                self.views.guided_note()
+                self.views.buttons()
             case st.SetInputSource(source=source):
                 self._set_input_source(source, cmd.client_id)
             case st.Record():
@@ -487,7 +497,7 @@ class SimLoop:
         self.world.close()
         self.track = track
         self.renderer = Renderer(track, self.world_cfg.camera)
-        self.target.track = track
+        self.target.set_track(track)
         self.world = World(track, self.world_cfg, 1, [self.target])
         self.obs = [self.world.observe(0)]
         self.scene.show_track(track)
@@ -496,6 +506,7 @@ class SimLoop:
         if self.rerun.live is not None:
             self.rerun.live.log_track(track.name)
         self.h.zones.visible = bool(track.speed_zones)
+        self.views.guided_note()
 
     def _set_input_source(self, source: str, client_id: int | None) -> None:
         if source == "joystick":
@@ -531,6 +542,10 @@ class SimLoop:
         self._open_take(driver, "human", {"input": self.human.source})
 
     def _open_take(self, driver: str, source: str, extra: dict[str, Any]) -> None:
+        if source == "human" and self.target.guided:
+            # A guided take follows the programme from its first leg, wherever the car is.
+            self.target.restart()
+            self.obs = [self.world.observe(0)]
         path = self.recorder.start(
             driver,
             self.track.name,
@@ -687,7 +702,8 @@ class SimLoop:
             distance_m = length if self.track.closed else length - 10.0
         human = self._reference_session()
         self.world.close()
-        self.world = World(self.track, self.world_cfg, 2, [self.target, self.target])
+        # One programme per car: a guided programme keeps the state of its stops.
+        self.world = World(self.track, self.world_cfg, 2, [self.target.copy(), self.target.copy()])
         self.obs = [self.world.reset(i, 0.0, None, v0) for i in (AB_B, AB_A)]
         a.driver.reset()
         b.driver.reset()

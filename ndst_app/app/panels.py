@@ -30,6 +30,8 @@ INPUT_BROWSER = "Browser: keyboard / gamepad"
 INPUT_JOYSTICK = "Local wheel / joystick"
 NO_MODEL = "(no personal model)"
 NO_SESSION = "(no session)"
+TARGET_GUIDED = "Guided take (for Personalize)"
+TARGET_FREE = "Free: set speed / track zones"
 
 
 @dataclass
@@ -84,6 +86,9 @@ class Handles:
     ab_result: Any
     stats: Any
     plots: PlotsView
+    target_mode: Any
+    guided_seed: Any
+    guided_note: Any
 
 
 @dataclass
@@ -140,6 +145,15 @@ class Panels:
             track = gui.add_dropdown(
                 "Track", names, initial_value=cfg.track if cfg.track in names else names[0]
             )
+            target_mode = gui.add_dropdown(
+                "Target",
+                (TARGET_GUIDED, TARGET_FREE),
+                initial_value=TARGET_GUIDED,
+                hint="guided: follow the HUD's target programme (stops, launches, fast "
+                "stretches), which covers what Personalize needs; free: your own set speed",
+            )
+            guided_seed = gui.add_number("Programme seed", 0, min=0, step=1)
+            guided_note = gui.add_markdown("")
             zones = gui.add_checkbox("Track speed zones", True, hint="where the track has them")
             set_speed = gui.add_slider("Set speed m/s", 0.0, 40.0, 1.0, 20.0)
             input_source = gui.add_dropdown(
@@ -250,13 +264,16 @@ class Panels:
             clean_status, coverage, epochs, lookahead, retrain_all_rows,
             personalize, cancel, progress, job_status, loss_plot, models, model, pb_on,
             record_auto, start_auto, stop_auto, hand_back, auto_status, ab_model, ab_distance,
-            ab_start_speed, start_ab, stop_ab, ab_result, stats, plots,
+            ab_start_speed, start_ab, stop_ab, ab_result, stats, plots, target_mode,
+            guided_seed, guided_note,
         )  # fmt: skip
         self._wire(h)
         self.accepted = {
             "driver": driver.value,
             "track": track.value,
             "zones": zones.value,
+            "target_mode": target_mode.value,
+            "guided_seed": guided_seed.value,
             "set_speed": set_speed.value,
             "input_source": input_source.value,
             "pb_on": pb_on.value,
@@ -286,9 +303,20 @@ class Panels:
 
         h.driver.on_update(setting("driver", lambda e: st.SetDriver(e.client_id, e.target.value)))
         h.track.on_update(setting("track", lambda e: st.SetTrack(e.client_id, e.target.value)))
-        target = lambda e: st.SetTarget(e.client_id, h.zones.value, float(h.set_speed.value))  # noqa: E731
+
+        def target(e: Any) -> st.SetTarget:
+            return st.SetTarget(
+                e.client_id,
+                h.zones.value,
+                float(h.set_speed.value),
+                h.target_mode.value == TARGET_GUIDED,
+                int(h.guided_seed.value),
+            )
+
         h.zones.on_update(setting("zones", target))
         h.set_speed.on_update(setting("set_speed", target))
+        h.target_mode.on_update(setting("target_mode", target))
+        h.guided_seed.on_update(setting("guided_seed", target))
         h.input_source.on_update(
             setting(
                 "input_source",

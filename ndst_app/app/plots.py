@@ -21,6 +21,7 @@ COLOR_A = "#1c7ed6"  # baseline
 COLOR_B = "#e8590c"  # personalized
 COLOR_HUMAN = "#2f9e44"  # the driver's own recorded drive
 COLOR_TARGET = "#868e96"
+COLOR_AHEAD = "#1864ab"  # a guided take's targets still to come
 COLOR_NOW = "#e03131"
 GG_RANGE_MPS2 = 10.0  # both G-G axes span +-this (the car's limit is about 8 m/s^2)
 # Speed axes are fixed, not auto-ranged: uPlot cannot auto-range series holding NaN.
@@ -131,6 +132,30 @@ def shared_x_data(series: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.n
     return tuple(out)
 
 
+def speed_with_ahead(
+    past: tuple[np.ndarray, np.ndarray, np.ndarray],
+    ahead: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[np.ndarray, ...]:
+    """uPlot data (t, speed, target, target ahead): the window, then the targets to come at
+    later times (NaN where a series has no point)."""
+    t, v, g = past
+    if ahead is None or not len(t):
+        return t, v, g, np.full(len(t), np.nan)
+    ta, ga = (np.asarray(a, float) for a in ahead)
+    later = ta > t[-1]
+    ta, ga = ta[later], ga[later]
+    pad = np.full(len(ta), np.nan)
+    # The line ahead starts at the newest target, so that it joins the one behind.
+    first = np.full(len(t), np.nan)
+    first[-1] = g[-1]
+    return (
+        np.concatenate([t, ta]),
+        np.concatenate([v, pad]),
+        np.concatenate([g, pad]),
+        np.concatenate([first, ga]),
+    )
+
+
 class DistanceTrace:
     """Speed (and target) against distance driven, on a fixed grid (for A/B overlays)."""
 
@@ -203,13 +228,15 @@ class PlotsView:
         }
         gg_axes = ({"label": "ay m/s² (left +)"}, {"label": "ax m/s²"})
         empty3 = (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan))
+        empty4 = (np.zeros(1),) + tuple(np.full(1, np.nan) for _ in range(3))
         self.live_speed = _Plot(
             gui.add_uplot(
-                empty3,
+                empty4,
                 (
                     {"label": "t s"},
                     _line("speed", COLOR_LIVE),
                     _line("target", COLOR_TARGET, 1.5, (6, 4)),
+                    _line("target ahead", COLOR_AHEAD, 2.0, (2, 3)),
                 ),
                 title="Speed, last minute (m/s)",
                 scales={"x": {"time": False}, "y": {"range": SPEED_RANGE_MPS}},
@@ -217,7 +244,7 @@ class PlotsView:
                 aspect=1.6,
                 padding=PADDING,
             ),
-            3,
+            4,
         )
         self.live_gg = _Plot(
             gui.add_uplot(
@@ -286,9 +313,16 @@ class PlotsView:
         plot.handle.data = data
         plot.updates += 1
 
-    def update_live(self, window: TimeWindow, cloud: GGCloud, now: tuple[float, float]) -> None:
+    def update_live(
+        self,
+        window: TimeWindow,
+        cloud: GGCloud,
+        now: tuple[float, float],
+        ahead: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        """`ahead`: a guided take's targets to come (times, targets), drawn after the past."""
         if len(window):
-            self._set(self.live_speed, window.data())
+            self._set(self.live_speed, speed_with_ahead(window.data(), ahead))
         ay, ax = cloud.points()
         self._set(self.live_gg, shared_x_data([(ay, ax), (np.array([now[0]]), np.array([now[1]]))]))
 

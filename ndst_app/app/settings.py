@@ -40,6 +40,7 @@ class AppConfig:
     scene_hz: float = 20.0  # car poses and the chase camera
     coverage_hz: float = 1.0  # live coverage table while recording
     plot_window_s: float = 60.0  # time span of the speed plot
+    plot_ahead_s: float = 15.0  # a guided take's targets ahead, in seconds at the current speed
     gg_quantum_mps2: float = 0.15  # G-G points are kept once per cell of this size
     input_timeout_s: float = 0.35  # silent input for this long = released (dead-man brake)
     silent_brake: float = 0.6  # brake applied while the input is silent (about 6 m/s^2)

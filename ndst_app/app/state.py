@@ -12,6 +12,9 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
+import numpy as np
+
+from ndst_app.sim.guided import GuidedTake
 from ndst_app.sim.targets import DEFAULT_TARGET_MPS
 from ndst_app.sim.track import Track
 
@@ -41,6 +44,8 @@ class SetTrack(Command):
 class SetTarget(Command):
     use_zones: bool = False  # the track's speed zones where it has them
     speed_mps: float = DEFAULT_TARGET_MPS  # the set speed otherwise
+    guided: bool = False  # a guided take's programme instead of the set speed or zones
+    seed: int = 0  # the guided programme's seed
 
 
 @dataclass(frozen=True)
@@ -154,30 +159,109 @@ class Loaded(Command):
 
 
 class SetSpeedTarget:
-    """The set-speed knob: the track's zones or one speed, changeable while driving.
+    """The Drive tab's target: a guided take's programme, or the set-speed knob (the track's
+    zones or one speed), changeable while driving.
 
-    A TargetProfile (see ndst_app.sim.targets) that the loop mutates between steps.
+    A TargetProfile (see ndst_app.sim.targets) that the loop mutates between steps. The
+    programme is laid from where the car is when it is (re)started: `restart()` (the start of
+    a take, guided driving switched on) or a world reset takes effect at the next query,
+    which knows the car's progress and station.
     """
 
-    def __init__(self, track: Track, use_zones: bool, speed_mps: float) -> None:
+    def __init__(
+        self,
+        track: Track,
+        use_zones: bool,
+        speed_mps: float,
+        guided: bool = False,
+        seed: int = 0,
+    ) -> None:
         self.track = track
         self.use_zones = use_zones
         self.speed_mps = speed_mps
+        self.seed = seed
+        self.guided = guided
+        self.programme: GuidedTake | None = None
+        self._origin_m = 0.0  # the car's progress where the programme starts
+        self._pending = guided  # lay the programme afresh at the next query
+
+    def copy(self) -> SetSpeedTarget:
+        """The same settings with a programme of its own (one per car: a programme keeps
+        the state of its stops)."""
+        return SetSpeedTarget(self.track, self.use_zones, self.speed_mps, self.guided, self.seed)
+
+    def set_guided(self, on: bool, seed: int) -> None:
+        if on and (not self.guided or seed != self.seed):
+            self.restart()
+        self.guided, self.seed = on, seed
+        if not on:
+            self.programme, self._pending = None, False
+
+    def restart(self) -> None:
+        """Lay the programme afresh from where the car is at the next query."""
+        self._pending = True
+
+    def set_track(self, track: Track) -> None:
+        self.track = track
+        self.programme = None
+        self._pending = self.guided
+
+    def _programme(self, progress_m: float, station_m: float) -> GuidedTake | None:
+        if self.guided and (self._pending or self.programme is None):
+            self.programme = GuidedTake(self.track, self.seed, start_station_m=station_m)
+            self._origin_m, self._pending = progress_m, False
+        return self.programme if self.guided else None
 
     @property
     def zones_in_force(self) -> bool:
-        return self.use_zones and bool(self.track.speed_zones)
+        return not self.guided and self.use_zones and bool(self.track.speed_zones)
 
     def reset(self) -> None:
-        pass
+        # A world reset puts the car back at progress 0: the programme starts there again.
+        self._pending = self.guided
 
     def target(self, progress_m: float, station_m: float, t_s: float, speed_mps: float) -> float:
+        programme = self._programme(progress_m, station_m)
+        if programme is not None:
+            return programme.target(progress_m - self._origin_m, station_m, t_s, speed_mps)
         if self.zones_in_force:
             return float(self.track.target_speed_at(station_m, self.speed_mps))
         return self.speed_mps
 
+    def upcoming(self, progress_m: float) -> Guidance | None:
+        """What the HUD says of the programme ahead, None without one."""
+        if self.programme is None or not self.guided:
+            return None
+        nxt = self.programme.upcoming(progress_m - self._origin_m)
+        if nxt is None:
+            return Guidance(None, None, self.programme.stopping)
+        return Guidance(nxt[0], nxt[1], self.programme.stopping)
+
+    def ahead(self, progress_m: float, distance_m: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The programme's targets over the next `distance_m` (offsets, targets), or None."""
+        if self.programme is None or not self.guided:
+            return None
+        return self.programme.ahead(progress_m - self._origin_m, distance_m)
+
+    def notes(self) -> list[str]:
+        """What the programme says the track cannot give (empty without a programme)."""
+        if not self.guided:
+            return []
+        return list(GuidedTake(self.track, self.seed).notes)
+
     def describe(self) -> str:
+        if self.guided:
+            return f"guided:{self.seed}"
         return "track zones" if self.zones_in_force else f"constant:{self.speed_mps:g}"
+
+
+@dataclass(frozen=True)
+class Guidance:
+    """A guided take's next change, for the HUD."""
+
+    next_mps: float | None  # the target after the next change (None: no change planned)
+    in_m: float | None  # how far ahead it comes (0 during a stop: it comes after the hold)
+    stopping: bool  # a stop is in force: stand still until the launch
 
 
 @dataclass

@@ -13,6 +13,7 @@ from typing import Any
 
 from ndst_app.analysis.coverage import PHASES
 from ndst_app.app.live_coverage import CoverageView
+from ndst_app.app.state import Guidance
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,7 @@ class HudState:
     lap: int
     off_road: bool
     label: str = ""  # "A baseline", "B personal"; "" for the single car
+    guidance: Guidance | None = None  # a guided take's next change, None when free driving
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,26 @@ def _bar(value: float, color: str, centred: bool = False) -> str:
     )
 
 
+def guidance_text(g: Guidance) -> str:
+    """The guided take's line: what comes next and where ("next: 30 m/s in 180 m")."""
+    if g.stopping:
+        then = f", then {g.next_mps:.0f} m/s" if g.next_mps is not None else ""
+        return f"STOP: stand still{then}"
+    if g.next_mps is None or g.in_m is None:
+        return "guided: no change ahead"
+    return f"next: {g.next_mps:.0f} m/s in {g.in_m:.0f} m"
+
+
+def _guidance_html(g: Guidance | None) -> str:
+    if g is None:
+        return ""
+    color = "#e03131" if g.stopping else "#1864ab"
+    return (
+        f'<div style="font-size:0.9em;font-weight:600;color:{color}" data-testid="guided-next">'
+        f"{html.escape(guidance_text(g))}</div>"
+    )
+
+
 def _car_html(c: HudState) -> str:
     warn = (
         '<div style="background:#e03131;color:white;font-weight:700;text-align:center;'
@@ -85,6 +107,7 @@ def _car_html(c: HudState) -> str:
         f'<span>km/h</span><span style="color:#868e96">({c.speed_mps:.1f} m/s)</span></div>'
         f'<div style="font-size:0.85em">target {c.target_mps * 3.6:.0f} km/h '
         f"({c.target_mps:.1f} m/s) &middot; lap {c.lap}</div>"
+        f"{_guidance_html(c.guidance)}"
         f'<div style="font-size:0.75em;color:#495057">steering {c.steering:+.2f}</div>'
         f"{_bar(c.steering, '#7048e8', centred=True)}"
         f'<div style="font-size:0.75em;color:#495057">throttle {c.throttle:.2f}</div>'

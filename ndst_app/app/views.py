@@ -99,7 +99,20 @@ class Views:
             self.h.plots.update_ab(ab.traces[AB_A], ab.traces[AB_B], ab.human_trace, ab.clouds)
             return
         o = loop.obs[0]
-        self.h.plots.update_live(loop.window, loop.cloud, (o.ay_mps2, o.ax_mps2))
+        self.h.plots.update_live(
+            loop.window, loop.cloud, (o.ay_mps2, o.ax_mps2), self._targets_ahead(o)
+        )
+
+    def _targets_ahead(self, o: Any) -> tuple[np.ndarray, np.ndarray] | None:
+        """A guided take's targets over the next plot_ahead_s, placed in time at the current
+        speed (5 m/s at least, so that a stop's launch still shows)."""
+        loop = self.loop
+        v = max(o.speed_mps, 5.0)
+        ahead = loop.target.ahead(o.progress_m, v * loop.cfg.plot_ahead_s)
+        if ahead is None:
+            return None
+        d, g = ahead
+        return o.t_s + d / v, g
 
     def image(self) -> None:
         loop = self.loop
@@ -151,7 +164,9 @@ class Views:
 
     def hud(self) -> None:
         loop = self.loop
-        labels = LABELS if loop.mode is Mode.AB else ("",)
+        ab = loop.mode is Mode.AB
+        labels = LABELS if ab else ("",)
+        guidance = None if ab else loop.target.upcoming(loop.obs[0].progress_m)
         cars = [
             texts.HudState(
                 o.speed_mps,
@@ -162,6 +177,7 @@ class Views:
                 o.lap,
                 o.off_road,
                 label,
+                guidance,
             )  # fmt: skip
             for o, u, label in zip(loop.obs, loop.last_controls, labels, strict=False)
         ]
@@ -192,6 +208,23 @@ class Views:
         view = loop.recorder.coverage.view(loop.track) if loop.driver else None
         self.h.coverage.content = texts.coverage_html(view)
 
+    def guided_note(self) -> None:
+        """Under the target choice: what a guided take asks for, and what the track cannot
+        give (a gentle driver's top speed on short straights)."""
+        loop = self.loop
+        if not loop.target.guided:
+            self.h.guided_note.content = (
+                "Free driving: the set speed (or the track's zones) is the target."
+            )
+            return
+        lines = [
+            "**Guided take**: follow the target on the HUD (it says the next change and how "
+            "far ahead it is; the speed plot shows the targets to come). It restarts with "
+            "each take and asks for launches, stops, fast stretches and varied speeds."
+        ]
+        lines += [f"- {n}" for n in loop.target.notes()]
+        self.h.guided_note.content = "\n".join(lines)
+
     def buttons(self) -> None:
         loop, h = self.loop, self.h
         recording = loop.recorder.recording
@@ -202,6 +235,10 @@ class Views:
         # A take belongs to one driver on one track: neither changes while it records.
         h.driver.disabled = recording
         h.track.disabled = recording
+        # The programme is the take's: switching it mid-take would mix two programmes.
+        h.target_mode.disabled = recording
+        h.guided_seed.disabled = recording or not loop.target.guided
+        h.zones.disabled = h.set_speed.disabled = loop.target.guided
         h.stop_recording.disabled = not recording
         h.discard.disabled = not (recording or loop.recorder.last_take is not None)
         h.start_auto.disabled = no_model or busy or loop.mode is Mode.AUTOPILOT

@@ -203,7 +203,7 @@ class GuidedTake:
         v = np.arange(min(v0, top), top, 0.05)
         accel_m = float(np.sum(v / ref.accel(v)) * 0.05)
         brake_m = max(top**2 - v_end**2, 0.0) / (2 * ref.decel_mps2)
-        return max(s.length_m - accel_m - brake_m, 0.0) / top
+        return float(max(s.length_m - accel_m - brake_m, 0.0) / top)
 
     def _fast_straights(self) -> set[int]:
         """The straights for fast stretches: where the gentle, then the brisk driver gets
@@ -402,8 +402,7 @@ class GuidedTake:
         """The target at progress in leg i with no stop in force."""
         if progress_m < self._crawl_until_m:
             return self._crawl_mps
-        leg = self._legs[i]
-        return leg.after_mps if leg.kind == "stop" else leg.target_mps
+        return self._planned(i)
 
     # -- guidance for the HUD and the plot ----------------------------------------------
     @property
@@ -419,13 +418,33 @@ class GuidedTake:
         self._extend(progress_m)
         if self._stopping is not None:
             return self._legs[self._stopping].launch_mps, 0.0
-        offsets, targets = self.ahead(progress_m, self.plan_ahead_m, 1.0)
-        now = targets[0]
-        change = np.flatnonzero(targets != now)
-        if not len(change):
-            return None
-        j = int(change[0])
-        return float(targets[j]), float(offsets[j])
+        i = self._leg_index(progress_m)
+        if i < 0:
+            return (
+                (self._legs[0].target_mps, self._legs[0].start_m - progress_m)
+                if self._legs
+                else None
+            )
+        now = self._effective(i, progress_m)
+        events: list[tuple[float, float]] = []
+        if progress_m < self._crawl_until_m:
+            # Legs beginning during the crawl only show once it ends.
+            end = self._crawl_until_m
+            j = self._leg_index(end)
+            events.append((end, self._planned(j)))
+            i = j
+        events += [(g.start_m, self._planned(j)) for j, g in enumerate(self._legs) if j > i]
+        for at_m, value in events:
+            if value != now:
+                return float(value), float(at_m - progress_m)
+        return None
+
+    def _planned(self, j: int) -> float:
+        """Leg j's target as it begins: 0 for a stop still to come."""
+        leg = self._legs[j]
+        if leg.kind != "stop":
+            return leg.target_mps
+        return leg.after_mps if j in self._done_stops else 0.0
 
     def ahead(
         self, progress_m: float, distance_m: float, step_m: float = 5.0
