@@ -75,6 +75,9 @@ def test_fast_stretches_stops_and_varied_zones(name):
         assert 5.0 <= g.launch_mps < 8.0 and 12.0 <= g.after_mps <= 25.0
     zones = [g.target_mps for g in legs if g.kind == "zone"]
     assert min(zones) < 15.5 and max(zones) > 21.5 and all(12.0 <= z <= 25.0 for z in zones)
+    # Curves before stop straights get targets of their own, low and high in turn.
+    curves = [g.target_mps for g in legs if g.kind == "curve"]
+    assert min(curves) < 26.5 and max(curves) > 29.5
 
 
 def test_notes_name_the_track_for_the_top_band(circuit):
@@ -136,7 +139,8 @@ def test_the_next_change_comes_where_upcoming_said(circuit):
 def test_a_brisk_driver_covers_all_but_the_top_band_in_five_minutes(circuit):
     # style-b following the programme on circuit-train, physics only. The top band (28-60
     # m/s) cannot fill in five minutes there: a brisk driver is above 28 m/s on one straight
-    # a lap for a few seconds (the programme's note says so, and names ndst-train).
+    # a lap for a few seconds (the programme's note says so, and names ndst-train). Other
+    # seeds can leave one cell a few seconds short (the README has the table).
     cfg = WorldConfig(render=False)
     p = GuidedTake(circuit, seed=0)
     world = World(circuit, cfg, profiles=[p])

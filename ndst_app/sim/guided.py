@@ -123,7 +123,7 @@ class Leg:
 
     start_m: float  # progress where the leg begins
     target_mps: float  # its target; 0 for a stop
-    kind: str = "zone"  # "fast", "zone", "approach" (to a stop), "stop"
+    kind: str = "zone"  # "fast", "zone", "curve" (before a stop straight), "approach", "stop"
     launch_mps: float = 0.0  # a stop: the crawl target once the car has stood still long enough
     launch_m: float = 0.0  # a stop: how far the crawl lasts
     after_mps: float = 0.0  # a stop: the target after the crawl, until the next leg
@@ -146,6 +146,7 @@ class GuidedTake:
     curve_ratio: float = 0.75  # drivers take a curve at up to this fraction of the target
     ease_min_mps: float = 28.6  # lowest target a fast stretch eases off to before its end
     ease_max_mps: float = 29.6  # highest one: slowing a little above 28 m/s is braking there
+    hold_parity: int = 0  # fast straights alternate hold and fast passes, lap by lap
     ease_fraction: float = 0.55  # a fast straight eases off after this fraction of its length
     zone_min_mps: float = 12.0  # lowest zone target
     zone_max_mps: float = 25.0  # highest zone target
@@ -156,6 +157,9 @@ class GuidedTake:
     approach_max_mps: float = 16.0  # fastest approach to a stop
     stop_min_straight_m: float = 180.0  # shortest straight a stop is placed on
     stop_offset_m: float = 40.0  # a stop's target 0 begins this far into its straight
+    # Targets of a curve before a stop straight, the two ranges in turn: taken at 0.75 of
+    # them (15-20 m/s, the band below 22), or at the grip limit or 22-25 m/s.
+    curve_targets_mps: tuple[tuple[float, float], ...] = ((20.5, 26.5), (29.5, 33.0))
     stop_hold_s: float = 3.0  # standstill time before the launch
     crawl_min_mps: float = 5.5  # slowest crawl after a launch
     crawl_max_mps: float = 7.5  # fastest crawl after a launch: cruising below 8 m/s
@@ -271,9 +275,16 @@ class GuidedTake:
                 continue  # behind the car's start
             if i in self._fast:
                 fast = self._fast_speed(lap, i)
-                self._legs.append(Leg(max(c0, 0.0), fast, "fast"))
-                if rng.random() < 0.5:
-                    ease = float(rng.uniform(self.ease_min_mps, self.ease_max_mps))
+                ease = float(rng.uniform(self.ease_min_mps, self.ease_max_mps))
+                hold = (lap + i) % 2 == self.hold_parity
+                if not hold or c0 < s0 and s0 > 0:
+                    self._legs.append(Leg(max(c0, 0.0), fast, "fast"))
+                if hold:
+                    # A hold pass: the straight at just above 28 m/s, which a brisk driver
+                    # reaches soon and cruises at, and a gentle one approaches all the way.
+                    self._legs.append(Leg(max(s0, 0.0), ease, "fast"))
+                else:
+                    # A fast pass, easing off late: slowing a little above 28 m/s.
                     self._legs.append(Leg(s0 + self.ease_fraction * s.length_m, ease, "fast"))
                 continue
             # A long straight is planned in parts, so that a lap of long straights still has
@@ -304,10 +315,17 @@ class GuidedTake:
         room = s0 + self.stop_offset_m > 0 and length_m >= self.stop_min_straight_m
         if stop_ok and room and not before_fast and self._since_stop >= self.stop_every:
             self._since_stop = 0
-            # From the straight on, not the curve before: that curve is taken at the
-            # previous leg's speed, and a stop is not approached at a crawl through it.
             approach = float(rng.uniform(self.approach_min_mps, self.approach_max_mps))
-            self._legs.append(Leg(max(s0, 0.0), approach, "approach"))
+            if self._stops_planned % 2 and c0 < s0:
+                # Every other stop is approached through the curve before: a slow curve.
+                self._legs.append(Leg(max(c0, 0.0), approach, "approach"))
+            else:
+                # The others from the straight on, the curve before at a speed of its own:
+                # curves taken at several speeds, some at their grip limit.
+                if c0 < s0:
+                    self._legs.append(Leg(max(c0, 0.0), self._curve_speed(), "curve"))
+                self._legs.append(Leg(max(s0, 0.0), approach, "approach"))
+            self._stops_planned += 1
             self._legs.append(
                 Leg(
                     max(s0 + self.stop_offset_m, 0.0),
@@ -315,7 +333,7 @@ class GuidedTake:
                     "stop",
                     float(rng.uniform(self.crawl_min_mps, self.crawl_max_mps)),
                     self.crawl_m,
-                    float(rng.uniform(self.zone_min_mps, self.zone_max_mps)),
+                    self._zone_speed(),
                 )
             )
             return
@@ -329,6 +347,12 @@ class GuidedTake:
         self._legs.append(Leg(max(c0, 0.0), self._zone_speed(), "zone"))
         if length_m >= self.split_min_m:
             self._legs.append(Leg(s0 + 0.5 * length_m, self._zone_speed(), "zone"))
+
+    def _curve_speed(self) -> float:
+        """A curve's own target, from the ranges of `curve_targets_mps` in turn."""
+        lo, hi = self.curve_targets_mps[self._curves_planned % len(self.curve_targets_mps)]
+        self._curves_planned += 1
+        return float(self._rng.uniform(lo, hi))
 
     def _fast_speed(self, lap: int, i: int) -> float:
         """The fast target of straight i in a lap, drawn when first asked for."""
@@ -364,6 +388,8 @@ class GuidedTake:
         self._starts: list[float] = []
         self._laps_planned = 0
         self._zone_order: list[int] = []
+        self._stops_planned = 0
+        self._curves_planned = 0
         self._fast_drawn: dict[tuple[int, int], float] = {}
         self._since_stop = self.stop_every - 1  # the first straight that may stop, does
         self._done_stops: set[int] = set()
