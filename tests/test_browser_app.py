@@ -6,6 +6,7 @@ toggled, run an A/B, then hand control between two tabs and close the driving ta
 Waits poll the app's state; nothing asserts how fast anything happened.
 """
 
+import re
 import time
 from pathlib import Path
 
@@ -105,6 +106,39 @@ def test_record_a_take_with_key_presses(env):
     wait_until(lambda: s.meta.session_id in h.sessions.content, what="the session list")
     assert page.get_by_text(s.meta.session_id).first.is_visible()
     assert app.loop.stats_dict()["key_samples"] >= 2
+
+
+def test_a_guided_take_shows_the_next_change_on_the_hud(env):
+    app, page = env["app"], env["page"]
+    assert app.loop.target.guided  # the Drive tab's default way to record
+    assert field(page, "Target").input_value() == "Guided take (for Personalize)"
+    if app.loop.driver != DRIVER:  # run on its own, without the first test
+        field(page, "Driver").fill(DRIVER)
+        wait_until(lambda: app.loop.driver == DRIVER, what="the driver name")
+    page.get_by_role("button", name="Record", exact=True).click()
+    wait_until(lambda: app.loop.recorder.writer is not None, what="recording")
+    line = page.locator('[data-testid="guided-next"]')
+    line.wait_for(timeout=30000)
+
+    def shown() -> tuple[int, int] | None:
+        m = re.fullmatch(r"next: (\d+) m/s in (\d+) m", line.inner_text().strip())
+        return (int(m[1]), int(m[2])) if m else None
+
+    wait_until(lambda: shown() is not None, what="the next change on the HUD")
+    value, first_m = shown()
+    nxt = app.loop.target.upcoming(app.loop.obs[0].progress_m)
+    assert abs(value - nxt.next_mps) <= 0.5 and first_m > 0
+    page.keyboard.down("KeyW")
+    try:
+        # Driving towards it, the HUD counts the distance down.
+        wait_until(lambda: (shown() or (0, first_m))[1] < first_m - 5, what="the distance")
+    finally:
+        page.keyboard.up("KeyW")
+    path = app.loop.recorder.writer.path
+    page.get_by_role("button", name="Stop recording").click()
+    wait_until(lambda: app.loop.recorder.writer is None, what="the take to close")
+    (s,) = [s for s in list_sessions(env["sessions"], DRIVER) if s.path == path]
+    assert s.meta.extra["target_profile"] == "guided:0"
 
 
 def test_driving_keys_do_not_move_the_camera(env):
