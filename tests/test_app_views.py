@@ -5,11 +5,13 @@ import pytest
 
 from ndst_app.analysis.coverage import CoverageConfig, coverage_of_arrays
 from ndst_app.app.live_coverage import LiveCoverage, merge
-from ndst_app.app.plots import DistanceTrace, GGCloud, TimeWindow, shared_x_data
+from ndst_app.app.plots import DistanceTrace, GGCloud, TimeWindow, shared_x_data, speed_with_ahead
+from ndst_app.app.state import Guidance, SetSpeedTarget
 from ndst_app.app.texts import (
     HudBanner,
     HudState,
     coverage_html,
+    guidance_text,
     hud_html,
     sessions_markdown,
     style_table_markdown,
@@ -84,6 +86,40 @@ def test_hud_shows_speed_bars_and_warnings():
     assert "45</span>" in text  # km/h
     assert "OFF ROAD" in text and "PAUSED" in text and "lap 2" in text
     assert "REC" not in hud_html(HudBanner("Manual"), [car])
+
+
+def test_hud_says_a_guided_take_s_next_change():
+    car = HudState(12.5, 20.0, 0.0, 0.6, 0.0, 0, False, guidance=Guidance(30.0, 180.4, False))
+    assert "next: 30 m/s in 180 m" in hud_html(HudBanner("Manual"), [car])
+    assert guidance_text(Guidance(6.5, 0.0, True)) == "STOP: stand still, then 6 m/s"
+    assert guidance_text(Guidance(None, None, False)) == "guided: no change ahead"
+    assert "next:" not in hud_html(HudBanner("Manual"), [HudState(1, 2, 0, 0, 0, 0, False)])
+
+
+def test_speed_plot_data_with_the_targets_ahead():
+    past = (np.array([0.0, 0.1, 0.2]), np.array([1.0, 2.0, 3.0]), np.array([20.0, 20.0, 20.0]))
+    t, v, g, ahead = speed_with_ahead(past, (np.array([0.2, 1.0, 2.0]), np.array([20.0, 0, 0])))
+    assert t.tolist() == [0.0, 0.1, 0.2, 1.0, 2.0]  # ascending: the point at now is not doubled
+    assert np.isnan(v[3:]).all() and np.isnan(g[3:]).all()
+    assert np.isnan(ahead[:2]).all() and ahead[2:].tolist() == [20.0, 0.0, 0.0]
+    assert np.isnan(speed_with_ahead(past, None)[3]).all()
+
+
+def test_the_drive_tab_target_lays_a_programme_from_where_the_car_is():
+    track = load_track("circuit-train")
+    target = SetSpeedTarget(track, True, 20.0, guided=True, seed=2)
+    assert target.describe() == "guided:2" and target.upcoming(0.0) is None  # not laid yet
+    # Laid at the first query: at 5 km of progress, station 600, its plan starts there.
+    v = target.target(5000.0, 600.0, 0.0, 15.0)
+    nxt = target.upcoming(5000.0)
+    assert v > 0 and nxt is not None and nxt.in_m < 300.0
+    d, g = target.ahead(5000.0, 400.0)
+    assert d[0] == 0.0 and g[0] == v
+    assert any("ndst-train" in n for n in target.notes())
+    target.set_guided(False, 2)
+    # Free driving: circuit-train has no zones, so the set speed.
+    assert target.upcoming(5000.0) is None and target.describe() == "constant:20"
+    assert target.target(5000.0, 600.0, 1.0, 15.0) == 20.0
 
 
 def test_session_list_and_coverage_texts():
