@@ -137,21 +137,29 @@ def test_the_next_change_comes_where_upcoming_said(circuit):
 
 
 def test_a_brisk_driver_covers_all_but_the_top_band_in_five_minutes(circuit):
-    # style-b following the programme on circuit-train, physics only. The top band (28-60
-    # m/s) cannot fill in five minutes there: a brisk driver is above 28 m/s on one straight
-    # a lap for a few seconds (the programme's note says so, and names ndst-train). Other
-    # seeds can leave one cell a few seconds short (the README has the table).
+    # style-b following the programme on circuit-train, physics only, seeds 0-2. The top
+    # band (28-60 m/s) cannot fill in five minutes there: a brisk driver is above 28 m/s on
+    # one straight a lap for a few seconds (the programme's note says so, and names
+    # ndst-train). Below it every cell is there; a seed can leave one a few seconds short
+    # of the 10 s (the README has the table).
     cfg = WorldConfig(render=False)
-    p = GuidedTake(circuit, seed=0)
-    world = World(circuit, cfg, profiles=[p])
-    driver = ScriptedDriver(circuit, PRESETS["style-b"], cfg.vehicle, cfg.dt_s)
-    obs = world.reset(0)
-    rows = []
-    for _ in range(round(300.0 / cfg.dt_s)):
-        rows.append((obs.speed_mps, obs.ax_mps2, obs.station_m, obs.target_speed_mps))
-        obs = world.step([driver.act(obs)])[0]
-    v, ax, station, target = np.array(rows).T
-    cov = coverage_of_arrays(v, ax, station, circuit)
-    assert cov.launches >= 3 and cov.curve_approaches >= 4
-    assert [g for g in cov.gaps if "28-60" not in g] == []
-    assert (target == 0).any() and target.max() >= 30.0
+    clean = 0
+    for seed in range(3):
+        p = GuidedTake(circuit, seed=seed)
+        world = World(circuit, cfg, profiles=[p])
+        driver = ScriptedDriver(circuit, PRESETS["style-b"], cfg.vehicle, cfg.dt_s)
+        obs = world.reset(0)
+        rows = []
+        for _ in range(round(300.0 / cfg.dt_s)):
+            rows.append((obs.speed_mps, obs.ax_mps2, obs.station_m, obs.target_speed_mps))
+            obs = world.step([driver.act(obs)])[0]
+        v, ax, station, target = np.array(rows).T
+        cov = coverage_of_arrays(v, ax, station, circuit)
+        assert cov.launches >= 3 and cov.curve_approaches >= 4
+        below = {b: c for b, c in cov.cells.items() if b != "28-60"}
+        assert min(s for c in below.values() for s in c.values()) >= 4.0, seed
+        low = [g for g in cov.gaps if "28-60" not in g]
+        assert len(low) <= 1, (seed, low)
+        clean += not low
+        assert (target == 0).any() and target.max() >= 30.0
+    assert clean >= 2

@@ -333,7 +333,7 @@ class GuidedTake:
                     "stop",
                     float(rng.uniform(self.crawl_min_mps, self.crawl_max_mps)),
                     self.crawl_m,
-                    self._zone_speed(),
+                    float(rng.uniform(self.zone_min_mps, self.zone_max_mps)),
                 )
             )
             return
