@@ -7,8 +7,9 @@ before a straight long enough to get above 28 m/s, stops fall on straights with 
 and launch, and the other straights get zones at varied speeds.
 
 The plan is a list of legs along progress (metres driven since the reset), one or more per
-straight, each starting where the curve before its straight starts, so that a leg's target
-is also the speed the curve is approached at. A stop is the one leg that ends on an event:
+straight, most starting where the curve before their straight starts, so that a leg's target
+is also the speed that curve is taken at (a stop straight's curve gets a target of its own,
+or the slow approach). A stop is the one leg that ends on an event:
 target 0 until the car has stood still for `stop_hold_s`, then a short crawl, then the leg's
 onward speed. Everything is drawn from a seeded generator while planning, so a seed and a
 track give the same programme whatever the car does.
@@ -165,7 +166,7 @@ class GuidedTake:
     crawl_max_mps: float = 7.5  # fastest crawl after a launch: cruising below 8 m/s
     crawl_m: float = 100.0  # how far the crawl lasts
     stop_preview_m: float = 30.0  # the plot shows a stop ahead as this much of target 0
-    stop_every: int = 2  # of the straights that are neither fast nor eased, every Nth a stop
+    stop_every: int = 2  # of the straight parts that are not fast, every Nth one is a stop
     plan_ahead_m: float = 20000.0  # the plan is extended this far ahead of the car
     notes: list[str] = field(default_factory=list, init=False)  # what the track cannot give
 
