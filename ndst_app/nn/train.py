@@ -101,6 +101,20 @@ def _torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+def _clip_and_step(model: nn.Module, opt: torch.optim.Optimizer, max_norm: float) -> None:
+    """`clip_grad_norm_` then `opt.step()`, the same numbers, without a pass that changes nothing.
+
+    clip_grad_norm_ multiplies every gradient by min(max_norm / (norm + 1e-6), 1); most PB steps
+    are under the norm, and a factor of exactly 1 leaves the 3.5 M road-feature gradients as
+    they are, so that multiply is skipped then (a NaN norm still goes through it, as before).
+    """
+    params = [p for p in model.parameters() if p.grad is not None]
+    total = nn.utils.get_total_norm([p.grad for p in params], 2.0)
+    if not float(max_norm / (total + 1e-6)) >= 1.0:
+        nn.utils.clip_grads_with_norm_(params, max_norm, total)
+    opt.step()
+
+
 def _seeded_model(seed: int, build: Callable[[], nn.Module]) -> nn.Module:
     # fork_rng keeps the caller's global torch RNG untouched by our seeding.
     with torch.random.fork_rng(devices=[]):
@@ -183,7 +197,8 @@ def _evaluate(task: _Task, idx: np.ndarray, batch_size: int) -> float:
     total = 0.0
     with torch.inference_mode():
         for start in range(0, len(idx), batch_size):
-            inputs, target = task.batch(idx[start : start + batch_size], False)
+            with _torch_threads(1):  # see _fit: gathering rows is the same on one thread
+                inputs, target = task.batch(idx[start : start + batch_size], False)
             total += float(F.mse_loss(task.model(*inputs), target, reduction="sum"))
     return total / (len(idx) * 3)
 
@@ -245,6 +260,14 @@ def _fit(
         bad_epochs, done_epochs = int(last["bad_epochs"]), int(last["epoch"])
         rng_state = last["torch_rng_state"]
 
+    # A run that cannot be resumed (a PB's) keeps its best weights in memory and writes them
+    # once at the end: each save of a PB copies, fsyncs and hashes 14 MB, and the
+    # retrain-all-rows run improves on nearly every epoch. A resumable run still writes each
+    # best epoch, because resuming relies on model.pt holding the best so far.
+    best_state: dict[str, torch.Tensor] | None = None
+    best_card: dict[str, Any] | None = None
+    stage_s = {"train_s": 0.0, "validation_s": 0.0, "checkpoint_s": 0.0}
+
     n_train = len(train_idx)
     batches = math.ceil(n_train / cfg.batch_size)
     stopped = early_stopped = False
@@ -302,14 +325,20 @@ def _fit(
                 if stop is not None and stop.is_set():
                     stopped = True
                     break
-                inputs, target = task.batch(
-                    order[b * cfg.batch_size : (b + 1) * cfg.batch_size], True
-                )
+                # Only the matrix products gain from a second thread. Gathering a batch, the
+                # gradient norm and the optimiser step are element-wise or memory-bound and give
+                # the same bits on one thread; on two, each of their parallel regions waits for
+                # both cores, which on a machine shared with other jobs cost up to a scheduler
+                # slice apiece (the step alone went from 6 to 70 ms).
+                with _torch_threads(1):
+                    inputs, target = task.batch(
+                        order[b * cfg.batch_size : (b + 1) * cfg.batch_size], True
+                    )
                 loss = F.mse_loss(model(*inputs), target)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
+                with _torch_threads(1):
+                    _clip_and_step(model, opt, cfg.grad_clip)
                 loss_sum += loss.detach().item() * len(target)
                 seen += len(target)
                 rate = seen / max(time.perf_counter() - epoch_start, 1e-9)
@@ -317,12 +346,15 @@ def _fit(
             train_s = time.perf_counter() - epoch_start
             run_samples += seen
             run_train_s += train_s
+            stage_s["train_s"] += train_s
             if stopped:
                 # Mid-epoch weights are kept, but the epoch counts as not done: a resume
                 # runs it again from these weights.
                 save_last(epoch - 1)
                 break
+            val_start = time.perf_counter()
             val_loss = _evaluate(task, val_idx, cfg.eval_batch_size)
+            stage_s["validation_s"] += time.perf_counter() - val_start
             train_loss = loss_sum / max(seen, 1)
             improved = best_val is None or val_loss < best_val - cfg.min_delta
             if improved:
@@ -338,6 +370,7 @@ def _fit(
                     "wall_s": time.perf_counter() - epoch_start,
                 }
             )
+            save_start = time.perf_counter()
             if improved:
                 metrics = {
                     "best_val_loss": val_loss,
@@ -345,14 +378,24 @@ def _fit(
                     "train_loss": train_loss,
                     "loss": "mse on scaled actions",
                 }
-                save_model(out_dir, model, task.card(metrics))
+                if cfg.resumable:
+                    save_model(out_dir, model, task.card(metrics))
+                else:
+                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                    best_card = task.card(metrics)
             save_last(epoch)
+            stage_s["checkpoint_s"] += time.perf_counter() - save_start
             epoch_overhead = (time.perf_counter() - epoch_start) / max(train_s, 1e-9)
             report(progress_now(epoch, batches, train_loss, seen / max(train_s, 1e-9)), force=True)
             if bad_epochs >= cfg.patience_epochs:
                 early_stopped = True
                 break
 
+    if best_state is not None and best_card is not None:
+        save_start = time.perf_counter()
+        model.load_state_dict(best_state)
+        save_model(out_dir, model, best_card)
+        stage_s["checkpoint_s"] += time.perf_counter() - save_start
     model.eval()
     model_path = out_dir / WEIGHTS_NAME
     result = {
@@ -368,6 +411,7 @@ def _fit(
         "n_val": len(val_idx),
         "samples_per_s": run_samples / run_train_s if run_train_s > 0 else 0.0,
         "wall_s": time.perf_counter() - run_start,
+        "stages": stage_s,
     }
     final_rate = float(result["samples_per_s"])
     final = replace(progress_now(epoch, batches, None, final_rate), eta_s=0.0, done=True)
@@ -571,9 +615,12 @@ def train_pb(
     targets = np.asarray(scale.scale(raw), dtype=np.float32)
     train_idx, val_idx = chunk_split(groups, cfg.val_fraction, cfg.seed)
     size = features.shape[1]
+    # torch gathers float16 rows and widens them to float32 (exactly, as numpy does) about
+    # 3x faster than numpy's fancy index + astype; the features stay float16 in memory.
+    features_t = torch.as_tensor(np.ascontiguousarray(features))
 
     def batch(idx: np.ndarray, training: bool) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
-        road = torch.from_numpy(np.asarray(features[idx], dtype=np.float32))
+        road = features_t.index_select(0, torch.as_tensor(idx, dtype=torch.long)).float()
         inputs = (
             torch.from_numpy(bdm_act[idx]),
             road,
@@ -621,6 +668,7 @@ def train_pb(
         stop,
         resume,
     )
+    stages = dict(result["stages"])
     if retrain_all_rows and result["model_path"] and not result["stopped"]:
         first = {k: result[k] for k in ("best_val_loss", "best_epoch", "epochs_done", "wall_s")}
         epochs = int(result["best_epoch"])
@@ -637,8 +685,13 @@ def train_pb(
             stop,
             False,
         ) | {"retrain_all_rows": first}
+        stages |= {f"retrain_{k}": v for k, v in result["stages"].items()}
     if head_refit and result["model_path"] and not result["stopped"]:
+        refit_start = time.perf_counter()
         result["head_refit"] = refit_pb_head(out_dir, batch, train_idx, val_idx, cfg)
+        stages["head_refit_s"] = time.perf_counter() - refit_start
+    # Seconds per stage of the whole call (the run's own result keeps its own figures).
+    result["stages"] = stages
     return result
 
 
@@ -648,7 +701,8 @@ def _hidden_and_targets(
     hs, ys = [], []
     with torch.inference_mode():
         for start in range(0, len(idx), batch_size):
-            inputs, target = batch(idx[start : start + batch_size], False)
+            with _torch_threads(1):  # see _fit
+                inputs, target = batch(idx[start : start + batch_size], False)
             hs.append(pb.hidden(*inputs).double().numpy())
             ys.append(target.double().numpy())
     return np.concatenate(hs), np.concatenate(ys)
