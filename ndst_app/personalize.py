@@ -7,6 +7,7 @@ cached outputs and road features (computed once per run) reach the PB's training
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -136,8 +137,18 @@ def personalize(
     log: Callable[[str], None] = print,
     model_id: str | None = None,
 ) -> dict[str, Any]:
-    """Train and save `models/personal/<driver>/<id>/`; returns the result with `model_dir`."""
+    """Train and save `models/personal/<driver>/<id>/`; returns the result with `model_dir`
+    and `stages`, the wall seconds of each stage (what `ndst-app bench --personalize` shows)."""
     cfg = cfg or PersonalizeConfig()
+    start = mark = time.perf_counter()
+    stages: dict[str, float] = {}
+
+    def stage(name: str) -> None:
+        nonlocal mark
+        now = time.perf_counter()
+        stages[name] = now - mark
+        mark = now
+
     driver_dir = Path(models_dir) / "personal" / validate_driver_name(driver)
     given_dir = None
     if model_id is not None:
@@ -166,13 +177,16 @@ def personalize(
     if not coverage.ok():
         log("warning: the data cannot teach these situations: " + "; ".join(coverage.gaps))
 
+    stage("sessions_s")
     bdm_path = baseline_dir(models_dir)
     bdm, bdm_card = load_bdm(bdm_path)
     bdm_sha = file_sha256(bdm_path / "model.pt")
     from ndst_app.nn.preprocess import InputConfig
 
     input_cfg = InputConfig.from_dict(bdm_card["input_config"])
+    stage("baseline_s")
     arrays = load_drive_arrays([s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads)
+    stage("decode_s")
     left_out = {Path(k).name: v for k, v in arrays.left_out.items() if v}
     if left_out:
         log(f"rows left out (excluded ranges or no image): {left_out}")
@@ -189,11 +203,13 @@ def personalize(
     finally:
         torch.set_num_threads(previous_threads)
     del arrays.images  # 40 KB a frame; the features are all the PB needs from here on
+    stage("features_s")
     ahead_cfg = LookaheadConfig() if cfg.lookahead else None
     ahead = None
     if ahead_cfg is not None:
         ahead = lookahead_inputs(sessions, arrays.session_rows, arrays.stations_m, ahead_cfg)
         log(f"look-ahead input: {ahead_cfg.size} bins of {ahead_cfg.bin_m:g} m (an option)")
+    stage("lookahead_s")
 
     out_dir = new_id_dir(driver_dir) if given_dir is None else given_dir
     train_cfg = TrainConfig(
@@ -239,6 +255,8 @@ def personalize(
         lookahead=ahead,
         retrain_all_rows=cfg.retrain_all_rows,
     )
+    stage("train_pb_s")
+    result["stages"] = {**stages, **result.get("stages", {}), "total_s": mark - start}
     result["model_dir"] = str(out_dir) if result.get("model_path") else None
     result["coverage"] = coverage.to_dict()
     return result
