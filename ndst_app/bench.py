@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import contextlib
 import io
+import shutil
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
 
 from ndst_app.config import WorldConfig
 from ndst_app.types import Control
@@ -85,47 +88,76 @@ def bench_recording(track_name: str, seconds: float) -> dict[str, float]:
     }
 
 
-def bench_personalize(models_dir: str, epochs: int = 15) -> dict[str, float]:
-    """Wall time of `personalize` on one 5-minute session (6000 frames), 2 threads."""
-    from pathlib import Path
+# The recipe the app is about to make its default; the bench times what a user will wait for.
+BENCH_RECIPE: dict[str, Any] = {"lookahead": True, "retrain_all_rows": True}
+TAKE_S = 300.0  # a 5-minute take, 6000 samples at 20 Hz
 
+
+def record_take(sessions_dir: Path, driver: str = "bench", seconds: float = TAKE_S) -> Path:
+    """Record a scripted take (style B, random target speeds) like a user's; -> its folder."""
     from ndst_app.cli import main as cli
+    from ndst_app.data.session import list_sessions
+
+    argv = [
+        *("record", "--driver", driver, "--track", "circuit-train", "--autodrive", "style-b"),
+        *("--duration", f"{seconds:g}", "--target-profile", "random:1"),
+        *("--sessions-dir", str(sessions_dir)),
+    ]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        code = cli(argv)
+    sessions = list_sessions(sessions_dir, driver)
+    if code != 0 or not sessions:
+        raise RuntimeError("bench: recording the take failed")
+    return sessions[-1].path
+
+
+def personalize_figures(threads: int, result: dict[str, Any], wall_s: float) -> dict[str, float]:
+    """One personalize run as flat bench figures: wall seconds per stage, samples, epochs."""
+    p = f"personalize_{threads}thread"
+    first = result.get("retrain_all_rows") or {}
+    figures = {f"{p}_wall_s": wall_s}
+    figures |= {f"{p}_{k}": float(v) for k, v in result["stages"].items()}
+    figures |= {
+        f"{p}_samples": float(result["n_train"] + (0 if first else result["n_val"])),
+        f"{p}_epochs": float(first.get("epochs_done", 0) + result["epochs_done"]),
+        f"{p}_train_samples_per_s": float(result["samples_per_s"]),
+    }
+    return figures
+
+
+def bench_personalize(
+    models_dir: str | Path, take: str | Path | None = None, threads: Sequence[int] = (1, 2)
+) -> dict[str, float]:
+    """`personalize()` end to end on a 5-minute take with BENCH_RECIPE, per torch thread count.
+
+    take: a session folder (SESSIONS/DRIVER/ID); without one a take is recorded in a temporary
+    folder first (about 2 minutes, not timed). Models are written to a temporary copy of
+    MODELS/baseline, so nothing is added to MODELS. Keys: personalize_<n>thread_<stage>_s.
+    """
     from ndst_app.personalize import PersonalizeConfig, personalize
+    from ndst_app.policies import baseline_dir
 
     with tempfile.TemporaryDirectory() as tmp:
-        argv = [
-            "record",
-            "--driver",
-            "bench",
-            "--track",
-            "circuit-train",
-            "--autodrive",
-            "style-b",
-            "--duration",
-            "300",
-            "--target-profile",
-            "random:1",
-            "--sessions-dir",
-            tmp,
-        ]
-        with contextlib.redirect_stdout(io.StringIO()):
-            code = cli(argv)
-        if code != 0:
-            raise RuntimeError("bench: recording the 5-minute session failed")
-        t0 = time.perf_counter()
-        result = personalize(
-            "bench",
-            Path(tmp),
-            Path(models_dir),
-            PersonalizeConfig(epochs=epochs, patience_epochs=epochs, threads=2),
-            log=lambda m: None,
-        )
-        wall = time.perf_counter() - t0
-    return {
-        "personalize_6000_frames_s": wall,
-        "personalize_epochs": float(result["epochs_done"]),
-        "personalize_train_samples_per_s": float(result["samples_per_s"]),
-    }
+        work = Path(tmp)
+        path = Path(take) if take is not None else record_take(work / "sessions")
+        if not (path / "meta.json").is_file():
+            raise ValueError(f"bench: {path} is not a session folder (SESSIONS/DRIVER/ID)")
+        models = work / "models"
+        shutil.copytree(baseline_dir(Path(models_dir)), baseline_dir(models))
+        results: dict[str, float] = {}
+        for n in threads:
+            cfg = PersonalizeConfig(**BENCH_RECIPE, threads=n)
+            t0 = time.perf_counter()
+            result = personalize(
+                path.parent.name,
+                path.parent.parent,
+                models,
+                cfg,
+                session_ids=[path.name],
+                log=lambda m: None,
+            )
+            results |= personalize_figures(n, result, time.perf_counter() - t0)
+    return results
 
 
 def run_bench(track_name: str = "circuit-train", quick: bool = False) -> dict[str, float]:

@@ -337,7 +337,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.personalize:
         from ndst_app.bench import bench_personalize
 
-        results |= bench_personalize(str(args.models_dir))
+        results |= bench_personalize(args.models_dir, args.take)
     if args.json:
         print(json.dumps(results, indent=1))
     else:
@@ -552,7 +552,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--personalize",
         action="store_true",
-        help="also time personalize on a 5-minute session (needs MODELS/baseline; ~2 min)",
+        help="also time personalize end to end on a 5-minute take, 1 and 2 threads, the "
+        "look-ahead + retrain-all-rows recipe (needs MODELS/baseline; 2-6 min)",
+    )
+    p.add_argument(
+        "--take",
+        type=Path,
+        metavar="SESSION",
+        help="with --personalize: this session folder (SESSIONS/DRIVER/ID) instead of recording "
+        "a 5-minute take in a temporary folder first (~2 min more)",
     )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     _dirs(p)

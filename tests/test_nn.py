@@ -271,6 +271,28 @@ def test_retrain_all_rows_trains_again_on_every_row_for_the_chosen_epochs(tmp_pa
     assert not torch.equal(first_pb.head.weight, second_pb.head.weight)
 
 
+def test_train_pb_reports_seconds_per_stage_and_the_bench_flattens_them(tmp_path):
+    from ndst_app.bench import personalize_figures
+
+    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
+    data = _pb_dataset(bdm, n=256)
+    cfg = TrainConfig(epochs=2, patience_epochs=2, num_threads=1, resumable=False)
+    result = train_pb(*data[:6], cfg, tmp_path / "pb", SCALE, "0" * 64, retrain_all_rows=True)
+    run = ("train_s", "validation_s", "checkpoint_s")
+    expected = {*run, *(f"retrain_{k}" for k in run), "head_refit_s"}
+    assert set(result["stages"]) == expected
+    assert all(v >= 0 for v in result["stages"].values())
+    # The best epoch is written once, at the end of each run, and is what load_pb reads.
+    assert load_pb(tmp_path / "pb")[1]["metrics"]["best_epoch"] == result["best_epoch"]
+
+    result["stages"] |= {"decode_s": 1.0, "total_s": 2.0}
+    figures = personalize_figures(2, result, 3.0)
+    assert figures["personalize_2thread_wall_s"] == 3.0
+    assert figures["personalize_2thread_samples"] == 256
+    assert figures["personalize_2thread_epochs"] == 2 + result["best_epoch"]
+    assert {f"personalize_2thread_{k}" for k in expected | {"decode_s", "total_s"}} <= set(figures)
+
+
 def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
     data = _pb_dataset(bdm)

@@ -73,6 +73,9 @@ def test_personalize_trains_a_pb_on_the_frozen_bdm(world_dirs, capsys):
     # 12 s of driving cannot cover every situation: the gaps are named.
     assert any("warning" in m for m in messages)
     assert len(result["history"]) == 2
+    stages = {"sessions_s", "baseline_s", "decode_s", "features_s", "lookahead_s", "train_pb_s"}
+    stages |= {"train_s", "validation_s", "checkpoint_s", "head_refit_s", "total_s"}
+    assert set(result["stages"]) == stages
 
 
 def test_personalize_never_overwrites_a_model(world_dirs):
