@@ -35,6 +35,11 @@ def bench_nn(
 
     Uses random pixels: the cost of these networks does not depend on the image content.
     Takes about half a minute on 2 cores.
+
+    The training figures are one epoch of the training loop alone (no decoding, feature
+    caching, validation, checkpoints, head refit or second run, one process on an otherwise
+    idle core): the loop's own speed, not a personalize run's wall time, which
+    `ndst_app.bench.bench_personalize` measures end to end.
     """
     input_cfg = InputConfig()
     scale = ActionScale()
