@@ -76,6 +76,8 @@ def test_personalize_trains_a_pb_on_the_frozen_bdm(world_dirs, capsys):
     assert len(result["history"]) == 2
     stages = {"sessions_s", "baseline_s", "decode_s", "features_s", "lookahead_s", "train_pb_s"}
     stages |= {"train_s", "validation_s", "checkpoint_s", "head_refit_s", "total_s"}
+    # The default recipe trains again on all rows: that run has its own stages.
+    stages |= {"retrain_train_s", "retrain_validation_s", "retrain_checkpoint_s"}
     assert set(result["stages"]) == stages
 
 
