@@ -7,6 +7,9 @@ cached outputs and road features (computed once per run) reach the PB's training
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -19,9 +22,9 @@ from ndst_app.analysis.coverage import coverage_of_sessions
 from ndst_app.analysis.metrics import load_session_track
 from ndst_app.analysis.training_rows import IntentConfig, training_rows
 from ndst_app.data.names import validate_driver_name, validate_session_id
-from ndst_app.data.session import Session, SessionError, list_sessions, new_id_dir
+from ndst_app.data.session import Session, SessionError, fsync_dir, list_sessions, new_id_dir
 from ndst_app.drivers.envelope import DriverEnvelope
-from ndst_app.nn.checkpoint import file_sha256, load_bdm
+from ndst_app.nn.checkpoint import CARD_NAME, WEIGHTS_NAME, file_sha256, load_bdm
 from ndst_app.nn.dataset import DriveArrays, load_drive_arrays, usable_rows
 from ndst_app.nn.preprocess import ActionScale
 from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
@@ -317,26 +320,52 @@ def personalize(
         },
         "code_version": code_version(),
     }
-    result = train_pb(
-        features,
-        bdm_actions,
-        arrays.speeds_mps,
-        arrays.target_speeds_mps,
-        arrays.actions,
-        arrays.groups,
-        train_cfg,
-        out_dir,
-        _pb_scale(ActionScale.from_dict(bdm_card["action_scale"]), cfg.longitudinal_scale),
-        bdm_sha,
-        progress=progress,
-        stop=stop,
-        card_extra=card_extra,
-        head_refit=cfg.head_refit,
-        lookahead=ahead,
-        retrain_all_rows=cfg.retrain_all_rows,
-    )
+    # Write, then publish: the PB is trained in a hidden folder and its files move into the
+    # model's folder only once the whole recipe is done. An interrupted, stopped or failed run
+    # publishes nothing, so the driver's newest model stays the previous complete one.
+    work = out_dir / ".training"
+    try:
+        result = train_pb(
+            features,
+            bdm_actions,
+            arrays.speeds_mps,
+            arrays.target_speeds_mps,
+            arrays.actions,
+            arrays.groups,
+            train_cfg,
+            work,
+            _pb_scale(ActionScale.from_dict(bdm_card["action_scale"]), cfg.longitudinal_scale),
+            bdm_sha,
+            progress=progress,
+            stop=stop,
+            card_extra=card_extra,
+            head_refit=cfg.head_refit,
+            lookahead=ahead,
+            retrain_all_rows=cfg.retrain_all_rows,
+        )
+        publish_model(work, out_dir, result)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        if given_dir is None:
+            with contextlib.suppress(OSError):
+                out_dir.rmdir()  # the id this run claimed, still empty
+        raise
     stage("train_pb_s")
     result["stages"] = {**stages, **result.get("stages", {}), "total_s": mark - start}
     result["model_dir"] = str(out_dir) if result.get("model_path") else None
     result["coverage"] = coverage.to_dict()
     return result
+
+
+def publish_model(work: Path, out_dir: Path, result: dict[str, Any]) -> None:
+    """Move a finished PB from `work` into `out_dir`, the card last (a folder with a card is
+    a model); a stopped run publishes nothing. `result["model_path"]` follows the files."""
+    if result.get("stopped") or not result.get("model_path"):
+        shutil.rmtree(work, ignore_errors=True)
+        result["model_path"] = None
+        return
+    for name in (WEIGHTS_NAME, CARD_NAME):
+        os.replace(work / name, out_dir / name)
+    fsync_dir(out_dir)
+    shutil.rmtree(work, ignore_errors=True)
+    result["model_path"] = str(out_dir / WEIGHTS_NAME)

@@ -321,3 +321,34 @@ def test_the_default_recipe_and_the_papers_method_from_the_cli(world_dirs, capsy
     assert load_pb(one)[1]["envelope"] is not None
     assert main(["personalize", *common, "--pedal-window", "-1", *dirs]) == 2
     assert "pedal_window_s" in capsys.readouterr().err
+
+
+def test_an_interrupted_run_leaves_no_model_and_the_previous_one_stays_the_newest(world_dirs):
+    from ndst_app.policies import parse_policy, personal_dir
+
+    models, sessions = world_dirs
+    before = personal_dir(models, parse_policy("personal:alice"))
+    driver_dir = models / "personal" / "alice"
+    folders = set(driver_dir.iterdir())
+
+    def interrupt(p):
+        # Ctrl-C in the second epoch of the first run (the retrain and refit never start).
+        if p.stage != "features" and p.epoch >= 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        personalize(
+            "alice",
+            sessions,
+            models,
+            PersonalizeConfig(epochs=4, patience_epochs=4),
+            progress=interrupt,
+            log=lambda m: None,
+        )
+    assert set(driver_dir.iterdir()) == folders  # nothing left behind, not even the id
+    assert personal_dir(models, parse_policy("personal:alice")) == before
+    # A complete run publishes model and card together, and leaves no work folder.
+    r = personalize("alice", sessions, models, PersonalizeConfig(epochs=1), log=lambda m: None)
+    out = Path(r["model_dir"])
+    assert sorted(p.name for p in out.iterdir()) == ["card.json", "model.pt"]
+    assert personal_dir(models, parse_policy("personal:alice")) == out

@@ -15,7 +15,7 @@ import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
-from ndst_app.data.session import _fsync_dir
+from ndst_app.data.session import fsync_dir
 
 __all__ = [
     "OutputError",
@@ -89,7 +89,7 @@ def _publish(tmp: Path, out: Path, flag: str) -> None:
         os.replace(tmp, out)
     except OSError as e:
         raise _cannot("publish", out, e, flag) from None
-    _fsync_dir(out.absolute().parent)
+    fsync_dir(out.absolute().parent)
 
 
 @contextlib.contextmanager

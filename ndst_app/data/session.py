@@ -382,7 +382,7 @@ def new_id_dir(parent: Path) -> Path:
             continue
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     # Makes a new or renamed entry survive power loss; some filesystems refuse, which is fine.
     try:
         fd = os.open(path, os.O_RDONLY)
@@ -409,7 +409,7 @@ def _atomic_write_json(path: Path, obj: Mapping[str, Any]) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def _read_meta(meta_path: Path) -> SessionMeta:
@@ -558,7 +558,7 @@ class SessionWriter:
             self._sync()
             # meta.json last: a folder with meta.json always has a telemetry header too.
             self._write_meta(complete=False)
-            _fsync_dir(driver_dir)
+            fsync_dir(driver_dir)
         except BaseException:
             self._closed = True
             if hasattr(self, "_csv"):
