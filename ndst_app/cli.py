@@ -182,11 +182,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
 def cmd_metrics(args: argparse.Namespace) -> int:
     from ndst_app.analysis.metrics import session_metrics
-    from ndst_app.data.session import SessionError, resolve_session
+    from ndst_app.data.session import Session, SessionError, resolve_session
 
     path = resolve_session(args.sessions_dir, args.session)
+    session = Session.open(path)
+    if session.impossible_values:
+        # Metrics of impossible numbers would be numbers too (a duration of -29.95 s).
+        raise UserError(session.impossible_values[0])
     try:
-        metrics = session_metrics(path)
+        metrics = session_metrics(session)
     except SessionError:
         raise
     except (ValueError, ArithmeticError) as e:

@@ -142,7 +142,9 @@ def training_sessions(
         if session_ids and m.session_id not in session_ids:
             continue
         why = (
-            "incomplete"
+            f"damaged ({s.damage[0]})"
+            if s.damage
+            else "incomplete"
             if not m.complete
             else "telemetry only (no camera frames)"
             if m.telemetry_only

@@ -548,3 +548,49 @@ def test_a_failed_compare_leaves_no_report_folder(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="figure failed"):
         compare.compare_drives([tmp_path / "x"], tmp_path / "cmp")
     assert list(tmp_path.iterdir()) == []
+
+
+def _damaged_copy(tmp_path, column, row, value):
+    """A complete recorded session with one telemetry cell replaced."""
+    from ndst_app.cli import main as cli_main
+
+    sessions = tmp_path / "s"
+    args = ["record", "--driver", "dmg", "--track", "circuit-train", "--autodrive", "style-b"]
+    assert cli_main([*args, "--duration", "2", "--sessions-dir", str(sessions)]) == 0
+    (path,) = (sessions / "dmg").iterdir()
+    csv_path = path / "telemetry.csv"
+    lines = csv_path.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[1 + row].split(",")
+    cells[header.index(column)] = value
+    lines[1 + row] = ",".join(cells)
+    csv_path.write_text("\n".join(lines) + "\n")
+    return sessions, path
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "what"),
+    [
+        ("speed_mps", "nan", "speed_mps has impossible values"),
+        ("x_m", "1e308", "x_m has impossible values"),
+        ("steering", "50", "steering has impossible values"),
+        ("brake", "-3", "brake has impossible values"),
+        ("t_s", "-30", "t_s does not increase"),
+    ],
+)
+def test_impossible_values_make_a_session_damaged_untrainable_and_unscored(
+    tmp_path, capsys, column, value, what
+):
+    from ndst_app.cli import main as cli_main
+    from ndst_app.data.session import Session
+    from ndst_app.personalize import training_sessions
+
+    sessions, path = _damaged_copy(tmp_path, column, 10, value)
+    s = Session.open(path)
+    assert not s.meta.complete and any(what in d for d in s.damage)
+    chosen, skipped = training_sessions(sessions, "dmg")
+    assert not chosen and "damaged" in skipped[0] and what in skipped[0]
+    capsys.readouterr()
+    assert cli_main(["metrics", str(path)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and what in err[0] and "telemetry.csv" in err[0]

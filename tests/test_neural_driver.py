@@ -154,3 +154,12 @@ def test_a_lookahead_pb_gets_the_road_ahead_of_the_car():
     plain = FakePolicy([0.0, 0.3, 0.0], [0.0, 0.3, 0.0])
     NeuralDriver(plain, lookahead=cfg, track=track).act(obs)
     assert plain.seen_lookahead == [None]
+
+
+def test_a_network_that_outputs_nan_stops_the_drive_with_a_clear_error():
+    from ndst_app.drivers.neural import PolicyError
+
+    for bdm, pb in (([np.nan, 0.1, 0.0], None), ([0.0, 0.1, 0.0], [0.0, np.nan, 0.0])):
+        d = NeuralDriver(FakePolicy(bdm, pb))
+        with pytest.raises(PolicyError, match="not a number"):
+            d.act(OBS)

@@ -47,6 +47,10 @@ def make_row(i: int, rng: np.random.Generator, policy: bool = False) -> dict[str
     row["t_s"] = i / HZ
     row["x_m"] = 1000.0 + 3.0 * i + 0.123456
     row["station_m"] = 12000.0 + 1.5 * i
+    # Values a recorder can write: commands within their travel, speeds not negative.
+    row["steering"] = float(rng.uniform(-1.0, 1.0))
+    row["throttle"], row["brake"] = (float(x) for x in rng.uniform(0.0, 1.0, 2))
+    row["speed_mps"], row["target_speed_mps"] = abs(row["speed_mps"]), abs(row["target_speed_mps"])
     if policy:
         row.update({c: float(rng.uniform(0.0, 1.0)) for c in POLICY_COLUMNS})
         row["guard"] = float(i % 2)
@@ -512,6 +516,9 @@ def test_100k_rows_load_quickly(tmp_path: Path) -> None:
     n = 100_000
     rng = np.random.default_rng(6)
     vals = rng.normal(size=(n, len(ROW_COLUMNS)))
+    for name in ("steering", "throttle", "brake", "speed_mps", "target_speed_mps"):
+        k = ROW_COLUMNS.index(name)
+        vals[:, k] = rng.uniform(0.0, 1.0, n)  # values a recorder can write
     lines = [",".join(TELEMETRY_COLUMNS)]
     for i in range(n):
         cells = [f"{v:.6g}" for v in vals[i]]

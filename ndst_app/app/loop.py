@@ -245,7 +245,12 @@ class SimLoop:
         extra = None
         if autopiloting and not self.takeover:
             self.autopilot.driver.track = self.track  # a look-ahead PB reads the road ahead
-            u = self.autopilot.driver.act(self._seen(0))
+            try:
+                u = self.autopilot.driver.act(self._seen(0))
+            except ValueError as e:  # PolicyError: a damaged model cannot drive on
+                self.panels.notify(None, "Autopilot stopped", str(e))
+                self._end_autopilot()
+                return
             extra = self.autopilot.driver.last
             writing = True
         else:

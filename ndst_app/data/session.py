@@ -878,6 +878,49 @@ def _bad_frames_message(path: Path, bad: np.ndarray, images: np.ndarray) -> str:
     )
 
 
+# What a recorder can write: commands within their travel, finite measurements of a car on a
+# road of at most some km, and a clock that only moves forward.
+_COMMAND_RANGES = {"steering": (-1.0, 1.0), "throttle": (0.0, 1.0), "brake": (0.0, 1.0)}
+_MAX_ABS_VALUE = 1e7  # m, m/s, rad: anything larger is not a measurement
+_MAX_SPEED_MPS = 150.0
+_ALWAYS_KNOWN = frozenset({"t_s", "steering", "throttle", "brake", "speed_mps", "target_speed_mps"})
+
+
+def _value_damage(csv_path: Path, data: dict[str, np.ndarray]) -> list[str]:
+    """One line per kind of impossible value in the telemetry columns (policy columns may be
+    NaN by design: a PB switched off has no output)."""
+    out: list[str] = []
+    for name in TELEMETRY_COLUMNS:
+        if name in _TEXT_COLUMNS or name == "frame" or name not in data:
+            continue
+        v = data[name]
+        # NaN is "not known" where an import could not derive a value (a station without a
+        # track); the clock, the speeds and the commands are always known.
+        unknown_ok = name not in _ALWAYS_KNOWN
+        bad = np.flatnonzero(
+            (np.isnan(v) & (not unknown_ok)) | np.isinf(v) | (np.abs(v) > _MAX_ABS_VALUE)
+        )
+        lo, hi = _COMMAND_RANGES.get(name, (None, None))
+        if lo is not None:
+            bad = np.union1d(bad, np.flatnonzero((v < lo - 1e-6) | (v > hi + 1e-6)))
+        elif name == "speed_mps" or name == "target_speed_mps":
+            bad = np.union1d(bad, np.flatnonzero((v < 0) | (v > _MAX_SPEED_MPS)))
+        if bad.size:
+            out.append(
+                f"{csv_path}: column {name} has impossible values ({_describe_rows(bad)}, "
+                f"first {v[bad[0]]!r})"
+            )
+    t = data.get("t_s")
+    if t is not None and len(t) > 1:
+        back = np.flatnonzero(~(np.diff(t) > 0)) + 1
+        if back.size:
+            out.append(
+                f"{csv_path}: column t_s does not increase ({_describe_rows(back)}, "
+                f"first {t[back[0] - 1]!r} then {t[back[0]]!r})"
+            )
+    return out
+
+
 def _describe_rows(rows: np.ndarray) -> str:
     """'rows 100-199' / 'rows 3, 7-9 and 2 more ranges': short even for 100k rows."""
     breaks = np.flatnonzero(np.diff(rows) != 1) + 1
@@ -912,6 +955,10 @@ class Session:
         self.warnings = warnings
         # Rows whose image cell names a frame that cannot be read safely (see frame_file).
         self.bad_frames: np.ndarray = np.zeros(0, dtype=np.int64)
+        # What is wrong with the rows (bad frames, impossible values), one line each; such a
+        # session is never complete and never trains a model.
+        self.damage: tuple[str, ...] = ()
+        self.impossible_values: tuple[str, ...] = ()  # the damage in the numbers alone
 
     @classmethod
     def open(cls, path: Path | str) -> Session:
@@ -996,11 +1043,15 @@ class Session:
         # Damage in the middle is not crash debris: keep the rows, but say so and never
         # call the session complete (training takes complete sessions only).
         bad = _unusable_frames(data["image"], listing)
-        if bad.size:
-            notes.append(_bad_frames_message(path, bad, data["image"]))
+        values = _value_damage(csv_path, data)
+        damage = ([_bad_frames_message(path, bad, data["image"])] if bad.size else []) + values
+        if damage:
+            notes.extend(damage)
             dropped = True
         session = cls._finish(path, meta, columns, data, notes, dropped)
         session.bad_frames = bad
+        session.damage = tuple(damage)
+        session.impossible_values = tuple(values)
         return session
 
     @classmethod

@@ -46,6 +46,10 @@ from ndst_app.sim.track import Track
 from ndst_app.types import Control, Observation
 
 
+class PolicyError(ValueError):
+    """The networks cannot drive (their output is not finite); the drive must end."""
+
+
 @dataclass(frozen=True)
 class PostProcess:
     """The authors' run loop (ndst-facts.md), thresholds in this simulator's brake units.
@@ -229,6 +233,10 @@ class NeuralDriver:
             ahead = curvature_lookahead(self.track, obs.station_m, self.lookahead)[0]
         image = as_stored(obs.image)
         bdm, pb = self.policy.predict_frame(image, obs.speed_mps, obs.target_speed_mps, ahead)
+        if not np.all(np.isfinite(bdm)) or (pb is not None and not np.all(np.isfinite(pb))):
+            # NaN weights (a damaged model file) would otherwise drive as "no command".
+            which = "BDM" if not np.all(np.isfinite(bdm)) else "PB"
+            raise PolicyError(f"the {which}'s output is not a number: its model is damaged")
         step = self.guard.pb_switch_per_s * self.dt_s
         goal = 1.0 if self.pb_enabled else 0.0
         self.pb_weight += min(step, max(-step, goal - self.pb_weight))
