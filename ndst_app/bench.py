@@ -5,8 +5,6 @@ Figures, not pass/fail: speed targets are checked by reading these, never by tim
 
 from __future__ import annotations
 
-import contextlib
-import io
 import shutil
 import tempfile
 import time
@@ -95,20 +93,17 @@ TAKE_S = 300.0  # a 5-minute take, 6000 samples at 20 Hz
 
 def record_take(sessions_dir: Path, driver: str = "bench", seconds: float = TAKE_S) -> Path:
     """Record a scripted take (style B, random target speeds) like a user's; -> its folder."""
-    from ndst_app.cli import main as cli
-    from ndst_app.data.session import list_sessions
+    from ndst_app.workflows.drive import DriveConfig, drive
 
-    argv = [
-        *("record", "--driver", driver, "--track", "circuit-train", "--autodrive", "style-b"),
-        *("--duration", f"{seconds:g}", "--target-profile", "random:1"),
-        *("--sessions-dir", str(sessions_dir)),
-    ]
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        code = cli(argv)
-    sessions = list_sessions(sessions_dir, driver)
-    if code != 0 or not sessions:
-        raise RuntimeError("bench: recording the take failed")
-    return sessions[-1].path
+    cfg = DriveConfig(
+        track="circuit-train",
+        policy="scripted:style-b",
+        out_dir=Path(sessions_dir),
+        label=driver,
+        duration_s=seconds,
+        target_profile="random:1",
+    )
+    return drive(cfg).path
 
 
 def personalize_figures(threads: int, result: dict[str, Any], wall_s: float) -> dict[str, float]:

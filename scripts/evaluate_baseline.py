@@ -14,23 +14,22 @@ Usage: python scripts/evaluate_baseline.py [--models-dir models] [--out runs/eva
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
 from ndst_app.analysis.metrics import relative_difference
-from ndst_app.cli import main as cli
+from ndst_app.workflows.drive import DriveConfig
+from ndst_app.workflows.drive import drive as run_drive
 
 
-def lap(track: str, policy: str, *extra: str) -> list[str]:
-    return ["--track", track, "--policy", policy, "--laps", "1", *extra]
+def lap(track: str, policy: str, **extra) -> dict:
+    return {"track": track, "policy": policy, "laps": 1, **extra}
 
 
-def noisy(seed: int) -> list[str]:
-    return lap("circuit-test", "baseline", "--noise", "0.05", "--seed", str(seed))
+def noisy(seed: int) -> dict:
+    return lap("circuit-test", "baseline", noise_sigma=0.05, seed=seed)
 
 
 DRIVES = {
@@ -56,28 +55,13 @@ KEYS = (
 )
 
 
-def drive(name: str, argv: list[str], out: Path, models: Path) -> dict:
-    """One recorded drive (`ndst-app drive`); returns its metrics and session folder."""
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        code = cli(
-            [
-                "drive",
-                *argv,
-                "--target-speed",
-                "20",
-                "--out",
-                str(out / name),
-                "--models-dir",
-                str(models),
-            ]
-        )
-    if code != 0:
-        raise SystemExit(f"{name}: drive failed ({code})")
-    folder = Path(buf.getvalue().strip().splitlines()[-1])
-    metrics = json.loads((folder / "metrics.json").read_text())
+def drive(name: str, spec: dict, out: Path, models: Path) -> dict:
+    """One recorded drive (workflows.drive, as `ndst-app drive`); its metrics and session."""
+    cfg = DriveConfig(target_speed_mps=20.0, out_dir=out / name, models_dir=models, **spec)
+    result = run_drive(cfg)
+    metrics = result.metrics
     print(f"{name}: " + ", ".join(f"{k}={metrics.get(k)}" for k in KEYS[:7]), flush=True)
-    return {k: metrics.get(k) for k in KEYS} | {"session": str(folder)}
+    return {k: metrics.get(k) for k in KEYS} | {"session": str(result.path)}
 
 
 def _cell(v) -> str:
