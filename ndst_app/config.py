@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 @dataclass(frozen=True)
 class VehicleConfig:
-    """A mid-size sedan (the paper's Ford Fusion, mass and steering from ndst-facts.md)."""
+    """A mid-size sedan (the paper's Ford Fusion, mass and steering from the NDST paper)."""
 
     mass_kg: float = 1600.0  # with driver; the paper's model is about 1410 kg dry
     yaw_inertia_kgm2: float = 2600.0  # about m * a * b for a sedan

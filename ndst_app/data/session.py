@@ -3,7 +3,7 @@ training, analysis and the GUI.
 
 A session is a folder `<sessions_dir>/<driver>/<session_id>/` holding `meta.json`,
 `telemetry.csv` (one row per control step) and `frames/NNNNNN.jpg`. The format is a
-user-facing contract ("Contracts that other people rely on" in DESIGN.md); this module is
+user-facing contract (docs/formats.md describes it); this module is
 its only writer.
 
 Crash safety: a session killed while recording loses at most about the last second of rows

@@ -48,7 +48,7 @@ from ndst_app.types import Control, Observation
 
 @dataclass(frozen=True)
 class PostProcess:
-    """The authors' run loop (ndst-facts.md), thresholds in this simulator's brake units.
+    """The authors' run loop (as in the NDST paper), thresholds in this simulator's brake units.
 
     The authors zeroed brake below 0.2 with a brake whose full travel gave about 5 m/s^2.
     Here brake 0.2 already gives about 1.9 m/s^2, so that threshold would erase every gentle

@@ -39,8 +39,8 @@ class InputConfig:
     The crop starts just above the horizon (row ~70 of the 320x160 render) and keeps the road
     down to the bonnet, like the authors' band just below the horizon. It is resized to the
     classic PilotNet 200x66 rather than the authors' 160x160: a BDM prototype with this input
-    drove a full unseen lap well (DESIGN.md), and 200x66 costs about half as much per frame as
-    160x160 in both the live loop and training.
+    drove a full unseen lap well (docs/design.md, "Camera and network input"), and 200x66 costs
+    about half as much per frame as 160x160 in both the live loop and training.
     """
 
     source_width_px: int = 320  # width of the rendered camera image (CameraConfig.width_px)

@@ -1,9 +1,9 @@
 """Which metrics the tables show, the paper's figures beside them, and the paper's claims.
 
-The paper's numbers (ndst-facts.md): on a straight road, 0 -> 30 m/s took PB1 (style A)
-2250 m and PB2 (style B) 500 m; after a curve exit on the test track at a 20 m/s target PB1
-needed 150 m and PB2 80 m; both slowed to about 15 m/s through the curves; PB2's G-G diagram
-spans almost three times PB1's acceleration.
+The paper's numbers (NDST, Kim, Khalil, Nam, Kwon): on a straight road, 0 -> 30 m/s took
+PB1 (style A) 2250 m and PB2 (style B) 500 m; after a curve exit on the test track at a
+20 m/s target PB1 needed 150 m and PB2 80 m; both slowed to about 15 m/s through the curves;
+PB2's G-G diagram spans almost three times PB1's acceleration.
 """
 
 from __future__ import annotations
