@@ -573,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         metavar="K",
         help="option: weigh the throttle and brake targets K times more in the PB's loss "
-        "(1 = the authors' scaling; see the README for its measured effect)",
+        "(1 = the authors' scaling; docs/results.md has its measured effect)",
     )
     p.add_argument(
         "--no-head-refit",

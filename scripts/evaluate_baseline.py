@@ -122,9 +122,11 @@ def card_markdown(card: dict) -> str:
         for name, m in loop.items():
             cells = [_cell(m.get(k)) for k in KEYS]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    style = card.get("metrics", {}).get("style_transfer")
-    if style:
-        lines += style_markdown(style)
+    lines += [
+        "",
+        "Personalized Blocks trained on this BDM (the style experiment) are measured in "
+        "[docs/results.md](../../docs/results.md).",
+    ]
     notes = card.get("metrics", {}).get("notes", [])
     if notes:
         lines += ["", "## Known shortcomings", ""] + [f"- {n}" for n in notes]
@@ -141,8 +143,11 @@ STYLE_HEADLINES = (
 
 
 def style_markdown(runs: dict) -> list[str]:
-    """The card's style-transfer section (scripts/style_card.py writes the numbers)."""
-    lines = ["", "## Style transfer on this BDM (from `scripts/evaluate_styles.py`)", ""]
+    """The style-transfer tables of docs/results.md (scripts/style_card.py writes them)."""
+    lines = [
+        "Measured by `scripts/evaluate_styles.py`, written here by `scripts/style_card.py`.",
+        "",
+    ]
     lines += [
         "PBs trained on 42,000 samples each of scripted style-a and style-b (7 x 300 s on the "
         "training tracks, `scripts/record_styles.py`), driven on straight-10km from standstill "

@@ -1,12 +1,13 @@
-"""Put the style-transfer results of scripts/evaluate_styles.py into the baseline's model card.
+"""Put the style-transfer results of scripts/evaluate_styles.py into docs/results.md.
 
-Each results.json is one run (a PB per style on this BDM, both driven on ndst-test and
-straight-10km); the card keeps the two headline metrics per drive with the relative error
-against the source driver, under `metrics.style_transfer.<label>`. Labels already in the card
-and not given here are kept (their runs/ folders need not exist any more); `--replace` drops them.
+Each results.json is one run (a PB per style on the shipped BDM, both driven on ndst-test and
+straight-10km); `docs/style_transfer.json` keeps the two headline metrics per drive with the
+relative error against the source driver, under `<label>`, and the tables between the markers
+of docs/results.md are rewritten from it. Labels already stored and not given here are kept
+(their runs/ folders need not exist any more); `--replace` drops them.
 
 Usage: python scripts/style_card.py LABEL=runs/style-eval/results.json [...] [--replace]
-       [--models-dir models]
+       [--docs-dir docs]
 """
 
 from __future__ import annotations
@@ -52,23 +53,36 @@ def summarize(table: dict) -> dict:
     return out
 
 
+BEGIN = "<!-- style tables: written by scripts/style_card.py, do not edit by hand -->"
+END = "<!-- end of the style tables -->"
+
+
+def write_tables(results_md: Path, runs: dict) -> None:
+    """Replace what lies between the markers of results.md with the tables of `runs`."""
+    text = results_md.read_text()
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{results_md}: the style-table markers are missing")
+    head, rest = text.split(BEGIN, 1)
+    tail = rest.split(END, 1)[1]
+    body = "\n".join(ev.style_markdown(runs)).strip("\n")
+    results_md.write_text(f"{head}{BEGIN}\n\n{body}\n\n{END}{tail}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("runs", nargs="+", metavar="LABEL=RESULTS")
-    ap.add_argument("--models-dir", type=Path, default=Path("models"))
+    ap.add_argument("--docs-dir", type=Path, default=Path("docs"))
     ap.add_argument("--replace", action="store_true", help="drop the labels not given here")
     args = ap.parse_args()
     runs = {}
     for item in args.runs:
         label, _, path = item.rpartition("=")
         runs[label] = summarize(json.loads(Path(path).read_text())["table"])
-    card_path = args.models_dir / "baseline" / "card.json"
-    card = json.loads(card_path.read_text())
-    metrics = card.setdefault("metrics", {})
-    kept = {} if args.replace else metrics.get("style_transfer", {})
-    metrics["style_transfer"] = {**kept, **runs}
-    card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
-    (args.models_dir / "baseline" / "MODEL_CARD.md").write_text(ev.card_markdown(card))
+    store = args.docs_dir / "style_transfer.json"
+    kept = {} if args.replace or not store.exists() else json.loads(store.read_text())
+    merged = {**kept, **runs}
+    store.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    write_tables(args.docs_dir / "results.md", merged)
 
 
 if __name__ == "__main__":

@@ -141,7 +141,7 @@ def test_a_brisk_driver_covers_all_but_the_top_band_in_five_minutes(circuit):
     # band (28-60 m/s) cannot fill in five minutes there: a brisk driver is above 28 m/s on
     # one straight a lap for a few seconds (the programme's note says so, and names
     # ndst-train). Below it every cell is there; a seed can leave one a few seconds short
-    # of the 10 s (the README has the table).
+    # of the 10 s (docs/results.md has the table).
     cfg = WorldConfig(render=False)
     clean = 0
     for seed in range(3):

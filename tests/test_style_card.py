@@ -1,4 +1,4 @@
-"""scripts/style_card.py: the model card's style-transfer tables (signs, row order, merging)."""
+"""scripts/style_card.py: the style-transfer tables of docs/results.md (signs, order, merging)."""
 
 from __future__ import annotations
 
@@ -40,10 +40,9 @@ def _results(pb_a_straight: float) -> dict:
 
 
 def test_the_card_tables_are_signed_ordered_and_merged(tmp_path, monkeypatch):
-    models = tmp_path / "models"
-    shutil.copytree(
-        ROOT / "models" / "baseline", models / "baseline", ignore=lambda *_: ["model.pt"]
-    )
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    shutil.copy(ROOT / "docs" / "results.md", docs / "results.md")
     old = tmp_path / "old.json"
     old.write_text(json.dumps(_results(1800.0)))
     new = tmp_path / "new.json"
@@ -51,17 +50,21 @@ def test_the_card_tables_are_signed_ordered_and_merged(tmp_path, monkeypatch):
     card_script = _script("style_card")
 
     def run(*args: str) -> None:
-        monkeypatch.setattr(sys, "argv", ["style_card.py", *args, "--models-dir", str(models)])
+        monkeypatch.setattr(sys, "argv", ["style_card.py", *args, "--docs-dir", str(docs)])
         card_script.main()
 
     run("Before: old=" + str(old), "--replace")
     default_label = card_script.ev.DEFAULT_LABEL
     run(f"{default_label}={new}")
-    card = json.loads((models / "baseline" / "card.json").read_text())
-    assert list(card["metrics"]["style_transfer"]) == ["Before: old", default_label]
-    md = (models / "baseline" / "MODEL_CARD.md").read_text()
-    section = md.split("## Style transfer")[1]
-    # The default comes first although the card holds the older run first.
+    store = json.loads((docs / "style_transfer.json").read_text())
+    assert list(store) == ["Before: old", default_label]
+    md = (docs / "results.md").read_text()
+    # Only the text between the markers is rewritten.
+    before, rest = md.split(card_script.BEGIN)
+    section, after = rest.split(card_script.END)
+    original = (ROOT / "docs" / "results.md").read_text()
+    assert original.startswith(before) and original.endswith(after)
+    # The default comes first although the store holds the older run first.
     assert section.index("**Default") < section.index("**Before: old")
     default = section.split("**Default")[1].split("**Before")[0]
     lines = [line for line in default.splitlines() if line.startswith("| ") and "---" not in line]
@@ -81,7 +84,7 @@ def test_the_card_tables_are_signed_ordered_and_merged(tmp_path, monkeypatch):
     assert "| BDM | null | 70 | 0 |" in default
     assert "1800 (-10%)" in section.split("**Before: old")[1]
     # The stored cells keep the unsigned error used elsewhere.
-    cell = card["metrics"]["style_transfer"]["Before: old"][
+    cell = store["Before: old"][
         "straight/BDM+PB-A/dist_to_target_from_standstill_m"
     ]
     assert cell["value"] == 1800.0 and cell["rel_error"] == 0.1
