@@ -84,7 +84,5 @@ def test_the_card_tables_are_signed_ordered_and_merged(tmp_path, monkeypatch):
     assert "| BDM | null | 70 | 0 |" in default
     assert "1800 (-10%)" in section.split("**Before: old")[1]
     # The stored cells keep the unsigned error used elsewhere.
-    cell = store["Before: old"][
-        "straight/BDM+PB-A/dist_to_target_from_standstill_m"
-    ]
+    cell = store["Before: old"]["straight/BDM+PB-A/dist_to_target_from_standstill_m"]
     assert cell["value"] == 1800.0 and cell["rel_error"] == 0.1
