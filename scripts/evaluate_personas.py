@@ -96,7 +96,13 @@ class OwnStop:
 
 
 def record_take(spec: str, take: str, seed: int, sessions: Path, duration_s: float) -> str:
-    """The driver's take on circuit-train; returns the session folder."""
+    """The driver's take on circuit-train; returns the session folder. A complete take of
+    this driver already in `sessions` is used again (a rerun after a crash records nothing)."""
+    from ndst_app.data.session import list_sessions
+
+    done = [t for t in list_sessions(sessions, driver_name(spec, take, seed)) if t.meta.complete]
+    if done:
+        return str(done[-1].path)
     from ndst_app.policies import make_driver, parse_policy
     from ndst_app.recording import StopRule, record_headless
     from ndst_app.sim.targets import parse_target_profile

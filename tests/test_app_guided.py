@@ -86,11 +86,12 @@ def test_guided_take_is_the_default_and_records_its_stop(app):
     (s,) = list_sessions(app.cfg.sessions_dir, "gina")
     assert s.meta.extra["target_profile"] == "guided:5"
     v, target = s.column("speed_mps"), s.column("target_speed_mps")
-    # The recorded stop: target 0 while the car stood, then the launch's crawl target.
+    # The recorded stop: target 0 while the car stood, then the launch's target (a crawl below
+    # 8 m/s, or every other stop a zone's 12-25 m/s).
     still = (v < 0.1) & (target == 0.0)
     assert still.sum() >= 59  # the 3 s hold at 20 Hz (its first row is the one that stops)
     after = target[np.flatnonzero(still)[-1] + 1 :]
-    assert after[0] > 0 and after[0] < 8.0
+    assert 0 < after[0] < 8.0 or 12.0 <= after[0] <= 25.0
     # Free driving again: the HUD has no guidance line.
     app.loop.commands.put(st.SetTarget(CID, True, 20.0, guided=False))
     tick(app)

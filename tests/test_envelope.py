@@ -130,11 +130,24 @@ def test_a_pb_that_holds_the_car_at_a_standstill_is_overruled_by_a_bdm_that_woul
         u = d.act(standing)
     assert u.throttle == pytest.approx(0.4) and u.brake == 0.0
     assert "launch" in rules_of(d.last["guard"])
+    # A creep (both pedals asked below zero: coasting) is no launch either.
+    d = make_driver([0.0, 0.4, 0.02], [0.0, -0.2, -0.1], None)
+    for _ in range(25):
+        u = d.act(replace(standing, speed_mps=0.4))
+    assert u.throttle == pytest.approx(0.4) and "launch" in rules_of(d.last["guard"])
+    # Past launch_below_mps the PB drives again.
+    d.act(replace(standing, speed_mps=2.5))
+    assert "launch" not in rules_of(d.last["guard"])
     # A stop (target 0) is held.
-    d.reset()
+    d = make_driver([0.0, 0.4, 0.02], [0.0, 0.0, 0.38], None)
     for _ in range(30):
         u = d.act(replace(standing, target_speed_mps=0.0))
     assert u.brake > 0.3
+    # A PB that launches gently is its driver's style: left alone.
+    d = make_driver([0.0, 0.4, 0.02], [0.0, 0.12, 0.0], None)
+    for _ in range(30):
+        u = d.act(standing)
+    assert u.throttle == pytest.approx(0.12) and d.last["guard"] == 0.0
 
 
 def test_metrics_count_each_rule_from_the_guard_mask():

@@ -88,24 +88,30 @@ def test_notes_name_the_track_for_the_top_band(circuit):
 
 
 def test_a_stop_holds_zero_until_the_car_stood_still(circuit):
-    p = GuidedTake(circuit, seed=2)
-    stop = next(g for g in p.legs(5000) if g.kind == "stop")
-    before = stop.start_m - 1.0
-    assert p.target(before, before, 0.0, 12.0) > 0
-    # Still rolling past the stop: 0, and the HUD's next change is the launch, after the hold.
-    at = stop.start_m + 5.0
-    assert p.target(at, at, 1.0, 5.0) == 0.0
-    assert p.stopping and p.upcoming(at) == (stop.launch_mps, 0.0)
-    # Driving on without stopping does not end it.
-    assert p.target(at + 20.0, at, 10.0, 5.0) == 0.0
-    for k in range(59):
-        assert p.target(at + 20.0, at, 20.0 + k * DT, 0.0) == 0.0
-    assert p.target(at + 20.0, at, 23.0, 0.0) == stop.launch_mps  # 3 s stood still
-    assert not p.stopping
-    # The crawl lasts launch_m, then the leg's onward speed.
-    assert p.upcoming(at + 20.0) == pytest.approx((stop.after_mps, stop.launch_m))
-    later = at + 20.0 + stop.launch_m + 1.0
-    assert p.target(later, later, 30.0, stop.launch_mps) == stop.after_mps
+    stops = [g for g in GuidedTake(circuit, seed=2).legs(8000) if g.kind == "stop"]
+    # Every other launch crawls first; the others go straight to a real target.
+    assert any(g.launch_m > 0 for g in stops) and any(g.launch_m == 0 for g in stops)
+    for seed in (2, 3):
+        p = GuidedTake(circuit, seed=seed)
+        stop = next(g for g in p.legs(5000) if g.kind == "stop")
+        before = stop.start_m - 1.0
+        assert p.target(before, before, 0.0, 12.0) > 0
+        # Still rolling past the stop: 0, and the HUD's next change is the launch.
+        at = stop.start_m + 5.0
+        assert p.target(at, at, 1.0, 5.0) == 0.0
+        launch = stop.launch_mps if stop.launch_m > 0 else stop.after_mps
+        assert p.stopping and p.upcoming(at) == pytest.approx((launch, 0.0))
+        # Driving on without stopping does not end it.
+        assert p.target(at + 20.0, at, 10.0, 5.0) == 0.0
+        for k in range(59):
+            assert p.target(at + 20.0, at, 20.0 + k * DT, 0.0) == 0.0
+        assert p.target(at + 20.0, at, 23.0, 0.0) == pytest.approx(launch)  # 3 s stood still
+        assert not p.stopping
+        if stop.launch_m > 0:
+            # The crawl lasts launch_m, then the leg's onward speed.
+            assert p.upcoming(at + 20.0) == pytest.approx((stop.after_mps, stop.launch_m))
+            later = at + 20.0 + stop.launch_m + 1.0
+            assert p.target(later, later, 30.0, stop.launch_mps) == stop.after_mps
 
 
 def test_the_next_change_comes_where_upcoming_said(circuit):

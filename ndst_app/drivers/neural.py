@@ -22,8 +22,10 @@ car inside what its driver or the BDM would do:
   from which their braking meets the curves ahead) the PB may not add throttle beyond the
   BDM's nor brake less; `coast_above_mps` past it the throttle is cut, and further past it
   the car brakes in proportion;
-- launch: standing still with a target above zero for `launch_after_s`, the PB may not hold
-  the car where the BDM would move off (a take that taught "brake" there never strands it).
+- launch: below `launch_below_mps` with a target above zero, a PB that has not asked to go
+  for `launch_after_s` may not hold the car where the BDM would move off, until the car is
+  past that speed (a take that taught "brake" or a creep there never strands the car; a PB
+  that launches gently is left alone).
 Every step where a rule changed the PB's output counts as one intervention, and each rule's
 steps are counted by name (`GUARD_RULES`); the per-step `guard` value is the bit mask of the
 rules that acted (bit i = GUARD_RULES[i]).
@@ -94,8 +96,10 @@ class GuardConfig:
     coast_above_mps: float = 0.5  # above the envelope by more: no throttle at all
     brake_above_mps: float = 1.5  # above the envelope by more: brake, per m/s beyond it
     brake_per_mps: float = 0.08  # brake command per m/s past brake_above_mps (up to 0.4)
-    launch_after_s: float = 1.0  # standing this long with a target > 0: the launch rule acts
+    launch_after_s: float = 1.0  # not launching this long with a target > 0: the rule acts
     launch_min_target_mps: float = 1.0  # targets below this are a stop: the car may stand
+    launch_below_mps: float = 2.0  # slower than this the car has not launched yet
+    launch_pedal: float = 0.05  # a PB asking less throttle - brake than this is not launching
 
 
 class NeuralDriver:
@@ -144,7 +148,7 @@ class NeuralDriver:
         self.pb_weight = 1.0 if self.pb_enabled else 0.0
         self.interventions = 0
         self.rule_counts = dict.fromkeys(GUARD_RULES, 0)
-        self._standing_s = 0.0
+        self._stuck_s = 0.0
         self.last: dict[str, float] = {}
 
     def envelope_speed(self, obs: Observation) -> tuple[float, str]:
@@ -211,12 +215,7 @@ class NeuralDriver:
                 push = min(0.4, g.brake_per_mps * (excess - g.brake_above_mps) + 0.02)
                 out[2] = max(out[2], push)
             note(rule, before)
-        if (
-            self._standing_s >= g.launch_after_s
-            and obs.target_speed_mps >= g.launch_min_target_mps
-            and bdm[1] > bdm[2]
-            and bdm[2] <= g.keep_brake_above
-        ):
+        if self._stuck_s >= g.launch_after_s and bdm[1] > bdm[2] and bdm[2] <= g.keep_brake_above:
             before = out.copy()
             out[1] = max(out[1], bdm[1])
             out[2] = min(out[2], bdm[2])
@@ -242,13 +241,20 @@ class NeuralDriver:
         self.pb_weight += min(step, max(-step, goal - self.pb_weight))
         mask = 0
         action = bdm
+        g = self.guard
+        stuck = (
+            pb is not None
+            and obs.speed_mps < g.launch_below_mps
+            and obs.target_speed_mps >= g.launch_min_target_mps
+            and pb[1] - pb[2] < g.launch_pedal
+        )
+        self._stuck_s = self._stuck_s + self.dt_s if stuck else 0.0
         if pb is not None and self.pb_weight > 0.0:
             safe_pb, mask = self.guarded(bdm, pb, obs)
             action = (1.0 - self.pb_weight) * bdm + self.pb_weight * safe_pb
             self.interventions += int(mask != 0)
             for rule in rules_of(mask):
                 self.rule_counts[rule] += 1
-        self._standing_s = self._standing_s + self.dt_s if obs.speed_mps < 0.3 else 0.0
         nan = float("nan")
         self.last = {
             "bdm_steering": float(bdm[0]),

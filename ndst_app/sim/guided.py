@@ -164,7 +164,7 @@ class GuidedTake:
     stop_hold_s: float = 3.0  # standstill time before the launch
     crawl_min_mps: float = 5.5  # slowest crawl after a launch
     crawl_max_mps: float = 7.5  # fastest crawl after a launch: cruising below 8 m/s
-    crawl_m: float = 100.0  # how far the crawl lasts
+    crawl_m: float = 180.0  # how far the crawl lasts (every other launch has none)
     stop_preview_m: float = 30.0  # the plot shows a stop ahead as this much of target 0
     stop_every: int = 2  # of the straight parts that are not fast, every Nth one is a stop
     plan_ahead_m: float = 20000.0  # the plan is extended this far ahead of the car
@@ -327,13 +327,18 @@ class GuidedTake:
                     self._legs.append(Leg(max(c0, 0.0), self._curve_speed(), "curve"))
                 self._legs.append(Leg(max(s0, 0.0), approach, "approach"))
             self._stops_planned += 1
+            # Every other launch goes straight to a real target: a PB learns launching from
+            # standstill to 12-25 m/s there (the autopilot starts that way), and crawling
+            # below 8 m/s from the others.
+            crawl = self._stops_planned % 2 == 0
+            crawl_mps = float(rng.uniform(self.crawl_min_mps, self.crawl_max_mps))
             self._legs.append(
                 Leg(
                     max(s0 + self.stop_offset_m, 0.0),
                     0.0,
                     "stop",
-                    float(rng.uniform(self.crawl_min_mps, self.crawl_max_mps)),
-                    self.crawl_m,
+                    crawl_mps,
+                    self.crawl_m if crawl else 0.0,
                     float(rng.uniform(self.zone_min_mps, self.zone_max_mps)),
                 )
             )
@@ -444,7 +449,8 @@ class GuidedTake:
         """
         self._extend(progress_m)
         if self._stopping is not None:
-            return self._legs[self._stopping].launch_mps, 0.0
+            stop = self._legs[self._stopping]
+            return (stop.launch_mps if stop.launch_m > 0 else stop.after_mps), 0.0
         i = self._leg_index(progress_m)
         if i < 0:
             return (
