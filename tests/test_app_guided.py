@@ -16,6 +16,8 @@ from ndst_app.data.session import list_sessions
 from ndst_app.drivers.human import HumanDriver
 from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
 
+pytestmark = pytest.mark.slow  # records a rendered take through the app's loop
+
 CID = 3
 
 

@@ -107,6 +107,7 @@ def test_record_and_drive_a_keyboard_persona(tmp_path, capsys):
     assert s.meta.extra["driver_model"]["persona"]["name"] == "sporty"
 
 
+@pytest.mark.slow
 def test_record_a_guided_take_names_its_seed_and_the_better_track(tmp_path, capsys):
     args = ["record", "--driver", "g", "--track", "circuit-train", "--autodrive", "style-b"]
     args += ["--duration", "20", "--target-profile", "guided", "--sessions-dir", str(tmp_path)]

@@ -17,6 +17,8 @@ from ndst_app.data.session import list_sessions
 from ndst_app.drivers.persona import PERSONAS, PersonaDriver, PersonaKeys
 from ndst_app.sim.world import World
 
+pytestmark = pytest.mark.slow  # records a rendered take through the app's loop
+
 CID = 11  # the pretend tab
 
 
