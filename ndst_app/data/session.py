@@ -29,7 +29,6 @@ import os
 import secrets
 import shutil
 import stat
-import sys
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -43,6 +42,7 @@ import numpy as np
 
 from ndst_app import __version__
 from ndst_app.data.names import InvalidNameError, validate_driver_name, validate_session_id
+from ndst_app.jsonvalues import finite_number, short_repr
 
 __all__ = [
     "POLICY_COLUMNS",
@@ -212,10 +212,10 @@ class SessionMeta:
                 raise fail(f"{key}: {e}") from None
 
         def number(key: str, positive: bool = False) -> float:
-            v = _finite(d[key])
+            v = finite_number(d[key])
             if v is None or v < 0 or (positive and v == 0):
                 kind = "a positive" if positive else "a non-negative"
-                raise fail(f"{key} must be {kind} finite number, got {_short(d[key])}")
+                raise fail(f"{key} must be {kind} finite number, got {short_repr(d[key])}")
             return v
 
         def flag(key: str, default: bool | None = None) -> bool:
@@ -293,26 +293,6 @@ def _is_number(v: object) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
-def _finite(v: object) -> float | None:
-    """`v` as a finite float, or None. JSON integers are unbounded: 10**400 overflows float()."""
-    if not _is_number(v):
-        return None
-    try:
-        f = float(v)  # type: ignore[arg-type]
-    except OverflowError:
-        return None
-    return f if math.isfinite(f) else None
-
-
-def _short(v: object, limit: int = 60) -> str:
-    # A 400-digit number or a huge object must not turn one error line into a page.
-    try:
-        text = repr(v)
-    except ValueError:  # an int beyond Python's str-conversion limit
-        return f"an integer of more than {sys.get_int_max_str_digits()} digits"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def _parse_excluded(v: object, fail: Any) -> tuple[tuple[float, float], ...]:
     if not isinstance(v, Sequence) or isinstance(v, str):
         raise fail(f'excluded must be a list of {{"from_s": a, "to_s": b}}, got {v!r}')
@@ -326,9 +306,11 @@ def _parse_excluded(v: object, fail: Any) -> tuple[tuple[float, float], ...]:
             a, b = item
         else:
             raise fail(f'excluded[{i}] must be {{"from_s": a, "to_s": b}}, got {item!r}')
-        fa, fb = _finite(a), _finite(b)
+        fa, fb = finite_number(a), finite_number(b)
         if fa is None or fb is None:
-            raise fail(f"excluded[{i}]: from_s and to_s must be finite numbers, got {_short(item)}")
+            raise fail(
+                f"excluded[{i}]: from_s and to_s must be finite numbers, got {short_repr(item)}"
+            )
         if fa > fb:
             raise fail(f"excluded[{i}]: from_s {fa} is after to_s {fb}")
         out.append((fa, fb))

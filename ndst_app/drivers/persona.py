@@ -28,7 +28,9 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 
 from ndst_app.config import VehicleConfig
+from ndst_app.drivers import curves
 from ndst_app.drivers.keyboard import KeyRamp, Keys, RampConfig, steer_limit
+from ndst_app.drivers.specs import parse_params
 from ndst_app.sim.track import Track
 from ndst_app.sim.vehicle import throttle_brake_for_accel
 from ndst_app.types import Control, Observation
@@ -107,21 +109,7 @@ def parse_persona(spec: str) -> Persona:
     name, _, rest = spec[len(SPEC_PREFIX) :].partition(":")
     if name not in PERSONAS:
         raise ValueError(f"unknown persona '{name}' (known: {', '.join(PERSONAS)})")
-    changes: dict[str, float] = {}
-    for item in filter(None, rest.split(",")):
-        key, eq, value = item.partition("=")
-        key = key.strip()
-        if not eq or key not in _SPEC_KEYS:
-            raise ValueError(
-                f"bad persona parameter '{item}' (known: {', '.join(sorted(_SPEC_KEYS))})"
-            )
-        try:
-            v = float(value)
-        except ValueError:
-            raise ValueError(f"persona parameter '{key}' needs a number, got '{value}'") from None
-        if not math.isfinite(v) or (v < 0 and key not in _SIGNED_KEYS):
-            raise ValueError(f"persona parameter '{key}' must be a finite number >= 0, got {v}")
-        changes[key] = v
+    changes = parse_params(rest, _SPEC_KEYS, "persona", _SIGNED_KEYS)
     persona = replace(PERSONAS[name], **changes)
     _check(persona)
     return persona
@@ -144,23 +132,18 @@ def _check(p: Persona) -> None:
 def curve_limited_speed(
     track: Track, persona: Persona, station_m: float, speed_mps: float, target_mps: float
 ) -> float:
-    """Highest speed from which the persona can still slow for every curve ahead.
-
-    The rule of `ScriptedDriver.curve_limited_speed`, with the persona's own preferences.
-    """
-    plan_decel = 0.7 * persona.brake_decel_mps2  # plans below what it brakes at: it reacts late
-    horizon = speed_mps**2 / (2 * plan_decel) + 40.0
-    ds = np.arange(0.0, min(horizon, 600.0), 5.0)
-    k = np.abs(track.curvature_at(station_m + ds))
-    if not track.closed:
-        k = np.where(station_m + ds > track.length_m, 0.0, k)
-    if not np.any(k > 0):
-        return math.inf
-    curve_v = np.minimum(
-        persona.curve_speed_ratio * target_mps, np.sqrt(persona.curve_ay_mps2 / np.maximum(k, 1e-9))
+    """Highest speed from which the persona can still slow for every curve ahead: the shared
+    rule (drivers/curves.py) with the persona's preferences, planned below what it brakes at,
+    since it reacts late."""
+    return curves.curve_limited_speed(
+        track,
+        station_m,
+        speed_mps,
+        target_mps,
+        0.7 * persona.brake_decel_mps2,
+        persona.curve_speed_ratio,
+        persona.curve_ay_mps2,
     )
-    curve_v = np.where(k > 0, curve_v, np.inf)
-    return float(np.min(np.sqrt(curve_v**2 + 2 * plan_decel * ds)))
 
 
 class PersonaKeys:

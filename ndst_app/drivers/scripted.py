@@ -19,10 +19,10 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 
-import numpy as np
-
 from ndst_app.config import VehicleConfig
+from ndst_app.drivers.curves import curve_limited_speed
 from ndst_app.drivers.noise import CorrelatedNoise
+from ndst_app.drivers.specs import parse_params
 from ndst_app.sim.track import Track
 from ndst_app.sim.vehicle import throttle_brake_for_accel
 from ndst_app.types import Control, Observation
@@ -80,21 +80,7 @@ def parse_style(spec: str) -> Style:
     if preset not in PRESETS:
         raise ValueError(f"unknown driver preset '{preset}' (known: {', '.join(PRESETS)})")
     style = PRESETS[preset]
-    changes: dict[str, float] = {}
-    for item in filter(None, rest.split(",")):
-        key, eq, value = item.partition("=")
-        key = key.strip()
-        if not eq or key not in _SPEC_KEYS:
-            raise ValueError(
-                f"bad style parameter '{item}' (known: {', '.join(sorted(_SPEC_KEYS))})"
-            )
-        try:
-            v = float(value)
-        except ValueError:
-            raise ValueError(f"style parameter '{key}' needs a number, got '{value}'") from None
-        if not math.isfinite(v) or v < 0:
-            raise ValueError(f"style parameter '{key}' must be a finite number >= 0, got {v}")
-        changes[key] = v
+    changes = parse_params(rest, _SPEC_KEYS, "style")
     for key in ("accel", "decel", "jerk", "curve_ay", "speed_gain", "lookahead_s"):
         if changes.get(key, 1.0) <= 0:
             raise ValueError(f"style parameter '{key}' must be > 0")
@@ -149,19 +135,16 @@ class ScriptedDriver:
     def curve_limited_speed(self, station_m: float, speed_mps: float, target_mps: float) -> float:
         """Highest speed from which the style can still slow for every curve ahead."""
         st = self.style
-        plan_decel = 0.7 * st.decel  # plan below the peak so there is room for lag
-        horizon = speed_mps**2 / (2 * plan_decel) + 40.0
-        ds = np.arange(0.0, min(horizon, 600.0), 5.0)
-        k = np.abs(self.track.curvature_at(station_m + ds))
-        if not self.track.closed:
-            k = np.where(station_m + ds > self.track.length_m, 0.0, k)
-        if not np.any(k > 0):
-            return math.inf
-        curve_v = np.minimum(
-            st.curve_speed_ratio * target_mps, np.sqrt(st.curve_ay / np.maximum(k, 1e-9))
+        # Plan below the peak so there is room for lag.
+        return curve_limited_speed(
+            self.track,
+            station_m,
+            speed_mps,
+            target_mps,
+            0.7 * st.decel,
+            st.curve_speed_ratio,
+            st.curve_ay,
         )
-        curve_v = np.where(k > 0, curve_v, np.inf)
-        return float(np.min(np.sqrt(curve_v**2 + 2 * plan_decel * ds)))
 
     def desired_accel(self, obs: Observation) -> float:
         st = self.style

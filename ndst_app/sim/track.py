@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from ndst_app.jsonvalues import finite_number, short_repr
+
 TRACKS_DIR = Path(__file__).resolve().parents[2] / "assets" / "tracks"
 CLOSE_TOLERANCE_M = 0.5
 CLOSE_TOLERANCE_DEG = 0.5
@@ -255,31 +257,14 @@ def _end_pose(p: Piece) -> tuple[float, float, float]:
 def _number(d: Mapping[str, Any], key: str, where: str, positive: bool = True) -> float:
     if key not in d:
         raise TrackError(f"{where}: missing field '{key}'")
-    v = _finite(d[key])
+    v = finite_number(d[key])
     if v is None:
-        raise TrackError(f"{where}: field '{key}' must be a finite number, got {_short(d[key])}")
+        raise TrackError(
+            f"{where}: field '{key}' must be a finite number, got {short_repr(d[key])}"
+        )
     if positive and v <= 0:
         raise TrackError(f"{where}: field '{key}' must be > 0, got {v!r}")
     return v
-
-
-def _finite(v: object) -> float | None:
-    # JSON integers are unbounded: float(10**400) raises OverflowError instead of being inf.
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        return None
-    try:
-        f = float(v)
-    except OverflowError:
-        return None
-    return f if math.isfinite(f) else None
-
-
-def _short(v: object, limit: int = 60) -> str:
-    try:
-        text = repr(v)
-    except ValueError:  # an int beyond Python's str-conversion limit
-        return "an integer too long to print"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def build_pieces(
@@ -347,7 +332,9 @@ def track_from_dict(d: Mapping[str, Any], where: str = "track") -> Track:
     zones = []
     raw_zones = d.get("speed_zones", []) or []
     if not isinstance(raw_zones, list):
-        raise TrackError(f"{where}: field 'speed_zones' must be a list, got {_short(raw_zones)}")
+        raise TrackError(
+            f"{where}: field 'speed_zones' must be a list, got {short_repr(raw_zones)}"
+        )
     for i, z in enumerate(raw_zones):
         here = f"{where}: speed_zones[{i}]"
         if not isinstance(z, Mapping):
