@@ -173,3 +173,15 @@ def test_metrics_count_each_rule_from_the_guard_mask():
     m = drive_metrics(trace)
     assert m["guard_interventions"] == 3  # steps, however many rules acted in one
     assert m["guard_rules"]["launch"] == 2
+
+
+def test_overshoot_ignores_the_seconds_after_a_target_drop():
+    # At 30, the target drops to 15: 8 s above it while braking, then on target.
+    n = 400
+    target = np.concatenate([np.full(n, 30.0), np.full(n, 15.0)])
+    speed = np.concatenate([np.full(n, 30.0), np.linspace(30, 15, 160), np.full(n - 160, 15.0)])
+    env = DriverEnvelope.measure(speed, target, np.zeros(2 * n), np.zeros(2 * n), np.zeros(2 * n))
+    assert env.overshoot_mps == pytest.approx(0.0, abs=1e-9)
+    # Above the target where it did not just drop: that is the driver's overshoot.
+    over = DriverEnvelope.measure(speed + 1.0, target, *(np.zeros(2 * n),) * 3)
+    assert over.overshoot_mps == pytest.approx(1.0)

@@ -58,3 +58,15 @@ def test_standing_at_the_start_before_the_first_throttle_is_a_wait():
     t = np.arange(100) * DT
     waits = wait_rows(t, speed, throttle, np.full(100, 20.0), IntentConfig())
     assert waits[:40].all() and not waits[40:].any()
+
+
+def test_a_guided_stop_is_not_stretched_back_over_the_approach_zone():
+    # Approach zone at 14 m/s coasting (no throttle), then the guided stop's target 0, the car
+    # stands 3 s, the target rises to 20 and the driver reacts 0.25 s later.
+    speed = np.concatenate([np.linspace(14, 8, 60), np.linspace(8, 0, 40), np.zeros(65)])
+    target = np.concatenate([np.full(60, 14.0), np.zeros(100), np.full(5, 20.0)])
+    throttle = np.zeros(len(speed))
+    t = np.arange(len(speed)) * DT
+    waits = wait_rows(t, speed, throttle, target, IntentConfig())
+    assert not waits[:160].any()  # the approach followed its own target
+    assert waits[160:].all()  # standing after the rise, before the throttle: a wait

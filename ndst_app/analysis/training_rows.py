@@ -106,10 +106,14 @@ def wait_rows(
             end = k
             while end < len(idx) and no_throttle[idx[end]] and speed[idx[end]] < 3.0:
                 end += 1  # the wait lasts until the throttle (or a roll) ends it
+            # The approach reaches back to the last throttle, but not past a target of 0: a
+            # stop that was asked for (a guided take's) began there, and what came before
+            # followed the target in force then.
             start = k
             while (
                 start > 0
                 and no_throttle[idx[start - 1]]
+                and target[idx[start - 1]] >= cfg.min_target_mps
                 and t[idx[k]] - t[idx[start - 1]] <= cfg.max_approach_s
             ):
                 start -= 1

@@ -9,8 +9,9 @@ neither its driver nor the BDM would go.
 
 Three bounds, the lowest applies:
 - top speed: the highest speed the driver drove, plus `speed_margin_frac`;
-- target: the target plus the driver's own overshoot (the 99th percentile of speed - target)
-  plus `target_margin_mps`: a driver who always kept to the target is held to it;
+- target: the target plus the driver's own overshoot (the 99th percentile of speed - target,
+  away from the 10 s after a target drop) plus `target_margin_mps`: a driver who always kept
+  to the target is held to it;
 - curves: for each band of road curvature, the lateral acceleration the driver accepted there
   (the `curve_quantile` of speed^2 x curvature over their rows in the band), as a speed bound
   for each curvature in the band (plus the margin); in a band they never drove, their highest
@@ -50,6 +51,9 @@ class EnvelopeConfig:
     speed_margin_frac: float = 0.03  # room above the driver's top and curve speeds
     target_margin_mps: float = 0.5  # room above the target plus the driver's overshoot
     overshoot_quantile: float = 0.99  # the driver's overshoot: this quantile of speed - target
+    # Rows this soon after the target dropped say how the driver slows, not how far above a
+    # target they drive: everyone is above a target that just fell from 30 to 15.
+    overshoot_settle_s: float = 10.0
     ay_quantile: float = 0.99  # the driver's lateral limit: this quantile of |ay|
     min_plan_decel_mps2: float = 1.0  # slowest braking assumed when planning for a curve
     plan_decel_frac: float = 0.7  # plans with this share of the driver's firm deceleration
@@ -92,7 +96,8 @@ class DriverEnvelope:
         if not ok.any():
             raise ValueError("the driver's envelope needs at least one row with a speed")
         target = np.asarray(target_mps, float)
-        moving = ok & np.isfinite(target) & (target >= 1.0) & (v >= 1.0)
+        settled = target >= _recent_max(target, int(cfg.overshoot_settle_s * cfg.control_hz)) - 0.5
+        moving = ok & np.isfinite(target) & (target >= 1.0) & (v >= 1.0) & settled
         over = v[moving] - target[moving]
         overshoot = float(np.quantile(over, cfg.overshoot_quantile)) if over.size else 0.0
         ay = np.abs(np.asarray(ay_mps2, float))
@@ -219,6 +224,15 @@ class DriverEnvelope:
                 else "curve ratio not measured"
             )
         )
+
+
+def _recent_max(x: np.ndarray, window: int) -> np.ndarray:
+    """Each row's highest value over itself and the `window` rows before it (NaN as -inf)."""
+    x = np.where(np.isfinite(x), x, -np.inf)
+    if window <= 0 or len(x) == 0:
+        return x
+    padded = np.concatenate([np.full(window, -np.inf), x])
+    return np.lib.stride_tricks.sliding_window_view(padded, window + 1).max(axis=1)
 
 
 def _number(v: Any, name: str) -> float:
