@@ -70,3 +70,13 @@ def test_a_guided_stop_is_not_stretched_back_over_the_approach_zone():
     waits = wait_rows(t, speed, throttle, target, IntentConfig())
     assert not waits[:160].any()  # the approach followed its own target
     assert waits[160:].all()  # standing after the rise, before the throttle: a wait
+
+
+def test_the_gaps_between_launch_taps_are_not_waits():
+    # A calm driver taps W (0.4 s on, 0.6 s off) from standstill: the car crawls off slowly.
+    n = 120
+    t = np.arange(n) * DT
+    throttle = ((t % 1.0) < 0.4).astype(float) * 0.5
+    speed = np.minimum(0.02 * np.arange(n), 3.0)
+    waits = wait_rows(t, speed, throttle, np.full(n, 20.0), IntentConfig())
+    assert not waits.any()

@@ -36,6 +36,9 @@ class IntentConfig:
     min_target_mps: float = 1.0  # a target below this is a stop already
     throttle_on: float = 0.05  # throttle above this ends a wait (the person wants to go)
     max_approach_s: float = 30.0  # a stop's approach reaches back at most this far
+    # A stop stands at least this long: the gaps between a calm driver's W taps while the car
+    # is still below standstill_mps are a launch, not a wait.
+    min_wait_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.pedal_window_s >= 0:
@@ -106,6 +109,9 @@ def wait_rows(
             end = k
             while end < len(idx) and no_throttle[idx[end]] and speed[idx[end]] < 3.0:
                 end += 1  # the wait lasts until the throttle (or a roll) ends it
+            if t[idx[end - 1]] - t[idx[k]] < cfg.min_wait_s:
+                k = end  # too short to be a stop
+                continue
             # The approach reaches back to the last throttle, but not past a target of 0: a
             # stop that was asked for (a guided take's) began there, and what came before
             # followed the target in force then.
