@@ -286,7 +286,19 @@ def test_ab_two_cars_and_both_plots(env):
     wait_until(both_plots_have_both_traces, what="A and B in both plots")
     wait_until(lambda: app.loop.ab.done, timeout_s=90.0, what="the end of the A/B drive")
     page.get_by_text("A/B finished").first.wait_for()
-    page.get_by_text("Closer to you").first.wait_for()
+    # The verdict line: a car closer to you, or no clear difference (untrained models here);
+    # never a car that left the road or did not finish (analysis/verdict.py).
+    page.get_by_text(
+        re.compile("Closer to you|No clear difference|Neither|Not enough")
+    ).first.wait_for()
+    verdict = app.loop.ab.result["verdict"]
+    if verdict is not None and verdict.closer is not None:
+        ab = app.loop.ab
+        outcome = {
+            o.label: o for o in (ab.outcome(i, ab.result[k]) for i, k in ((1, "a"), (0, "b")))
+        }
+        closer = outcome[verdict.closer]
+        assert closer.completed and not closer.off_road_events
     page.get_by_role("button", name="Stop A/B").click()
     wait_until(lambda: app.loop.mode is Mode.MANUAL, what="manual again")
 
