@@ -35,7 +35,7 @@ from typing import Any
 from ndst_app.analysis.metrics import relative_error
 from ndst_app.workflows.drive import DriveConfig, drive
 
-TAKE_TRACK = "circuit-train"
+TAKE_TRACK = "circuit-train"  # the default track of a take (--take-track)
 ROADS: dict[str, dict[str, Any]] = {
     "straight": {
         "track": "straight-10km",
@@ -56,11 +56,8 @@ KEYS = (
     "curve_exit_dist_to_target_m",
     "guard_interventions",
 )
-MEASURES = {
-    "straight": "dist_to_target_from_standstill_m",
-    "ndst_test": "curve_exit_dist_to_target_m",
-    "circuit_test": "curve_exit_dist_to_target_m",
-}
+# The issue's two measures; each is checked on every road where the driver's own drive has it.
+MEASURES = ("dist_to_target_from_standstill_m", "curve_exit_dist_to_target_m")
 FREE_STOP_AT_S = 120.0  # the free take's own stop
 FREE_STOP_HOLD_S = 4.0
 
@@ -95,8 +92,10 @@ class OwnStop:
         return self.driver.act(obs)
 
 
-def record_take(spec: str, take: str, seed: int, sessions: Path, duration_s: float) -> str:
-    """The driver's take on circuit-train; returns the session folder. A complete take of
+def record_take(
+    spec: str, take: str, seed: int, sessions: Path, duration_s: float, take_track: str = TAKE_TRACK
+) -> str:
+    """The driver's take on `take_track`; returns the session folder. A complete take of
     this driver already in `sessions` is used again (a rerun after a crash records nothing)."""
     from ndst_app.data.session import list_sessions
 
@@ -108,7 +107,7 @@ def record_take(spec: str, take: str, seed: int, sessions: Path, duration_s: flo
     from ndst_app.sim.targets import parse_target_profile
     from ndst_app.sim.track import load_track
 
-    track = load_track(TAKE_TRACK)
+    track = load_track(take_track)
     profile_spec = {"guided": f"guided:{seed}", "random": f"random:{seed}", "free": None}[take]
     profile = parse_target_profile(profile_spec, track, 20.0 if take == "free" else None)
     policy = parse_policy(f"scripted:{spec}")
@@ -127,7 +126,7 @@ def record_take(spec: str, take: str, seed: int, sessions: Path, duration_s: flo
     }
     summary = record_headless(
         track,
-        TAKE_TRACK,
+        take_track,
         profile,
         StopRule(duration_s=duration_s),
         make,
@@ -185,21 +184,27 @@ def over_target(path: Path) -> float:
     return float(max(0.0, (v - t).max())) if len(v) else 0.0
 
 
-def checks(pb: dict, src: dict, bdm: dict, road: str) -> dict[str, Any]:
-    key = MEASURES[road]
-    err = relative_error(pb.get(key), src.get(key))
-    bdm_err = relative_error(bdm.get(key), src.get(key))
+def checks(pb: dict, src: dict, bdm: dict) -> dict[str, Any]:
+    """The issue's checks of one PB drive against its driver's and the BDM's on that road."""
     max_err = relative_error(pb.get("max_speed_mps"), src.get("max_speed_mps"))
+    measures = {}
+    for key in MEASURES:
+        if src.get(key) is None:  # the driver never showed it here: nothing to match
+            continue
+        err = relative_error(pb.get(key), src.get(key))
+        bdm_err = relative_error(bdm.get(key), src.get(key))
+        measures[key] = {
+            "rel_error": err,
+            "within_25": err is not None and err <= 0.25,
+            "bdm_rel_error": bdm_err,
+            "bdm_farther": err is not None and (bdm_err is None or bdm_err > err),
+        }
     return {
         "launches": (pb.get("distance_m") or 0) > 50,
         "on_road": pb.get("off_road_events") == 0,
         "max_speed_rel": max_err,
         "max_speed_ok": max_err is not None and max_err <= 0.10,
-        "measure": key,
-        "rel_error": err,
-        "within_25": err is not None and err <= 0.25,
-        "bdm_rel_error": bdm_err,
-        "bdm_farther": err is not None and (bdm_err is None or bdm_err > err),
+        "measures": measures,
         "over_target_ok": pb["max_over_target_mps"] <= max(src["max_over_target_mps"], 0.0) + 1.0,
     }
 
@@ -223,16 +228,23 @@ def main() -> None:
     ap.add_argument("--models-dir", type=Path, default=Path("models"))
     ap.add_argument("--duration", type=float, default=300.0, help="take length, s (300)")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--take-track", default=TAKE_TRACK, help=f"track of the takes ({TAKE_TRACK})")
+    ap.add_argument("--roads", default=",".join(ROADS), help="roads to drive, comma-separated")
     ap.add_argument("--max-distance", type=float, help="cut every drive to M metres (a check)")
     args = ap.parse_args()
     specs = [s for s in args.drivers.split(";") if s]
+    roads = [r for r in args.roads.split(",") if r]
+    if unknown := sorted(set(roads) - set(ROADS)):
+        ap.error(f"--roads: unknown {unknown}; known: {', '.join(ROADS)}")
     seeds = [int(x) for x in args.seeds.split(",")]
     sessions = args.out / "sessions"
     args.out.mkdir(parents=True, exist_ok=True)
     pairs = [(spec, seed) for spec in specs for seed in seeds]
     with ProcessPoolExecutor(args.jobs) as pool:
         takes = {
-            (spec, seed): pool.submit(record_take, spec, args.take, seed, sessions, args.duration)
+            (spec, seed): pool.submit(
+                record_take, spec, args.take, seed, sessions, args.duration, args.take_track
+            )
             for spec, seed in pairs
         }
         takes = {k: f.result() for k, f in takes.items()}
@@ -247,7 +259,7 @@ def main() -> None:
             flush=True,
         )
         jobs: dict[tuple[str, str], Any] = {}
-        for road in ROADS:
+        for road in roads:
             jobs[("BDM", road)] = pool.submit(
                 run_drive, "baseline", road, args.out, args.models_dir, args.max_distance
             )
@@ -267,9 +279,13 @@ def main() -> None:
                     run_drive, policy, road, args.out, args.models_dir, args.max_distance
                 )
         results = {f"{k[0]}|{k[1]}": f.result() for k, f in jobs.items()}
-    lines = [f"# Personas from a 5-minute {args.take} take (app defaults)", ""]
+    lines = [
+        f"# Drivers from a {args.duration / 60:g}-minute {args.take} take on {args.take_track} "
+        "(app defaults)",
+        "",
+    ]
     verdicts: dict[str, Any] = {}
-    for road in ROADS:
+    for road in roads:
         lines += [
             f"## {road} ({ROADS[road]['track']}, target "
             f"{ROADS[road]['target_speed_mps']:g} m/s, from standstill)",
@@ -292,15 +308,18 @@ def main() -> None:
                 results[f"PB {spec} s{seed}|{road}"],
                 results[f"{spec}|{road}"],
                 results[f"BDM|{road}"],
-                road,
             )
             verdicts[f"{spec} s{seed}|{road}"] = c
             lines.append(
                 f"- PB {spec} s{seed}: launches {fmt(c['launches'])}, on the road "
                 f"{fmt(c['on_road'])}, max speed {fmt(c['max_speed_rel'])} rel "
-                f"({fmt(c['max_speed_ok'])}), {c['measure']} {fmt(c['rel_error'])} rel "
-                f"({fmt(c['within_25'])}; BDM {fmt(c['bdm_rel_error'])}, farther "
-                f"{fmt(c['bdm_farther'])}), over target ok {fmt(c['over_target_ok'])}"
+                f"({fmt(c['max_speed_ok'])}), "
+                + "".join(
+                    f"{k} {fmt(m['rel_error'])} rel ({fmt(m['within_25'])}; BDM "
+                    f"{fmt(m['bdm_rel_error'])}, farther {fmt(m['bdm_farther'])}), "
+                    for k, m in c["measures"].items()
+                )
+                + f"over target ok {fmt(c['over_target_ok'])}"
             )
         lines.append("")
     lines += ["## Training", ""]
@@ -314,6 +333,7 @@ def main() -> None:
         json.dumps(
             {
                 "take": args.take,
+                "take_track": args.take_track,
                 "drivers": specs,
                 "seeds": seeds,
                 "roads": ROADS,

@@ -147,7 +147,9 @@ class GuidedTake:
     curve_ratio: float = 0.75  # drivers take a curve at up to this fraction of the target
     ease_min_mps: float = 28.6  # lowest target a fast stretch eases off to before its end
     ease_max_mps: float = 29.6  # highest one: slowing a little above 28 m/s is braking there
-    hold_parity: int = 0  # fast straights alternate hold and fast passes, lap by lap
+    # Fast straights alternate hold and fast passes, lap by lap; 1: the first is a fast pass,
+    # so a take that starts on its longest straight shows the launch all the way up.
+    hold_parity: int = 1
     ease_fraction: float = 0.55  # a fast straight eases off after this fraction of its length
     zone_min_mps: float = 12.0  # lowest zone target
     zone_max_mps: float = 25.0  # highest zone target
