@@ -82,8 +82,8 @@ def test_fast_stretches_stops_and_varied_zones(name):
 
 def test_notes_name_the_track_for_the_top_band(circuit):
     (gentle, brisk) = GuidedTake(circuit).notes
-    assert "gentle" in gentle and "ndst-train" in gentle
-    assert "brisk" in brisk and "ndst-train" in brisk
+    assert "gentle" in gentle and "personal-train" in gentle
+    assert "brisk" in brisk and "personal-train" in brisk
     assert GuidedTake(load_track("ndst-train")).notes == []
 
 
@@ -142,25 +142,47 @@ def test_the_next_change_comes_where_upcoming_said(circuit):
     assert checked >= 20
 
 
+def five_minutes(track, style: str, seed: int):
+    """A scripted style following the programme for 300 s, physics only: its coverage and
+    the speeds it drove."""
+    cfg = WorldConfig(render=False)
+    p = GuidedTake(track, seed=seed)
+    world = World(track, cfg, profiles=[p])
+    driver = ScriptedDriver(track, PRESETS[style], cfg.vehicle, cfg.dt_s)
+    obs = world.reset(0)
+    rows = []
+    for _ in range(round(300.0 / cfg.dt_s)):
+        rows.append((obs.speed_mps, obs.ax_mps2, obs.station_m, obs.target_speed_mps))
+        obs = world.step([driver.act(obs)])[0]
+    v, ax, station, target = np.array(rows).T
+    return coverage_of_arrays(v, ax, station, track), v, target
+
+
+def test_personal_train_shows_a_gentle_and_a_brisk_driver_their_top_speed():
+    # personal-train exists for the five-minute take: its 2.4 km straight from the start is
+    # a fast pass, so even style A (0 -> 30 m/s in about 2 km) gets near its own top speed,
+    # and a brisk driver fills the top band; the paper's 550 m arcs and 60-300 m curves follow.
+    track = load_track("personal-train")
+    assert GuidedTake(track).notes == []
+    radii = {round(1 / abs(p.curvature_1pm)) for p in track.curves}
+    assert min(radii) <= 65 and max(radii) >= 549 and len(radii) >= 5
+    _, v_gentle, _ = five_minutes(track, "style-a", 0)
+    assert v_gentle.max() >= 28.0
+    cov, v, target = five_minutes(track, "style-b", 0)
+    assert v.max() >= 30.0 and (target == 0).any()
+    assert cov.launches >= 3 and cov.curve_approaches >= 4
+    assert min(cov.cells["28-60"].values()) >= 4.0
+
+
 def test_a_brisk_driver_covers_all_but_the_top_band_in_five_minutes(circuit):
     # style-b following the programme on circuit-train, physics only, seeds 0-2. The top
     # band (28-60 m/s) cannot fill in five minutes there: a brisk driver is above 28 m/s on
     # one straight a lap for a few seconds (the programme's note says so, and names
     # ndst-train). Below it every cell is there; a seed can leave one a few seconds short
     # of the 10 s (docs/results.md has the table).
-    cfg = WorldConfig(render=False)
     clean = 0
     for seed in range(3):
-        p = GuidedTake(circuit, seed=seed)
-        world = World(circuit, cfg, profiles=[p])
-        driver = ScriptedDriver(circuit, PRESETS["style-b"], cfg.vehicle, cfg.dt_s)
-        obs = world.reset(0)
-        rows = []
-        for _ in range(round(300.0 / cfg.dt_s)):
-            rows.append((obs.speed_mps, obs.ax_mps2, obs.station_m, obs.target_speed_mps))
-            obs = world.step([driver.act(obs)])[0]
-        v, ax, station, target = np.array(rows).T
-        cov = coverage_of_arrays(v, ax, station, circuit)
+        cov, _, target = five_minutes(circuit, "style-b", seed)
         assert cov.launches >= 3 and cov.curve_approaches >= 4
         below = {b: c for b, c in cov.cells.items() if b != "28-60"}
         assert min(s for c in below.values() for s in c.values()) >= 4.0, seed

@@ -245,16 +245,16 @@ class GuidedTake:
                 notes.append(
                     f"track {self.track.name!r}: a {ref.name} driver reaches about "
                     f"{best[ref.name]:.0f} m/s on its straights (the longest {longest:.0f} m), "
-                    f"never {TOP_BAND_MPS:g} m/s: record the fast part on ndst-train "
-                    "(2 km straights)"
+                    f"never {TOP_BAND_MPS:g} m/s: record on personal-train (a 2.4 km "
+                    "straight from the start) or ndst-train (2 km straights)"
                 )
         hold_s = max(self._top_hold_s(BRISK, self._straights[i]) for i in self._fast)
         if best["brisk"] >= TOP_BAND_MPS and hold_s < self.top_hold_min_s:
             notes.append(
                 f"track {self.track.name!r}: even a brisk driver holds a speed above "
                 f"{TOP_BAND_MPS:g} m/s for only about {hold_s:.0f} s a lap here, so the top "
-                "band's cruising and braking fill slowly: ndst-train (2 km straights) fills "
-                "them in one lap"
+                "band's cruising and braking fill slowly: personal-train or ndst-train "
+                "(2 km straights) fill them in one take"
             )
         if not any(s.length_m >= self.stop_min_straight_m for s in self._straights):
             notes.append(
