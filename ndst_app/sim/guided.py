@@ -151,6 +151,7 @@ class GuidedTake:
     # so a take that starts on its longest straight shows the launch all the way up.
     hold_parity: int = 1
     ease_fraction: float = 0.55  # a fast straight eases off after this fraction of its length
+    launch_ease_fraction: float = 0.85  # the same, on the straight the car starts on
     zone_min_mps: float = 12.0  # lowest zone target
     zone_max_mps: float = 25.0  # highest zone target
     zone_bands: int = 4  # zone targets are drawn from this many slices in turn
@@ -287,8 +288,11 @@ class GuidedTake:
                     # reaches soon and cruises at, and a gentle one approaches all the way.
                     self._legs.append(Leg(max(s0, 0.0), ease, "fast"))
                 else:
-                    # A fast pass, easing off late: slowing a little above 28 m/s.
-                    self._legs.append(Leg(s0 + self.ease_fraction * s.length_m, ease, "fast"))
+                    # A fast pass, easing off late: slowing a little above 28 m/s. From a
+                    # standing start later still: a gentle driver needs most of the straight
+                    # to get near their top speed, which is what a PB cannot guess.
+                    frac = self.launch_ease_fraction if s0 <= 0.0 < end else self.ease_fraction
+                    self._legs.append(Leg(s0 + frac * s.length_m, ease, "fast"))
                 continue
             # A long straight is planned in parts, so that a lap of long straights still has
             # stops and zones every few hundred metres.
