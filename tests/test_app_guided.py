@@ -30,6 +30,7 @@ def app(tmp_path):
         open_browser=False,
         warm_up_models=False,
         driver="gina",
+        track="circuit-train",  # the stretches below are this track's
     )
     app = App(cfg)
     app.hub.set_controller(CID)
@@ -48,7 +49,8 @@ def tick(app, n=1):
 def test_guided_take_is_the_default_and_records_its_stop(app):
     loop, h = app.loop, app.loop.h
     assert h.target_mode.value == TARGET_GUIDED and loop.target.guided
-    assert "ndst-train" in h.guided_note.content  # circuit-train is short for a gentle driver
+    # circuit-train is short for a gentle driver: the note names the track made for a take.
+    assert "personal-train" in h.guided_note.content
     # Drive freely at 20 m/s to the end of the first straight, then record a guided take
     # there: its programme starts where the car is.
     app.loop.commands.put(st.SetTarget(CID, False, 20.0, guided=False))
