@@ -26,6 +26,7 @@ from ndst_app.config import WorldConfig
 from ndst_app.data.session import Session, SessionError, SessionWriter
 from ndst_app.drivers.noise import CorrelatedNoise
 from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
+from ndst_app.fileio import write_json
 from ndst_app.nn.train import Progress, TrainConfig
 from ndst_app.recording import StopRule, describe_world, run_drive
 from ndst_app.sim.targets import ConstantTarget
@@ -247,6 +248,4 @@ def add_to_card(model_dir: Path, metrics: dict) -> None:
     path = Path(model_dir) / "card.json"
     card = json.loads(path.read_text())
     card.setdefault("metrics", {}).update(metrics)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
+    write_json(path, card, sort_keys=True)

@@ -22,8 +22,9 @@ from ndst_app.analysis.coverage import coverage_of_sessions
 from ndst_app.analysis.metrics import load_session_track
 from ndst_app.analysis.training_rows import IntentConfig, training_rows
 from ndst_app.data.names import validate_driver_name, validate_session_id
-from ndst_app.data.session import Session, SessionError, fsync_dir, list_sessions, new_id_dir
+from ndst_app.data.session import Session, SessionError, list_sessions, new_id_dir
 from ndst_app.drivers.envelope import DriverEnvelope
+from ndst_app.fileio import fsync_dir
 from ndst_app.nn.checkpoint import CARD_NAME, WEIGHTS_NAME, file_sha256, load_bdm
 from ndst_app.nn.dataset import DriveArrays, load_drive_arrays, usable_rows
 from ndst_app.nn.preprocess import ActionScale

@@ -420,7 +420,7 @@ def test_new_session_ids_are_sortable_and_valid() -> None:
 
 
 def test_new_id_dir_draws_again_on_a_clash(tmp_path: Path, monkeypatch) -> None:
-    import ndst_app.data.session as session_mod
+    import ndst_app.data.ids as session_mod
 
     ids = iter(["20261217-120000-aaaa", "20261217-120000-aaaa", "20261217-120000-bbbb"])
     monkeypatch.setattr(session_mod, "new_session_id", lambda: next(ids))

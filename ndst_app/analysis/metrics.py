@@ -18,10 +18,7 @@ without torch, viser or pybullet.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import secrets
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -31,6 +28,7 @@ import numpy as np
 
 from ndst_app.data.session import Session
 from ndst_app.drivers.guard_rules import rule_counts
+from ndst_app.fileio import json_safe, write_json
 from ndst_app.sim.track import Track, TrackError, load_track
 
 __all__ = [
@@ -505,7 +503,7 @@ def drive_metrics(
         "guard_rules": guard_rules,
         "per_road_type": per_road,
     }
-    return _json_safe(metrics)
+    return json_safe(metrics)
 
 
 def session_metrics(path: Path | str | Session) -> Metrics:
@@ -560,32 +558,8 @@ def style_fidelity(
 # ----------------------------------------------------------------------------- output
 
 
-def _json_safe(x: Any) -> Any:
-    # numpy scalars are not JSON-serializable and NaN is not JSON: convert once, at the end.
-    if isinstance(x, Mapping):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, bool | np.bool_):
-        return bool(x)
-    if isinstance(x, int | np.integer):
-        return int(x)
-    if isinstance(x, float | np.floating):
-        f = float(x)
-        return f if math.isfinite(f) else None
-    return x
-
-
 def write_metrics_json(path: Path | str, metrics: Mapping[str, Any]) -> Path:
     """Write metrics as pretty JSON (atomically: a reader never sees half a file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return write_json(path, metrics)

@@ -15,7 +15,7 @@ import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
-from ndst_app.data.session import fsync_dir
+from ndst_app.fileio import fsync_dir
 
 __all__ = [
     "OutputError",

@@ -11,18 +11,15 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
-import math
 import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
 from ndst_app import __version__
+from ndst_app.fileio import atomic_write, write_json
 from ndst_app.nn.bdm import BDM
 from ndst_app.nn.pb import PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig
@@ -58,37 +55,6 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
-
-
-def _jsonable(value: Any) -> Any:
-    """Card values as strict JSON: numpy scalars to Python, non-finite floats to null."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write beside the target then rename, so a reader or a crash never sees half a file."""
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _architecture(model: nn.Module) -> str:
@@ -141,10 +107,9 @@ def save_model(directory: str | os.PathLike[str], model: nn.Module, card: dict[s
         k: v.detach().to("cpu", memory_format=torch.contiguous_format, copy=True)
         for k, v in model.state_dict().items()
     }
-    _atomic_write(weights, lambda p: torch.save(state, p))
+    atomic_write(weights, lambda p: torch.save(state, p))
     full["weights_sha256"] = file_sha256(weights)
-    text = json.dumps(_jsonable(full), indent=2, sort_keys=True, allow_nan=False) + "\n"
-    _atomic_write(directory / CARD_NAME, lambda p: p.write_text(text, encoding="utf-8"))
+    write_json(directory / CARD_NAME, full, sort_keys=True)
     return weights
 
 

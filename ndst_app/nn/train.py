@@ -22,6 +22,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ndst_app.fileio import atomic_write
 from ndst_app.nn.bdm import BDM
 from ndst_app.nn.checkpoint import WEIGHTS_NAME, ModelError, load_pb, save_model
 from ndst_app.nn.pb import PB
@@ -288,9 +289,7 @@ def _fit(
             "torch_rng_state": torch.get_rng_state(),
             "fingerprint": task.fingerprint,
         }
-        tmp = last_path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(last_path)
+        atomic_write(last_path, lambda p: torch.save(state, p))
 
     def progress_now(epoch: int, batch: int, loss: float | None, rate: float) -> Progress:
         left = (cfg.epochs - epoch) * n_train + max(0, n_train - batch * cfg.batch_size)

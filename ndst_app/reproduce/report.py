@@ -8,13 +8,11 @@ from __future__ import annotations
 
 import base64
 import html
-import json
-import math
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from ndst_app import fileio
 from ndst_app.reproduce.table import fmt_value, header_and_cells, table_markdown
 
 RESULTS_FILE, TABLE_FILE, REPORT_FILE, FIGURES_DIR = (
@@ -49,25 +47,8 @@ FIDELITY_COMPARE = (
 )
 
 
-def _json_safe(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, Path):
-        return str(x)
-    if hasattr(x, "item") and not isinstance(x, str | bytes):  # numpy scalars
-        return _json_safe(x.item())
-    return x
-
-
 def write_json(path: Path, obj: Any) -> None:
-    text = json.dumps(_json_safe(obj), indent=1, allow_nan=False, ensure_ascii=False) + "\n"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
+    fileio.write_json(path, obj, indent=1, ensure_ascii=False)
 
 
 # ----------------------------------------------------------------------------- claims
