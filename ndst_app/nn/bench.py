@@ -12,9 +12,10 @@ import numpy as np
 import torch
 
 from ndst_app.nn.bdm import BDM
+from ndst_app.nn.fit import TrainConfig, torch_threads
 from ndst_app.nn.pb import NDST, PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig, crop_resize, to_tensor
-from ndst_app.nn.train import TrainConfig, _torch_threads, compute_features, train_bdm, train_pb
+from ndst_app.nn.train import compute_features, train_bdm, train_pb
 
 
 def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 20) -> float:
@@ -53,7 +54,7 @@ def bench_nn(
     policy = NDST(bdm, pb, scale)
     results: dict[str, float] = {}
 
-    with _torch_threads(1), torch.inference_mode():
+    with torch_threads(1), torch.inference_mode():
         x = to_tensor(crop_resize(frame, input_cfg))
         speed = torch.tensor([15.0])
         target = torch.tensor([20.0])
@@ -73,7 +74,7 @@ def bench_nn(
         0, 256, size=(max(train_samples, feature_frames), h, w, 3), dtype=np.uint8
     )
     for threads in (1, 2):
-        with _torch_threads(threads):
+        with torch_threads(threads):
             compute_features(bdm, images[:64], np.zeros(64, np.float32))  # warm-up
             t0 = time.perf_counter()
             compute_features(
