@@ -1,12 +1,19 @@
 """Imports run one way: sim never imports torch, viser or the app; only app imports viser;
-nn never imports sim; data never imports torch or viser."""
+nn never imports sim; data never imports torch or viser; nothing but the CLI imports the CLI;
+no relative imports; no import cycles between ndst_app's modules.
+
+The checks are functions of a package tree (`check_tree`), so the tests below also plant a
+violation in a copy of the package and see it reported.
+"""
+
+from __future__ import annotations
 
 import ast
+import shutil
 from pathlib import Path
 
-import pytest
-
 PKG = Path(__file__).resolve().parents[1] / "ndst_app"
+CLI = ("ndst_app.cli",)  # the CLI's modules are ndst_app.cli and ndst_app.cli_*
 
 RULES = {
     "sim": {"torch", "viser", "ndst_app.app", "ndst_app.nn", "ndst_app.drivers", "ndst_app.data"},
@@ -15,52 +22,142 @@ RULES = {
     "analysis": {"torch", "viser", "pybullet", "ndst_app.app"},
     "drivers": {"viser", "ndst_app.app"},
     "interop": {"torch", "viser", "pybullet", "ndst_app.app", "ndst_app.nn"},
-    "workflows": {"viser", "ndst_app.app", "ndst_app.cli"},
+    "workflows": {"viser", "pybullet", "ndst_app.app"},
+    "reproduce": {"viser", "pybullet", "ndst_app.app"},
     "": {"viser"},  # top-level modules (cli, config, types, ...) except app
 }
 
 
-def imported_modules(path: Path) -> set[str]:
-    names = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+# Function-level imports count too (a lazy import only hides a cycle). The one known cycle:
+# views renders the loop's state and the loop builds its views; the app's restructuring (a
+# snapshot that views renders) removes it.
+LAZY_CYCLE_EDGES = {("ndst_app.app.views", "ndst_app.app.loop")}
+
+
+def module_name(root: Path, path: Path) -> str:
+    parts = list(path.relative_to(root.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imports_of(source: str, module: str, is_package: bool) -> list[tuple[str, int, bool]]:
+    """(imported module, line, relative?) for every import in `source`, relative ones
+    resolved against `module`. `from a import b` yields a.b as well as a (b may be a module)."""
+    out: list[tuple[str, int, bool]] = []
+    for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
-            names |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-    return names
+            out += [(a.name, node.lineno, False) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".")
+                base = base if is_package else base[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            out.append((name, node.lineno, bool(node.level)))
+            out += [(f"{name}.{a.name}", node.lineno, bool(node.level)) for a in node.names]
+    return out
 
 
-def files_of(part: str) -> list[Path]:
-    if part:
-        return sorted((PKG / part).rglob("*.py"))
-    return sorted(PKG.glob("*.py"))
+def _banned(name: str, banned: set[str]) -> str | None:
+    return next((b for b in banned if name == b or name.startswith(b + ".")), None)
 
 
-@pytest.mark.parametrize("part", sorted(RULES))
-def test_import_direction(part):
-    bad = []
-    for f in files_of(part):
-        for name in imported_modules(f):
-            for banned in RULES[part]:
-                if name == banned or name.startswith(banned + "."):
-                    bad.append(f"{f.relative_to(PKG)} imports {name}")
-    assert not bad, "\n".join(bad)
+def _is_cli(module: str) -> bool:
+    return module == "ndst_app.cli" or module.startswith("ndst_app.cli_")
 
 
-def test_only_app_imports_viser():
-    offenders = [
-        str(f.relative_to(PKG))
-        for f in PKG.rglob("*.py")
-        if "app" not in f.relative_to(PKG).parts[:1]
-        and any(n == "viser" or n.startswith("viser.") for n in imported_modules(f))
-    ]
-    assert not offenders
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle of the import graph as [a, b, ..., a], or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return path[path.index(nxt) :] + [nxt]
+            if nxt not in state and (found := visit(nxt)) is not None:
+                return found
+        path.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (found := visit(node)) is not None:
+            return found
+    return None
 
 
-def test_pybullet_only_in_the_renderer():
-    users = {
-        str(f.relative_to(PKG))
-        for f in PKG.rglob("*.py")
-        if any(n == "pybullet" or n.startswith("pybullet") for n in imported_modules(f))
-    }
-    assert users <= {"sim/render.py"}
+def check_tree(root: Path) -> list[str]:
+    """Every rule broken by the package at `root` (a folder named like the package), one
+    line each: banned imports per part, imports of the CLI, relative imports and one import
+    cycle among the modules."""
+    problems: list[str] = []
+    files = sorted(root.rglob("*.py"))
+    modules = {module_name(root, f): f for f in files}
+    graph: dict[str, set[str]] = {}
+    for module, f in modules.items():
+        source = f.read_text(encoding="utf-8")
+        rel = f.relative_to(root)
+        part = rel.parts[0] if len(rel.parts) > 1 else ""
+        for name, line, relative in imports_of(source, module, f.name == "__init__.py"):
+            where = f"{rel}:{line}"
+            if relative:
+                problems.append(f"{where}: relative import of {name} (import ndst_app.… instead)")
+            if part in RULES and part != "app" and (b := _banned(name, RULES[part])):
+                problems.append(f"{where}: {part or 'top level'} must not import {b} ({name})")
+            if part != "app" and _banned(name, {"viser"}):
+                problems.append(f"{where}: only app imports viser ({name})")
+            if _banned(name, {"pybullet"}) and str(rel) != "sim/render.py":
+                problems.append(f"{where}: only sim/render.py imports pybullet")
+            if _is_cli(name) and not _is_cli(module):
+                problems.append(f"{where}: {module} imports the CLI ({name}); call a workflow")
+        for name, _, _ in imports_of(source, module, f.name == "__init__.py"):
+            if name in modules and name != module and (module, name) not in LAZY_CYCLE_EDGES:
+                graph.setdefault(module, set()).add(name)
+    cycle = find_cycle(graph)
+    if cycle is not None:
+        problems.append("import cycle: " + " -> ".join(cycle))
+    return problems
+
+
+def test_the_package_keeps_its_import_rules():
+    problems = check_tree(PKG)
+    assert not problems, "\n".join(problems)
+
+
+def _copy(tmp_path: Path) -> Path:
+    copy = tmp_path / "ndst_app"
+    shutil.copytree(PKG, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    return copy
+
+
+def test_a_reproduce_module_importing_the_cli_fails(tmp_path):
+    copy = _copy(tmp_path)
+    target = copy / "reproduce" / "report.py"
+    target.write_text(target.read_text() + "\nfrom ndst_app import cli\n")
+    problems = check_tree(copy)
+    assert any("reproduce/report.py" in p and "imports the CLI" in p for p in problems), problems
+
+
+def test_a_planted_cycle_fails(tmp_path):
+    copy = _copy(tmp_path)
+    (copy / "planted_a.py").write_text("import ndst_app.planted_b\n")
+    (copy / "planted_b.py").write_text("from ndst_app import planted_a\n")
+    problems = check_tree(copy)
+    assert "import cycle: ndst_app.planted_a -> ndst_app.planted_b -> ndst_app.planted_a" in (
+        problems
+    ), problems
+
+
+def test_a_relative_import_fails_and_is_resolved(tmp_path):
+    copy = _copy(tmp_path)
+    target = copy / "sim" / "vehicle.py"
+    target.write_text(target.read_text() + "\nfrom ..nn import bdm\n")
+    problems = check_tree(copy)
+    assert any("sim/vehicle.py" in p and "relative import of ndst_app.nn" in p for p in problems)
+    assert any("sim/vehicle.py" in p and "must not import ndst_app.nn" in p for p in problems)
