@@ -9,6 +9,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,8 +130,9 @@ def bench_personalize(
     folder first (about 2 minutes, not timed). Models are written to a temporary copy of
     MODELS/baseline, so nothing is added to MODELS. Keys: personalize_<n>thread_<stage>_s.
     """
-    from ndst_app.personalize import PersonalizeConfig, personalize
+    from ndst_app.personalize_config import PersonalizeConfig
     from ndst_app.policies import baseline_dir
+    from ndst_app.workflows.personalize import PersonalizeJob, personalize
 
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -141,16 +143,10 @@ def bench_personalize(
         shutil.copytree(baseline_dir(Path(models_dir)), baseline_dir(models))
         results: dict[str, float] = {}
         for n in threads:
-            cfg = PersonalizeConfig(**BENCH_RECIPE, threads=n)
+            cfg = replace(PersonalizeConfig(), **BENCH_RECIPE, threads=n)
+            job = PersonalizeJob(path.parent.name, path.parent.parent, models, (path.name,), cfg)
             t0 = time.perf_counter()
-            result = personalize(
-                path.parent.name,
-                path.parent.parent,
-                models,
-                cfg,
-                session_ids=[path.name],
-                log=lambda m: None,
-            )
+            result = asdict(personalize(job, log=lambda m: None))
             results |= personalize_figures(n, result, time.perf_counter() - t0)
     return results
 

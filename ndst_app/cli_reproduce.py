@@ -9,13 +9,17 @@ which `cli.main` prints before exiting with code 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shlex
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ndst_app.cli_train import personalize_flags
+from ndst_app.cliflags import given
 from ndst_app.helptext import fill_paragraphs as _text
+from ndst_app.personalize_config import PersonalizeConfig
 
 __all__ = ["add_parsers", "cmd_compare", "cmd_reproduce"]
 
@@ -57,9 +61,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         retrain_baseline=args.retrain_baseline,
         jobs=args.jobs,
         seed=args.seed,
-        longitudinal_scale=args.longitudinal_scale,
-        lookahead=args.lookahead,
+        pb_options=tuple(given(args, PersonalizeConfig).items()),
     )
+    cfg.pb_config()  # a bad option fails now, not after step 1's recordings
     results = reproduce(cfg, _stderr, _command())
     print(results["paths"]["report"])
     return 0
@@ -144,18 +148,17 @@ def add_parsers(sub: Any, dirs: Callable[[argparse.ArgumentParser], None]) -> No
         help="drives run in parallel, one process each (2)",
     )
     p.add_argument("--seed", type=int, default=0, help="PB training seed (0)")
-    p.add_argument(
-        "--longitudinal-scale",
-        type=float,
-        default=1.0,
-        metavar="K",
-        help="PB option: throttle and brake weighed K times more in its loss (1 = the "
-        "authors' scaling; `personalize --longitudinal-scale`)",
-    )
-    p.add_argument(
-        "--lookahead",
-        action="store_true",
-        help="PB option: the road's curvature ahead as a fifth input (`personalize --lookahead`)",
+    # Every personalize option, over the paper's method (which reproduce runs by default).
+    paper = dataclasses.asdict(PersonalizeConfig.paper(threads=2))
+    budgeted = {
+        "epochs": "the budget's",
+        "patience_epochs": "the budget's",
+        "chunk_s": "the budget's",
+    }
+    personalize_flags(
+        p.add_argument_group("PB options (`ndst-app personalize`), over the paper's method"),
+        ("seed",),
+        paper | budgeted,
     )
     dirs(p)
     p.set_defaults(func=cmd_reproduce)

@@ -8,11 +8,10 @@ cached outputs and road features (computed once per run) reach the PB's training
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,84 +19,18 @@ import numpy as np
 
 from ndst_app.analysis.coverage import coverage_of_sessions
 from ndst_app.analysis.metrics import load_session_track
-from ndst_app.analysis.training_rows import IntentConfig, training_rows
-from ndst_app.data.names import validate_driver_name, validate_session_id
-from ndst_app.data.session import Session, SessionError, list_sessions, new_id_dir
+from ndst_app.analysis.training_rows import training_rows
+from ndst_app.data.names import validate_driver_name
+from ndst_app.data.session import Session, SessionError, list_sessions
 from ndst_app.drivers.envelope import DriverEnvelope
-from ndst_app.fileio import fsync_dir
-from ndst_app.nn.checkpoint import CARD_NAME, WEIGHTS_NAME, file_sha256, load_bdm
+from ndst_app.modelstore import ModelStore
+from ndst_app.nn.checkpoint import WEIGHTS_NAME, file_sha256, load_bdm
 from ndst_app.nn.dataset import DriveArrays, load_drive_arrays, usable_rows
 from ndst_app.nn.preprocess import ActionScale
 from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
-from ndst_app.policies import baseline_dir
+from ndst_app.personalize_config import PersonalizeConfig
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.version import code_version
-
-
-@dataclass(frozen=True)
-class PersonalizeConfig:
-    """Budget and split of one personalization run."""
-
-    epochs: int = 40  # maximum epochs
-    patience_epochs: int = 6  # early stopping
-    lr: float = 1e-4  # Adam learning rate (the authors' 1e-4)
-    batch_size: int = 64  # the authors' batch size
-    val_fraction: float = 0.2  # held out, as whole chunks of driving (the authors: 20 %)
-    chunk_s: float = 10.0  # length of a validation chunk
-    threads: int = 1  # torch threads: 1 beside the app's driving loop
-    seed: int = 0  # initialisation, split and shuffling
-    # Option, not the authors' (1 = their scaling): multiplies the throttle and brake targets
-    # of the PB's MSE on top of the BDM's scale. A gentle style's approach to 30 m/s hangs on
-    # throttle differences of 0.01, which at scale 1 are lost next to the x10 steering.
-    longitudinal_scale: float = 1.0
-    # After training, refit the PB's linear output layer by least squares with dropout off
-    # (nn/train.refit_pb_head): removes the dropout train/drive shift, kept only if the
-    # validation loss improves.
-    head_refit: bool = True
-    # Not the authors' (the default recipe; `paper()` turns it off): a fifth PB input, the
-    # road's curvature ahead from the track map (sim/lookahead.py). Sessions must be on tracks
-    # that load; driving then needs the track too (the CLI and the app give it).
-    lookahead: bool = True
-    # Not the authors' (default recipe): after early stopping has chosen the epoch count, train
-    # again on every row, the validation chunks too (nn/train.train_pb).
-    retrain_all_rows: bool = True
-    # Not the authors' (default recipe): the PB learns the driver's intended pedal, the
-    # throttle - brake averaged over this centred window (analysis/training_rows.py), not a
-    # keyboard's on/off flicker; 0 trains on the recorded command.
-    pedal_window_s: float = 1.0
-    # Not the authors' (default recipe): the driver's own stops under a target > 0 train with
-    # target 0, so that "standing, target 20" is never taught as "brake".
-    waits_target_zero: bool = True
-    # Not the authors' (default recipe): measure the driver's envelope (drivers/envelope.py)
-    # into the card; driving then keeps the PB inside it, or inside what the BDM does.
-    envelope: bool = True
-
-    def __post_init__(self) -> None:
-        if not self.longitudinal_scale > 0:
-            raise ValueError(f"longitudinal_scale must be > 0, got {self.longitudinal_scale}")
-        if not self.pedal_window_s >= 0:
-            raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
-
-    @classmethod
-    def paper(cls, **changes: Any) -> PersonalizeConfig:
-        """The authors' method: four inputs, one training run, the recorded labels, no
-        envelope (the default of `reproduce`; `personalize --paper`)."""
-        return cls(
-            **{
-                "lookahead": False,
-                "retrain_all_rows": False,
-                "pedal_window_s": 0.0,
-                "waits_target_zero": False,
-                "envelope": False,
-                **changes,
-            }
-        )
-
-    @property
-    def intent(self) -> IntentConfig:
-        return IntentConfig(
-            pedal_window_s=self.pedal_window_s, waits_target_zero=self.waits_target_zero
-        )
 
 
 def _pb_scale(bdm_scale: ActionScale, longitudinal: float) -> ActionScale:
@@ -223,14 +156,10 @@ def personalize(
         stages[name] = now - mark
         mark = now
 
-    driver_dir = Path(models_dir) / "personal" / validate_driver_name(driver)
-    given_dir = None
-    if model_id is not None:
-        # The app claims its id (an empty folder) when the job starts; a model is never
-        # overwritten, and this is checked before the minute of feature caching.
-        given_dir = driver_dir / validate_session_id(model_id)
-        if (given_dir / "card.json").exists():
-            raise FileExistsError(f"personal model {given_dir} already exists; pick another id")
+    store = ModelStore(models_dir)
+    # The app claims its id (an empty folder) when the job starts; a model is never
+    # overwritten, and this is checked before the minute of feature caching.
+    given_dir = store.unclaimed(driver, model_id) if model_id is not None else None
     sessions, skipped = training_sessions(sessions_dir, driver, session_ids)
     for line in skipped:
         log(f"left out {line}")
@@ -252,7 +181,7 @@ def personalize(
         log("warning: the data cannot teach these situations: " + "; ".join(coverage.gaps))
 
     stage("sessions_s")
-    bdm_path = baseline_dir(models_dir)
+    bdm_path = store.baseline
     bdm, bdm_card = load_bdm(bdm_path)
     bdm_sha = file_sha256(bdm_path / "model.pt")
     from ndst_app.nn.preprocess import InputConfig
@@ -292,7 +221,7 @@ def personalize(
         log(f"look-ahead input: {ahead_cfg.size} bins of {ahead_cfg.bin_m:g} m (an option)")
     stage("lookahead_s")
 
-    out_dir = new_id_dir(driver_dir) if given_dir is None else given_dir
+    out_dir = store.claim(driver) if given_dir is None else given_dir
     train_cfg = TrainConfig(
         epochs=cfg.epochs,
         batch_size=cfg.batch_size,
@@ -367,8 +296,5 @@ def publish_model(work: Path, out_dir: Path, result: dict[str, Any]) -> None:
         shutil.rmtree(work, ignore_errors=True)
         result["model_path"] = None
         return
-    for name in (WEIGHTS_NAME, CARD_NAME):
-        os.replace(work / name, out_dir / name)
-    fsync_dir(out_dir)
-    shutil.rmtree(work, ignore_errors=True)
+    ModelStore.publish(work, out_dir)
     result["model_path"] = str(out_dir / WEIGHTS_NAME)

@@ -1,8 +1,7 @@
 """Policy specs -> drivers: `baseline`, `personal:NAME[/ID]`, `scripted:SPEC` (style or persona).
 
-Model folders: `<models>/baseline/` (shipped) and `<models>/personal/<driver>/<id>/`, each a
-`model.pt` + `card.json` (see `ndst_app.nn.checkpoint`). A personal model names the BDM it was
-trained on by hash; loading refuses a PB whose BDM is not the one found beside it.
+Model folders are laid out by `ndst_app.modelstore.ModelStore`. A personal model names the
+BDM it was trained on by hash; loading refuses a PB whose BDM is not the one found beside it.
 """
 
 from __future__ import annotations
@@ -13,6 +12,7 @@ from typing import Any
 
 from ndst_app.config import WorldConfig
 from ndst_app.data.names import validate_driver_name, validate_session_id
+from ndst_app.modelstore import ModelStore
 from ndst_app.sim.track import Track
 
 
@@ -58,30 +58,16 @@ def parse_policy(text: str) -> PolicySpec:
 
 
 def baseline_dir(models_dir: Path) -> Path:
-    return Path(models_dir) / "baseline"
+    return ModelStore(models_dir).baseline
 
 
 def personal_models(models_dir: Path, driver: str) -> list[Path]:
     """The driver's model folders, oldest first (ids sort by creation time)."""
-    root = Path(models_dir) / "personal" / validate_driver_name(driver)
-    if not root.is_dir():
-        return []
-    return sorted(p for p in root.iterdir() if (p / "card.json").is_file())
+    return ModelStore(models_dir).personal(driver)
 
 
 def personal_dir(models_dir: Path, spec: PolicySpec) -> Path:
-    models = personal_models(models_dir, spec.driver)
-    if spec.model_id:
-        match = [p for p in models if p.name == spec.model_id]
-        if not match:
-            raise ValueError(f"no personal model '{spec.model_id}' for driver '{spec.driver}'")
-        return match[0]
-    if not models:
-        raise ValueError(
-            f"driver '{spec.driver}' has no personal model in {models_dir}/personal "
-            f"(run `ndst-app personalize --driver {spec.driver}`)"
-        )
-    return models[-1]
+    return ModelStore(models_dir).find(spec.driver, spec.model_id)
 
 
 def load_ndst(models_dir: Path, spec: PolicySpec):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import TextIO
+from typing import Any, TextIO
 
 
 class ProgressBar:
@@ -48,3 +48,35 @@ class ProgressBar:
         if self._tty:
             self.stream.write("\n")
         self.stream.flush()
+
+
+class EpochBars:
+    """Training progress (`nn.fit.Progress`) as bars: one for feature caching, one per epoch.
+    The one adapter the CLI's train-baseline and personalize and `reproduce` share."""
+
+    def __init__(self, label: str = "", losses: bool = False) -> None:
+        self.label = label
+        self.losses = losses  # show train loss and speed too, not only the validation loss
+        self.bar: ProgressBar | None = None
+        self.key = ""
+
+    def __call__(self, p: Any) -> None:
+        key = "features" if p.stage == "features" else f"epoch {p.epoch}/{p.epochs}"
+        if key != self.key:
+            self.close()
+            self.key = key
+            label = f"{self.label} {key}" if self.label else key
+            self.bar = ProgressBar(p.batches, label=label, unit=" batches")
+        val = "-" if p.val_loss is None else f"{p.val_loss:.4f}"
+        if self.losses:
+            loss = "-" if p.train_loss is None else f"{p.train_loss:.4f}"
+            note = f"train {loss} val {val} {p.samples_per_s:.0f}/s"
+        else:
+            note = "" if p.val_loss is None else f"val {val}"
+        assert self.bar is not None
+        self.bar.update(p.batch, note)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None

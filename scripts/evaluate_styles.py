@@ -22,13 +22,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, replace
+from multiprocessing import get_context
 from pathlib import Path
 
 from ndst_app.analysis.metrics import relative_difference, relative_error
-from ndst_app.personalize import PersonalizeConfig, personalize
+from ndst_app.cliflags import add_config_flags, given
+from ndst_app.fileio import write_json
+from ndst_app.personalize_config import PersonalizeConfig
+from ndst_app.workflows.drive import DriveConfig, drive
+from ndst_app.workflows.personalize import PersonalizeJob, personalize
 
 FIXED_POLICIES = {
     "A (source)": "scripted:style-a",
@@ -48,26 +52,18 @@ def source_of(row: str) -> str | None:
 
 
 RUNS = {
-    "ndst_test": [
-        "--track",
-        "ndst-test",
-        "--distance",
-        "6000",
-        "--target-speed",
-        "20",
-        "--start-speed",
-        "20",
-    ],
-    "straight": [
-        "--track",
-        "straight-10km",
-        "--distance",
-        "4000",
-        "--target-speed",
-        "30",
-        "--start-station",
-        "5",
-    ],
+    "ndst_test": {
+        "track": "ndst-test",
+        "distance_m": 6000.0,
+        "target_speed_mps": 20.0,
+        "start_speed_mps": 20.0,
+    },
+    "straight": {
+        "track": "straight-10km",
+        "distance_m": 4000.0,
+        "target_speed_mps": 30.0,
+        "start_station_m": 5.0,
+    },
 }
 KEYS = {
     "straight": ("dist_to_target_from_standstill_m", "ax_p95_mps2", "gg_area", "off_road_events"),
@@ -85,24 +81,10 @@ KEYS = {
 
 
 def run_drive(policy: str, run: str, out: Path, models: Path) -> dict:
-    cmd = [
-        sys.executable,
-        "-m",
-        "ndst_app.cli",
-        "drive",
-        "--policy",
-        policy,
-        *RUNS[run],
-        "--out",
-        str(out / run),
-        "--models-dir",
-        str(models),
-    ]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"{policy} on {run} failed:\n{proc.stderr[-2000:]}")
-    folder = Path(proc.stdout.strip().splitlines()[-1])
-    return json.loads((folder / "metrics.json").read_text()) | {"session": str(folder)}
+    """One closed-loop drive (in a worker process: drives run in parallel)."""
+    cfg = DriveConfig(policy=policy, out_dir=out / run, models_dir=models, **RUNS[run])
+    result = drive(cfg)
+    return result.metrics | {"session": str(result.path)}
 
 
 def main() -> None:
@@ -112,12 +94,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/style-eval"))
     ap.add_argument("--skip-train", action="store_true", help="use the newest existing PBs")
     ap.add_argument("--reuse", type=Path, help="drive the PBs of this earlier results.json")
-    ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--longitudinal-scale", type=float, default=1.0, help="PersonalizeConfig")
-    ap.add_argument("--no-head-refit", action="store_true", help="PersonalizeConfig")
-    ap.add_argument("--lookahead", action="store_true", help="PersonalizeConfig (an option)")
-    ap.add_argument("--retrain-all-rows", action="store_true", help="PersonalizeConfig (option)")
+    # Every personalize option; the base is the paper's PB (or --default-recipe's).
+    add_config_flags(ap, PersonalizeConfig, skip=("seed",), shown_defaults={"threads": 2})
     ap.add_argument(
         "--default-recipe",
         action="store_true",
@@ -135,13 +114,17 @@ def main() -> None:
         raise SystemExit("--skip-train drives the newest PB per style: give one seed")
     policies = dict(FIXED_POLICIES)
     training = {}
+    options = given(args, PersonalizeConfig)
+    base = PersonalizeConfig() if args.default_recipe else PersonalizeConfig.paper()
     if args.reuse is not None:
         earlier = json.loads(args.reuse.read_text())
         seeds, training = earlier["seeds"], earlier["training"]
-        args.longitudinal_scale = earlier["longitudinal_scale"]
-        args.no_head_refit = not earlier["head_refit"]
-        args.lookahead = earlier["lookahead"]
-        args.retrain_all_rows = earlier.get("retrain_all_rows", False)
+        options = earlier.get("pb_options") or {
+            "longitudinal_scale": earlier["longitudinal_scale"],
+            "head_refit": earlier["head_refit"],
+            "lookahead": earlier["lookahead"],
+            "retrain_all_rows": earlier.get("retrain_all_rows", False),
+        }
         for row, t in training.items():
             model = Path(t["model_dir"])
             policies[row] = f"personal:{model.parent.name}/{model.name}"
@@ -153,34 +136,16 @@ def main() -> None:
             policies[row] = f"personal:{driver}"
             continue
         # The style experiment's tables are the paper's PB plus the named options.
-        make = PersonalizeConfig if args.default_recipe else PersonalizeConfig.paper
-        cfg = make(
-            epochs=args.epochs,
-            threads=2,
-            seed=seed,
-            longitudinal_scale=args.longitudinal_scale,
-            head_refit=not args.no_head_refit,
-            lookahead=args.lookahead or args.default_recipe,
-            retrain_all_rows=args.retrain_all_rows or args.default_recipe,
-        )
-        r = personalize(driver, args.sessions, args.models_dir, cfg, log=print)
+        cfg = replace(base, **({"threads": 2} | options | {"seed": seed}))
+        r = asdict(personalize(PersonalizeJob(driver, args.sessions, args.models_dir, config=cfg)))
         policies[row] = f"personal:{driver}/{Path(r['model_dir']).name}"
-        training[row] = {
-            k: r[k]
-            for k in (
-                "model_dir",
-                "best_val_loss",
-                "best_epoch",
-                "epochs_done",
-                "wall_s",
-                "history",
-                "head_refit",
-            )
-            if k in r
+        keys = ("model_dir", "best_val_loss", "best_epoch", "epochs_done", "wall_s", "history")
+        training[row] = {k: r[k] for k in (*keys, "head_refit")} | {
+            "model_dir": str(r["model_dir"])
         }
         print(f"{row}: {r['model_dir']} val {r['best_val_loss']:.5f} {r['wall_s']:.0f} s")
     jobs = [(name, policy, run) for run in RUNS for name, policy in policies.items()]
-    with ThreadPoolExecutor(args.jobs) as pool:
+    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
         futures = {
             (name, run): pool.submit(run_drive, policy, run, args.out, args.models_dir)
             for name, policy, run in jobs
@@ -214,21 +179,22 @@ def main() -> None:
                 f"BDM {bdm[run].get(key)} rel {relative_error(bdm[run].get(key), src)}"
             )
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(
-        json.dumps(
-            {
-                "training": training,
-                "seeds": earlier["seeds"] if args.reuse is not None else seeds,
-                "reused_from": str(args.reuse) if args.reuse is not None else None,
-                "longitudinal_scale": args.longitudinal_scale,
-                "head_refit": not args.no_head_refit,
-                "lookahead": args.lookahead,
-                "retrain_all_rows": args.retrain_all_rows,
-                "table": table,
-            },
-            indent=1,
-        )
-        + "\n"
+    applied = replace(base, **options)
+    write_json(
+        args.out / "results.json",
+        {
+            "training": training,
+            "seeds": earlier["seeds"] if args.reuse is not None else seeds,
+            "reused_from": str(args.reuse) if args.reuse is not None else None,
+            "pb_options": options,
+            "default_recipe": args.default_recipe,
+            "longitudinal_scale": applied.longitudinal_scale,
+            "head_refit": applied.head_refit,
+            "lookahead": applied.lookahead,
+            "retrain_all_rows": applied.retrain_all_rows,
+            "table": table,
+        },
+        indent=1,
     )
 
 

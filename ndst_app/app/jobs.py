@@ -38,17 +38,12 @@ class JobEvent:
 def personalize_config(budget: TrainBudget):
     """The PersonalizeConfig the app's Personalize button trains with (one torch thread, the
     driving loop keeps the other core); `scripts/evaluate_personas.py` uses it too."""
-    from ndst_app.personalize import PersonalizeConfig
+    from dataclasses import replace
 
-    return PersonalizeConfig(
-        epochs=budget.epochs,
-        patience_epochs=budget.patience_epochs,
-        chunk_s=budget.chunk_s,
-        seed=budget.seed,
-        threads=1,
-        lookahead=budget.lookahead,
-        retrain_all_rows=budget.retrain_all_rows,
-    )
+    from ndst_app.personalize_config import PersonalizeConfig
+
+    # TrainBudget names only PersonalizeConfig fields: every other option keeps its default.
+    return replace(PersonalizeConfig(), threads=1, **asdict(budget))
 
 
 def _worker(
@@ -68,31 +63,23 @@ def _worker(
         import torch
 
         torch.set_num_threads(1)
-        from ndst_app.personalize import personalize
+        from ndst_app.workflows.personalize import PersonalizeJob, personalize
 
-        cfg = personalize_config(budget)
-        result = personalize(
-            driver,
-            Path(sessions_dir),
-            Path(models_dir),
-            cfg,
-            progress=lambda p: events.put(("progress", asdict(p))),
-            stop=stop,
-            log=lambda m: events.put(("log", str(m))),
-            model_id=model_id,
+        job = PersonalizeJob(
+            driver, Path(sessions_dir), Path(models_dir), None, personalize_config(budget), model_id
         )
-        summary = {
-            "model_dir": result.get("model_dir"),
-            "best_val_loss": result.get("best_val_loss"),
-            "epochs_done": result.get("epochs_done"),
-            "stopped": bool(result.get("stopped")),
-            "early_stopped": bool(result.get("early_stopped")),
-            "n_train": result.get("n_train"),
-            "n_val": result.get("n_val"),
-            "wall_s": result.get("wall_s"),
-            "head_refit": result.get("head_refit"),
-            "coverage_ok": (result.get("coverage") or {}).get("ok"),
-        }
+        result = asdict(
+            personalize(
+                job,
+                progress=lambda p: events.put(("progress", asdict(p))),
+                stop=stop,
+                log=lambda m: events.put(("log", str(m))),
+            )
+        )
+        keys = ("best_val_loss", "epochs_done", "stopped", "early_stopped", "n_train", "n_val")
+        summary = {k: result[k] for k in (*keys, "wall_s", "head_refit")}
+        summary["model_dir"] = str(result["model_dir"]) if result["model_dir"] else None
+        summary["coverage_ok"] = result["coverage"].get("ok")
         events.put(("cancelled" if summary["stopped"] else "done", summary))
     except BaseException as e:  # noqa: BLE001 - every failure must reach the GUI as text
         events.put(

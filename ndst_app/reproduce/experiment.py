@@ -20,13 +20,15 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from ndst_app.data.session import Session, SessionError
+from ndst_app.fileio import write_json
 from ndst_app.nn.checkpoint import file_sha256
-from ndst_app.progress import ProgressBar
+from ndst_app.personalize_config import PersonalizeConfig
+from ndst_app.progress import EpochBars, ProgressBar
 from ndst_app.reproduce.budget import Budget, style_recording
 from ndst_app.reproduce.drives import DriveTask, run_tasks, time_limit_s
 from ndst_app.reproduce.rows import NDST_TEST, STRAIGHT, add_derived
@@ -104,8 +106,21 @@ class ExperimentConfig:
     jobs: int = 2  # parallel drives (spawned processes)
     seed: int = 0  # PB training seed
     threads: int = 2  # torch threads for PB training
-    longitudinal_scale: float = 1.0  # PersonalizeConfig option (1 = the authors' scaling)
-    lookahead: bool = False  # PersonalizeConfig option: the road-ahead fifth PB input
+    # PersonalizeConfig fields to change, as (name, value) pairs, over the paper's method at
+    # the budget's epochs (`pb_config`); `reproduce` takes every personalize option this way.
+    pb_options: tuple[tuple[str, Any], ...] = ()
+
+    def pb_config(self) -> PersonalizeConfig:
+        """The PBs' recipe: the authors' PB at the budget, with `pb_options` over it."""
+        b = self.budget
+        paper = PersonalizeConfig.paper(
+            epochs=b.pb_epochs,
+            patience_epochs=b.pb_patience,
+            chunk_s=b.pb_chunk_s,
+            threads=self.threads,
+            seed=self.seed,
+        )
+        return replace(paper, **dict(self.pb_options))
 
 
 def _rel(path: Path | str, root: Path) -> str:
@@ -164,7 +179,7 @@ class Experiment:
 
     def _save_state(self, name: str, value: dict[str, Any]) -> None:
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        (self.state_dir / f"{name}.json").write_text(json.dumps(value, indent=1) + "\n")
+        write_json(self.state_dir / f"{name}.json", value, indent=1)
 
     # -- checks before any work --------------------------------------------------------------
     def person_sessions(self) -> tuple[list[Session], dict[str, Session]]:
@@ -231,7 +246,7 @@ class Experiment:
         fingerprint = {"recipe": asdict(recipe), "train": asdict(cfg)}
         state = self._state("baseline")
         if not (state and state["fingerprint"] == fingerprint and (target / "model.pt").is_file()):
-            bars = _EpochBars("step 0: BDM")
+            bars = EpochBars("step 0: BDM")
             result = train_baseline(data, target, cfg, recipe, True, bars, log=self._quiet)
             bars.close()
             state = {
@@ -272,19 +287,10 @@ class Experiment:
 
     # -- step 2 ------------------------------------------------------------------------------
     def train(self, recordings: dict[str, list[str]], bdm_sha: str) -> dict[str, dict[str, Any]]:
-        from ndst_app.personalize import PersonalizeConfig, personalize
+        from ndst_app.workflows.personalize import PersonalizeJob, personalize
 
-        b = self.cfg.budget
         # reproduce is the paper's experiment: the authors' PB unless an option is asked for.
-        cfg = PersonalizeConfig.paper(
-            epochs=b.pb_epochs,
-            patience_epochs=b.pb_patience,
-            chunk_s=b.pb_chunk_s,
-            threads=self.cfg.threads,
-            seed=self.cfg.seed,
-            longitudinal_scale=self.cfg.longitudinal_scale,
-            lookahead=self.cfg.lookahead,
-        )
+        cfg = self.cfg.pb_config()
         slots = {"PB1": STYLE_A, "PB2": self.cfg.driver or STYLE_B}
         out: dict[str, dict[str, Any]] = {}
         for slot, driver in slots.items():
@@ -308,10 +314,11 @@ class Experiment:
                 self.reused["PBs"] += 1
                 out[slot] = state
                 continue
-            bars = _EpochBars(f"step 2: {slot} ({driver})")
-            result = personalize(driver, sessions_dir, self.models, cfg, ids, bars, log=self._quiet)
+            bars = EpochBars(f"step 2: {slot} ({driver})")
+            job = PersonalizeJob(driver, sessions_dir, self.models, tuple(ids), cfg)
+            result = asdict(personalize(job, bars, log=self._quiet))
             bars.close()
-            if result.get("model_dir") is None:
+            if result["model_dir"] is None:
                 raise SessionError(f"{slot}: training stopped before a model was saved")
             model_dir = Path(result["model_dir"])
             state = {
@@ -329,8 +336,8 @@ class Experiment:
                 "samples_per_s": result["samples_per_s"],
                 "wall_s": result["wall_s"],
                 "history": result["history"],
-                "head_refit": result.get("head_refit"),
-                "coverage_gaps": result.get("coverage", {}).get("gaps", []),
+                "head_refit": result["head_refit"],
+                "coverage_gaps": result["coverage"].get("gaps", []),
             }
             self._save_state(slot, state)
             self.log(
@@ -420,30 +427,6 @@ class Experiment:
                 "stalled": False,
             }
         return out
-
-
-class _EpochBars:
-    """Personalize/train progress as bars: one for the features, one per epoch."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.bar: ProgressBar | None = None
-        self.key = ""
-
-    def __call__(self, p: Any) -> None:
-        key = "features" if p.stage == "features" else f"epoch {p.epoch}/{p.epochs}"
-        if key != self.key:
-            self.close()
-            self.key = key
-            self.bar = ProgressBar(p.batches, label=f"{self.label} {key}", unit=" batches")
-        note = "" if p.val_loss is None else f"val {p.val_loss:.4f}"
-        assert self.bar is not None
-        self.bar.update(p.batch, note)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
 
 
 def recordings_summary(recordings: dict[str, list[str]], root: Path) -> dict[str, Any]:

@@ -315,18 +315,22 @@ def _setup(
             f"{t['epochs_done']} ({t['wall_s']:.0f} s, {t['samples_per_s']:.0f} samples/s)."
             + _refit_text(t.get("head_refit"))
         )
-    k = cfg.longitudinal_scale
+    pb = cfg.pb_config()
+    k = pb.longitudinal_scale
     lines.append(
         "PB loss: the authors' target scaling (steering x10)."
         if k == 1.0
         else f"PB loss: option --longitudinal-scale {k:g} (throttle and brake weighed {k:g} "
         "times more than in the authors' scaling; steering x10)."
     )
-    if cfg.lookahead:
+    if pb.lookahead:
         lines.append(
             "PB inputs: the paper's four and, as an option, the road's curvature 400 m ahead "
             "from the track map (--lookahead)."
         )
+    others = [f"{n}={v}" for n, v in cfg.pb_options if n not in ("longitudinal_scale", "lookahead")]
+    if others:
+        lines.append("PB options over the paper's method: " + ", ".join(others) + ".")
     tests = tests_of(b)
     nt, st = tests[NDST_TEST], tests[STRAIGHT]
     lines.append(

@@ -1,0 +1,91 @@
+"""`PersonalizeConfig`: the recipe and budget of one personalization, the one place its
+options are defined. The CLI's `personalize` and `reproduce` flags are built from its fields
+(ndst_app/cliflags.py), the app's job, benches and scripts derive theirs from its defaults.
+
+No torch here: the CLI builds its flags from this module at every start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from ndst_app.analysis.training_rows import IntentConfig
+
+__all__ = ["PersonalizeConfig"]
+
+
+@dataclass(frozen=True)
+class PersonalizeConfig:
+    """Budget and split of one personalization run."""
+
+    epochs: int = 40  # maximum epochs
+    patience_epochs: int = 6  # early stopping
+    lr: float = 1e-4  # Adam learning rate (the authors' 1e-4)
+    batch_size: int = 64  # the authors' batch size
+    val_fraction: float = 0.2  # held out, as whole chunks of driving (the authors: 20 %)
+    chunk_s: float = 10.0  # length of a validation chunk
+    threads: int = 1  # torch threads: 1 beside the app's driving loop
+    seed: int = 0  # initialisation, split and shuffling
+    # Option, not the authors' (1 = their scaling): multiplies the throttle and brake targets
+    # of the PB's MSE on top of the BDM's scale. A gentle style's approach to 30 m/s hangs on
+    # throttle differences of 0.01, which at scale 1 are lost next to the x10 steering.
+    longitudinal_scale: float = 1.0
+    # After training, refit the PB's linear output layer by least squares with dropout off
+    # (nn/train.refit_pb_head): removes the dropout train/drive shift, kept only if the
+    # validation loss improves.
+    head_refit: bool = True
+    # Not the authors' (the default recipe; `paper()` turns it off): a fifth PB input, the
+    # road's curvature ahead from the track map (sim/lookahead.py). Sessions must be on tracks
+    # that load; driving then needs the track too (the CLI and the app give it).
+    lookahead: bool = True
+    # Not the authors' (default recipe): after early stopping has chosen the epoch count, train
+    # again on every row, the validation chunks too (nn/train.train_pb).
+    retrain_all_rows: bool = True
+    # Not the authors' (default recipe): the PB learns the driver's intended pedal, the
+    # throttle - brake averaged over this centred window (analysis/training_rows.py), not a
+    # keyboard's on/off flicker; 0 trains on the recorded command.
+    pedal_window_s: float = 1.0
+    # Not the authors' (default recipe): the driver's own stops under a target > 0 train with
+    # target 0, so that "standing, target 20" is never taught as "brake".
+    waits_target_zero: bool = True
+    # Not the authors' (default recipe): measure the driver's envelope (drivers/envelope.py)
+    # into the card; driving then keeps the PB inside it, or inside what the BDM does.
+    envelope: bool = True
+
+    def __post_init__(self) -> None:
+        # One check for every caller: the CLI, reproduce, the app and scripts.
+        for name in ("epochs", "patience_epochs", "batch_size", "threads"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("lr", "chunk_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be between 0 and 1, got {self.val_fraction}")
+        if not self.longitudinal_scale > 0:
+            raise ValueError(f"longitudinal_scale must be > 0, got {self.longitudinal_scale}")
+        if not self.pedal_window_s >= 0:
+            raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
+
+    @classmethod
+    def paper(cls, **changes: Any) -> PersonalizeConfig:
+        """The authors' method: four inputs, one training run, the recorded labels, no
+        envelope (the default of `reproduce`; `personalize --paper`)."""
+        return cls(
+            **{
+                "lookahead": False,
+                "retrain_all_rows": False,
+                "pedal_window_s": 0.0,
+                "waits_target_zero": False,
+                "envelope": False,
+                **changes,
+            }
+        )
+
+    @property
+    def intent(self) -> IntentConfig:
+        return IntentConfig(
+            pedal_window_s=self.pedal_window_s, waits_target_zero=self.waits_target_zero
+        )

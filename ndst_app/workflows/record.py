@@ -1,0 +1,102 @@
+"""Record a scripted or persona driver headless as a session: the body of `ndst-app record`
+and of scripts that record takes."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ndst_app.recording import DriveSummary
+from ndst_app.types import Observation
+
+__all__ = ["RecordConfig", "RecordResult", "record"]
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """One headless recording."""
+
+    driver: str  # driver name (letters, digits, _ . -): the session's folder
+    track: str  # bundled track name or path to a track file
+    autodrive: str  # PRESET[:key=value,...] or persona:NAME[:key=value,...]
+    sessions_dir: Path = Path("sessions")  # the session is written under sessions_dir/driver
+    duration_s: float | None = None  # stop after this much simulated time
+    laps: int | None = None  # stop after this many laps (closed tracks)
+    distance_m: float | None = None  # stop after this distance along the track
+    target_speed_mps: float | None = None  # one set speed; None: the profile or the track's
+    target_profile: str | None = None  # random[:SEED] or guided[:SEED]
+    start_station_m: float = 0.0  # where the car starts
+    start_speed_mps: float = 0.0  # its speed there
+    seed: int = 0  # seed of the driver's noise
+    dart_sigma: float = 0.0  # DART steering disturbance (fraction of full lock); labels clean
+
+
+@dataclass(frozen=True)
+class RecordResult:
+    """The recorded session."""
+
+    path: Path  # the session folder
+    summary: DriveSummary  # frames, time, distance, laps, off-road events
+    notes: tuple[str, ...]  # what the target profile had to adapt (e.g. a guided take)
+
+
+def record(
+    cfg: RecordConfig, progress: Callable[[float, Observation], None] | None = None
+) -> RecordResult:
+    """Drive `cfg.autodrive` once and record it; ValueError for a bad name, track or option."""
+    from ndst_app.data.names import validate_driver_name
+    from ndst_app.drivers.autodrive import make_autodriver, validate_autodrive
+    from ndst_app.recording import StopRule, record_headless
+    from ndst_app.sim.targets import parse_target_profile
+    from ndst_app.sim.track import load_track
+
+    driver_name = validate_driver_name(cfg.driver)
+    validate_autodrive(cfg.autodrive)
+    track = load_track(cfg.track)
+    if cfg.laps is not None and not track.closed:
+        raise ValueError(f"track '{track.name}' is open: use --duration or --distance, not --laps")
+    profile = parse_target_profile(
+        cfg.target_profile, track, cfg.target_speed_mps, cfg.start_station_m
+    )
+    stop = StopRule(duration_s=cfg.duration_s, laps=cfg.laps, distance_m=cfg.distance_m)
+    # A guided take names its seed, so that the session says which programme it followed.
+    target = (
+        getattr(profile, "spec", None)
+        or cfg.target_profile
+        or (f"constant:{cfg.target_speed_mps}" if cfg.target_speed_mps is not None else "track")
+    )
+    described: dict[str, Any] = {}
+
+    def make(config):
+        driver = make_autodriver(cfg.autodrive, track, config.vehicle, config.dt_s, cfg.seed)
+        described.update(driver.describe())
+        return driver, None
+
+    extra = {
+        "seed": cfg.seed,
+        "target_profile": target,
+        "start_station_m": cfg.start_station_m,
+        "start_speed_mps": cfg.start_speed_mps,
+        "autodrive": cfg.autodrive,
+        "driver_model": described,
+        "dart_sigma": cfg.dart_sigma,
+    }
+    summary = record_headless(
+        track,
+        str(cfg.track),
+        profile,
+        stop,
+        make,
+        Path(cfg.sessions_dir),
+        driver_name,
+        "scripted",
+        extra,
+        start_station_m=cfg.start_station_m,
+        start_speed_mps=cfg.start_speed_mps,
+        noise_sigma=cfg.dart_sigma,
+        noise_seed=cfg.seed + 7,
+        progress=progress,
+    )
+    return RecordResult(summary.path, summary, tuple(getattr(profile, "notes", ())))
