@@ -95,11 +95,11 @@ def cmd_tracks(args: argparse.Namespace) -> int:
 
 # -- bench ------------------------------------------------------------------------------------
 def cmd_bench(args: argparse.Namespace) -> int:
-    from ndst_app.bench import run_bench
+    from ndst_app.benches import run_bench
 
     results = run_bench(args.track, quick=args.quick)
     if args.personalize:
-        from ndst_app.bench import bench_personalize
+        from ndst_app.benches import bench_personalize
 
         results |= bench_personalize(args.models_dir, args.take)
     if args.json:

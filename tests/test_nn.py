@@ -275,7 +275,7 @@ def test_retrain_all_rows_trains_again_on_every_row_for_the_chosen_epochs(tmp_pa
 
 @pytest.mark.slow
 def test_train_pb_reports_seconds_per_stage_and_the_bench_flattens_them(tmp_path):
-    from ndst_app.bench import personalize_figures
+    from ndst_app.benches.personalize import personalize_figures
 
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
     data = _pb_dataset(bdm, n=256)

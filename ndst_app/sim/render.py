@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import math
 import tempfile
-import time
 from dataclasses import replace
 from pathlib import Path
 from types import TracebackType
@@ -24,7 +23,7 @@ import pybullet as p
 
 from ndst_app.config import CameraConfig
 from ndst_app.sim.road_mesh import Mesh, road_meshes
-from ndst_app.sim.track import Track, load_track
+from ndst_app.sim.track import Track
 
 CHUNK_M = 250.0  # road chunk length: small enough that culling leaves little work
 GROUND_Z_M = -0.05  # below the asphalt, so the road never fights the grass for a pixel
@@ -234,30 +233,3 @@ class Renderer:
         # Interpreter shutdown may already have torn pybullet down; nothing left to free then.
         with contextlib.suppress(Exception):
             self.close()
-
-
-def bench_render(track_name: str = "circuit-train") -> dict[str, float]:
-    """Frame times along the driving lane (200 frames, 1 m apart) at both working sizes.
-
-    Wall-clock ms (what the control loop feels) and thread CPU ms (what rendering costs
-    when other processes share the cores).
-    """
-    track = load_track(track_name)
-    t0 = time.perf_counter()
-    renderer = Renderer(track)
-    out: dict[str, float] = {"build_s": time.perf_counter() - t0}
-    stations = 100.0 + np.arange(200, dtype=float)
-    x, y, yaw = track.pose_at(stations, track.lane_offset_m)
-    with renderer:
-        for w, h in ((320, 160), (200, 66)):
-            wall, cpu = [], []
-            for xi, yi, hi in zip(x, y, yaw, strict=True):
-                t, c = time.perf_counter(), time.thread_time()
-                renderer.render(float(xi), float(yi), float(hi), w, h)
-                cpu.append(1000.0 * (time.thread_time() - c))
-                wall.append(1000.0 * (time.perf_counter() - t))
-            out[f"ms_{w}x{h}_median"] = float(np.median(wall))
-            out[f"ms_{w}x{h}_p95"] = float(np.percentile(wall, 95))
-            out[f"ms_{w}x{h}_max"] = float(np.max(wall))
-            out[f"cpu_ms_{w}x{h}_median"] = float(np.median(cpu))
-    return out

@@ -40,7 +40,7 @@ def bench_nn(
     The training figures are one epoch of the training loop alone (no decoding, feature
     caching, validation, checkpoints, head refit or second run, one process on an otherwise
     idle core): the loop's own speed, not a personalize run's wall time, which
-    `ndst_app.bench.bench_personalize` measures end to end.
+    `ndst_app.benches.personalize` measures end to end.
     """
     input_cfg = InputConfig()
     scale = ActionScale()
