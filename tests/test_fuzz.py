@@ -31,6 +31,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ndst_app.cli import main
+from ndst_app.data.meta import META_KEY_ORDER
 from ndst_app.data.session import (
     TELEMETRY_COLUMNS,
     Session,
@@ -304,28 +305,9 @@ def check_session_everywhere(case: str, root: Path, target: Path, neighbour: Pat
     tally(f"{case}: ndst-app metrics", cli_outcome("metrics", target, str(target)))
 
 
-meta_paths: list[tuple] = [
-    (k,)
-    for k in (
-        "schema_version",
-        "session_id",
-        "driver",
-        "track",
-        "source",
-        "control_hz",
-        "camera",
-        "app_version",
-        "created_utc",
-        "frame_count",
-        "duration_s",
-        "complete",
-        "telemetry_only",
-        "excluded",
-        "excluded_all",
-        "extra",
-        "unknown",
-    )
-] + [("excluded", 0), ("excluded", 0, "from_s"), ("excluded", 0, "to_s")]
+# Every key of the on-disk schema, and one it does not know.
+meta_paths: list[tuple] = [(k,) for k in (*META_KEY_ORDER, "unknown")]
+meta_paths += [("excluded", 0), ("excluded", 0, "from_s"), ("excluded", 0, "to_s")]
 
 
 def meta_texts(template: Path) -> st.SearchStrategy[str]:

@@ -63,22 +63,51 @@ def publishing(out: Path, flag: str = "--out") -> Iterator[Path]:
     (Ctrl-C included) delete it. `out` must be absent or empty (checked here too)."""
     out = Path(out)
     check_new_out(out, flag)
-    parent = out.absolute().parent
-    tmp = parent / f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(4)}"
+    tmp = out.absolute().parent / f".{out.name}.partial-{_unique()}"
+    with _staged(tmp, out, flag, folder=True) as staged:
+        yield staged
+
+
+@contextlib.contextmanager
+def publishing_file(path: Path, flag: str) -> Iterator[Path]:
+    """Yield a temporary file name beside `path` (same suffix); on success rename it to
+    `path`, on any error delete it. `path` must not exist (checked here too)."""
+    path = Path(path)
+    check_new_out_file(path, flag)
+    tmp = path.absolute().parent / f".{path.stem}.partial-{_unique()}{path.suffix}"
+    with _staged(tmp, path, flag, folder=False) as staged:
+        yield staged
+
+
+def _unique() -> str:
+    return f"{os.getpid()}-{secrets.token_hex(4)}"
+
+
+@contextlib.contextmanager
+def _staged(tmp: Path, target: Path, flag: str, folder: bool) -> Iterator[Path]:
+    """`tmp` (a folder, or a file name) while the caller writes, renamed to `target` after."""
+
+    def remove() -> None:
+        if folder:
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        tmp.mkdir()
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        if folder:
+            tmp.mkdir()
     except OSError as e:
-        raise _cannot("create", out, e, flag) from None
+        raise _cannot("create", target if folder else tmp.parent, e, flag) from None
     try:
         yield tmp
-        _publish(tmp, out, flag)
+        _publish(tmp, target, flag)
     except OSError as e:
         # Disk full, a read-only place: one line, and nothing half-written left behind.
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise _cannot("write", out, e, flag) from None
+        remove()
+        raise _cannot("write", target, e, flag) from None
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        remove()
         raise
 
 
@@ -90,26 +119,3 @@ def _publish(tmp: Path, out: Path, flag: str) -> None:
     except OSError as e:
         raise _cannot("publish", out, e, flag) from None
     fsync_dir(out.absolute().parent)
-
-
-@contextlib.contextmanager
-def publishing_file(path: Path, flag: str) -> Iterator[Path]:
-    """Yield a temporary file name beside `path` (same suffix); on success rename it to
-    `path`, on any error delete it. `path` must not exist (checked here too)."""
-    path = Path(path)
-    check_new_out_file(path, flag)
-    parent = path.absolute().parent
-    tmp = parent / f".{path.stem}.partial-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}"
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise _cannot("create", parent, e, flag) from None
-    try:
-        yield tmp
-        _publish(tmp, path, flag)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise _cannot("write", path, e, flag) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise

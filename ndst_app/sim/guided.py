@@ -14,10 +14,9 @@ target 0 until the car has stood still for `stop_hold_s`, then a short crawl, th
 onward speed. Everything is drawn from a seeded generator while planning, so a seed and a
 track give the same programme whatever the car does.
 
-Reachability uses a point-mass reference driver (its acceleration fading with speed, the
-curve speed of the scripted styles: the lower of `curve_ratio` times the target and the grip
-speed at `curve_ay`), not the car a person drives: it only decides where the programme asks
-for speed, and what the `notes` warn about.
+Reachability uses a point-mass reference driver (sim/guided_reference.py), not the car a
+person drives: it only decides where the programme asks for speed, and what the `notes` warn
+about.
 """
 
 from __future__ import annotations
@@ -28,94 +27,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ndst_app.sim.guided_reference import (
+    BRISK,
+    GENTLE,
+    TOP_BAND_MPS,
+    ReferenceDriver,
+    Straight,
+    straights_of,
+)
 from ndst_app.sim.track import Track
 
-TOP_BAND_MPS = 28.0  # the coverage's top speed band starts here
-
-
-@dataclass(frozen=True)
-class ReferenceDriver:
-    """A point-mass driver used to judge what a straight allows."""
-
-    name: str  # "brisk" or "gentle", for the notes
-    accel_mps2: float  # acceleration at low speed
-    accel_at_30_mps2: float  # acceleration left at 30 m/s (geometric fade from fade_from)
-    fade_from_mps: float  # speed where the acceleration starts to fade
-    decel_mps2: float  # braking planned for a curve ahead
-    curve_ay_mps2: float  # lateral acceleration accepted in curves
-    curve_ratio: float = 0.75  # curve speed at most this fraction of the target
-
-    def accel(self, v_mps: np.ndarray) -> np.ndarray:
-        span = max(30.0 - self.fade_from_mps, 1e-6)
-        x = np.clip((v_mps - self.fade_from_mps) / span, 0.0, None)
-        return self.accel_mps2 * (self.accel_at_30_mps2 / self.accel_mps2) ** x
-
-    def curve_mps(self, curvature_1pm: float, target_mps: float) -> float:
-        grip = math.sqrt(self.curve_ay_mps2 / max(abs(curvature_1pm), 1e-9))
-        return min(self.curve_ratio * target_mps, grip)
-
-    def peak_mps(self, v0_mps: float, length_m: float, v_end_mps: float, top_mps: float) -> float:
-        """Highest speed on a straight entered at v0 that still slows to v_end at its end."""
-        ds = 1.0
-        v, best = v0_mps, v0_mps
-        for s in np.arange(0.0, length_m, ds):
-            room = length_m - s
-            # The braking this speed needs before the end must still fit.
-            if v > v_end_mps and (v * v - v_end_mps**2) / (2 * self.decel_mps2) >= room:
-                break
-            best = max(best, v)
-            if v < top_mps:
-                v = math.sqrt(v * v + 2 * float(self.accel(np.asarray(v))) * ds)
-        return min(best, top_mps)
-
-
-# Near the scripted styles B and A (ndst_app.drivers.scripted), planned at 0.7 of peak braking.
-BRISK = ReferenceDriver("brisk", 1.15, 0.46, 15.0, 2.1, 3.5)
-GENTLE = ReferenceDriver("gentle", 0.6, 0.042, 17.0, 0.7, 2.0)
-
-
-@dataclass(frozen=True)
-class Straight:
-    """A run of straight road and the curves around it (stations on the first lap)."""
-
-    curve_start_m: float  # where the curve before it starts (= start_m without one)
-    start_m: float  # where the straight starts
-    length_m: float  # its length
-    curvature_before_1pm: float  # sharpest |curvature| of the curve before it
-    curvature_after_1pm: float  # sharpest |curvature| of the curve after it
-
-
-def straights_of(track: Track, step_m: float = 1.0) -> list[Straight]:
-    """The track's straights in driving order; on a closed track one across the start line
-    is one straight."""
-    s = np.arange(0.0, track.length_m, step_m)
-    k = np.abs(track.curvature_at(s))
-    straight = k == 0
-    if straight.all() or not straight.any():
-        return [Straight(0.0, 0.0, track.length_m, 0.0, 0.0)] if straight.all() else []
-    n = len(s)
-    # Rotate a closed track so that it begins at a curve: no run is cut at the start line.
-    shift = int(np.flatnonzero(~straight)[0]) if track.closed else 0
-    idx = (np.arange(n) + shift) % n if track.closed else np.arange(n)
-    st, kk = straight[idx], k[idx]
-    edges = np.flatnonzero(np.diff(st.astype(np.int8)))
-    bounds = np.concatenate([[0], edges + 1, [n]])
-    runs = [(a, b, bool(st[a])) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-    out = []
-    for j, (a, b, is_straight) in enumerate(runs):
-        if not is_straight:
-            continue
-        before = runs[j - 1] if j > 0 else (runs[-1] if track.closed else None)
-        after = runs[j + 1] if j + 1 < len(runs) else (runs[0] if track.closed else None)
-        k_before = float(kk[before[0] : before[1]].max()) if before and not before[2] else 0.0
-        k_after = float(kk[after[0] : after[1]].max()) if after and not after[2] else 0.0
-        curve_start = before[0] if before and not before[2] else a
-        start = float(s[idx[a]])
-        c0 = float(s[idx[curve_start]])
-        if track.closed and c0 > start:
-            c0 -= track.length_m  # the curve before lies across the start line
-        out.append(Straight(c0, start, (b - a) * step_m, k_before, k_after))
-    return sorted(out, key=lambda x: x.start_m)
+__all__ = ["GuidedTake", "Leg", "straights_of"]
 
 
 @dataclass(frozen=True)
@@ -182,28 +104,20 @@ class GuidedTake:
         """The `--target-profile` that gives this programme."""
         return f"guided:{self.seed}"
 
+    def _curve_mps(self, ref: ReferenceDriver, curvature_1pm: float, none_mps: float) -> float:
+        """`ref`'s speed through a curve of this curvature; `none_mps` where there is none."""
+        return ref.curve_mps(curvature_1pm, self.fast_max_mps) if curvature_1pm else none_mps
+
     def _peak(self, ref: ReferenceDriver, s: Straight) -> float:
-        v0 = (
-            ref.curve_mps(s.curvature_before_1pm, self.fast_max_mps)
-            if s.curvature_before_1pm
-            else 0
-        )
-        v_end = (
-            ref.curve_mps(s.curvature_after_1pm, self.fast_max_mps) if s.curvature_after_1pm else 60
-        )
+        v0 = self._curve_mps(ref, s.curvature_before_1pm, 0)
+        v_end = self._curve_mps(ref, s.curvature_after_1pm, 60)
         return ref.peak_mps(v0, s.length_m, v_end, self.fast_max_mps)
 
     def _top_hold_s(self, ref: ReferenceDriver, s: Straight) -> float:
         """How long a straight lets the driver hold the top band's edge (+1 m/s), entered at
         its curve speed and leaving at the next curve's."""
-        v0 = (
-            ref.curve_mps(s.curvature_before_1pm, self.fast_max_mps)
-            if s.curvature_before_1pm
-            else 0
-        )
-        v_end = (
-            ref.curve_mps(s.curvature_after_1pm, self.fast_max_mps) if s.curvature_after_1pm else 0
-        )
+        v0 = self._curve_mps(ref, s.curvature_before_1pm, 0)
+        v_end = self._curve_mps(ref, s.curvature_after_1pm, 0)
         top = TOP_BAND_MPS + 1.0
         v = np.arange(min(v0, top), top, 0.05)
         accel_m = float(np.sum(v / ref.accel(v)) * 0.05)
