@@ -19,13 +19,20 @@ without torch, viser or pybullet.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ndst_app.analysis.fidelity import (
+    STYLE_KEYS,
+    relative_difference,
+    relative_error,
+    style_fidelity,
+)
+from ndst_app.analysis.geometry import convex_hull, gg_area
 from ndst_app.data.session import Session
 from ndst_app.drivers.guard_rules import rule_counts
 from ndst_app.fileio import json_safe, write_json
@@ -39,6 +46,7 @@ __all__ = [
     "Metrics",
     "Trace",
     "convex_hull",
+    "curve_exit_spans",
     "drive_metrics",
     "gg_area",
     "load_session_track",
@@ -59,18 +67,9 @@ STANDSTILL_MPS = 0.5
 # Distance between the left and right wheels when meta.json does not say (VehicleConfig's).
 DEFAULT_WHEEL_TRACK_M = 1.6
 
-STYLE_KEYS: tuple[str, ...] = (
-    "dist_to_target_from_standstill_m",
-    "curve_exit_dist_to_target_m",
-    "ax_p95_mps2",
-    "ax_p05_mps2",
-    "ay_p95_abs_mps2",
-    "gg_area",
-    "mean_speed_mps",
-)
 ROAD_TYPES = ("straight", "left", "right")
 # Piece curvatures are exact (0 for straights), so any tolerance only absorbs float noise.
-_STRAIGHT_CURVATURE_1PM = 1e-9
+STRAIGHT_CURVATURE_1PM = 1e-9
 
 
 # ----------------------------------------------------------------------------- the trace
@@ -175,53 +174,6 @@ def trace_from_session(session: Session, track: Track | None = None) -> Trace:
     return Trace(**data, off_road=off_road, guard=guard, progress_m=progress)
 
 
-# ----------------------------------------------------------------------------- geometry
-
-
-def convex_hull(points: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
-    """Convex hull (Andrew's monotone chain), counter-clockwise, without collinear points.
-
-    Returns an (m, 2) array; m < 3 for degenerate input (no points, one point, a segment).
-    Non-finite points are ignored.
-    """
-    pts = np.asarray(points, dtype=float).reshape(-1, 2)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    if len(pts) == 0:
-        return np.zeros((0, 2))
-    # np.unique sorts lexicographically by x then y, which is the order the chain needs.
-    pts = np.unique(pts, axis=0)
-    if len(pts) < 3:
-        return pts
-    ordered = [(float(x), float(y)) for x, y in pts]
-
-    def cross(o: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    def chain(seq: Iterable[tuple[float, float]]) -> list[tuple[float, float]]:
-        out: list[tuple[float, float]] = []
-        for p in seq:
-            # <= 0 also drops collinear middle points, so a straight line has no area.
-            while len(out) >= 2 and cross(out[-2], out[-1], p) <= 0:
-                out.pop()
-            out.append(p)
-        return out
-
-    lower = chain(ordered)
-    upper = chain(reversed(ordered))
-    hull = lower[:-1] + upper[:-1]
-    return np.asarray(hull, dtype=float).reshape(-1, 2)
-
-
-def gg_area(ax_mps2: np.ndarray, ay_mps2: np.ndarray) -> float:
-    """Area (m^2/s^4) of the convex hull of the G-G points; 0 for fewer than 3 in general
-    position."""
-    hull = convex_hull(np.column_stack([np.ravel(ax_mps2), np.ravel(ay_mps2)]))
-    if len(hull) < 3:
-        return 0.0
-    x, y = hull[:, 0], hull[:, 1]
-    return float(0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
-
-
 def _unwrap_station(station_m: np.ndarray, track: Track | None) -> np.ndarray:
     # A closed track's station jumps back at the start line; take the shortest way round,
     # as the world does when it counts progress.
@@ -298,7 +250,7 @@ def _dist_from_standstill(progress: np.ndarray, v: np.ndarray, target: np.ndarra
     return max(0.0, cross - float(progress[i0]))
 
 
-def _curve_exits(track: Track) -> list[tuple[float, float]]:
+def curve_exit_spans(track: Track) -> list[tuple[float, float]]:
     """(exit station, station where the next arc starts) of every arc followed by a straight.
 
     On a closed track the next arc may lie past the start line, so its station is unwrapped
@@ -343,7 +295,7 @@ def _curve_exit_distances(
     reached: list[float] = []
     unreached = 0
     lo, hi = float(np.min(u)), float(np.max(u))
-    for exit_s, limit in _curve_exits(track):
+    for exit_s, limit in curve_exit_spans(track):
         if track.closed:
             laps = range(math.floor((lo - exit_s) / length), math.ceil((hi - exit_s) / length) + 1)
         else:
@@ -467,9 +419,9 @@ def drive_metrics(
             curve_exit = float(np.median(distances))
         k = track.curvature_at(np.nan_to_num(trace.station_m)) if n else np.zeros(0)
         masks = {
-            "straight": np.abs(k) <= _STRAIGHT_CURVATURE_1PM,
-            "left": k > _STRAIGHT_CURVATURE_1PM,
-            "right": k < -_STRAIGHT_CURVATURE_1PM,
+            "straight": np.abs(k) <= STRAIGHT_CURVATURE_1PM,
+            "left": k > STRAIGHT_CURVATURE_1PM,
+            "right": k < -STRAIGHT_CURVATURE_1PM,
         }
         per_road = {name: _gg_summary(ax[m], ay[m], v[m]) for name, m in masks.items()}
 
@@ -514,45 +466,6 @@ def session_metrics(path: Path | str | Session) -> Metrics:
     session = path if isinstance(path, Session) else Session.open(path)
     track = load_session_track(session)
     return drive_metrics(trace_from_session(session, track), track)
-
-
-# ----------------------------------------------------------------------------- comparison
-
-
-def _number(x: object) -> float | None:
-    if isinstance(x, bool) or not isinstance(x, int | float | np.integer | np.floating):
-        return None
-    f = float(x)
-    return f if math.isfinite(f) else None
-
-
-def relative_difference(value: float | None, reference: float | None) -> float | None:
-    """(value - reference) / |reference| with its sign; None if either is missing or ref is 0."""
-    v, r = _number(value), _number(reference)
-    if v is None or r is None or r == 0:
-        return None
-    return (v - r) / abs(r)
-
-
-def relative_error(value: float | None, reference: float | None) -> float | None:
-    """|value - reference| / |reference|; None if either is missing or the reference is 0."""
-    d = relative_difference(value, reference)
-    return None if d is None else abs(d)
-
-
-def style_fidelity(
-    metrics: Mapping[str, Any],
-    reference_metrics: Mapping[str, Any],
-    keys: Sequence[str] = STYLE_KEYS,
-) -> dict[str, float | None]:
-    """Relative error of each style metric against the reference drive (the driver's own),
-    plus "mean_rel_error" over those that are defined (None if none is)."""
-    out: dict[str, float | None] = {
-        k: relative_error(metrics.get(k), reference_metrics.get(k)) for k in keys
-    }
-    known = [e for e in out.values() if e is not None]
-    out["mean_rel_error"] = float(np.mean(known)) if known else None
-    return out
 
 
 # ----------------------------------------------------------------------------- output

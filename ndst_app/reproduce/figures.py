@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,149 +23,35 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from ndst_app.analysis.metrics import (  # noqa: E402
     TARGET_FRACTION,
     convex_hull,
+    curve_exit_spans,
     gg_area,
-    load_session_track,
-    trace_from_session,
 )
-from ndst_app.data.session import Session  # noqa: E402
+from ndst_app.reproduce.figure_base import (  # noqa: E402
+    DPI,
+    ROAD_TYPES,
+    DriveData,
+    FigureInfo,
+    drive_data,
+    new_figure,
+    no_data,
+    save_figure,
+)
 from ndst_app.sim.track import Track  # noqa: E402
 
-DPI = 100
-ROAD_TYPES = ("straight", "left", "right")
-_STRAIGHT_CURVATURE_1PM = 1e-9  # as analysis.metrics: piece curvatures are exact
-_ARRAYS = (
-    "t_s",
-    "progress_m",
-    "speed_mps",
-    "target_mps",
-    "ax_mps2",
-    "ay_mps2",
-    "x_m",
-    "y_m",
-    "station_m",
-    "throttle",
-    "brake",
-    "curvature_1pm",
-)
-
-
-@dataclass(frozen=True)
-class FigureInfo:
-    """A written figure, as the report lists it."""
-
-    file: str  # name inside the figures folder
-    title: str
-    caption: str
-    width_px: int
-    height_px: int
-
-
-@dataclass
-class DriveData:
-    """One drive's arrays for plotting (one or more sessions, concatenated)."""
-
-    name: str
-    track: Track | None  # None when sessions on different tracks were pooled
-    t_s: np.ndarray
-    progress_m: np.ndarray  # distance along the track since the drive's start
-    speed_mps: np.ndarray
-    target_mps: np.ndarray
-    ax_mps2: np.ndarray
-    ay_mps2: np.ndarray
-    x_m: np.ndarray
-    y_m: np.ndarray
-    station_m: np.ndarray
-    throttle: np.ndarray
-    brake: np.ndarray
-    curvature_1pm: np.ndarray  # of the track at each row (NaN without a track)
-    color: str = "k"
-    linestyle: str = "-"
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return len(self.t_s)
-
-    @property
-    def along_m(self) -> np.ndarray:
-        """Station unwrapped along the drive: a start projected just behind the line of a
-        closed track (station 13,308.9 of 13,309) counts as 0, not as a lap ahead."""
-        if not len(self):
-            return self.station_m
-        s0 = float(self.station_m[0])
-        if self.track is not None and self.track.closed and s0 > self.track.length_m / 2:
-            s0 -= self.track.length_m
-        return s0 + (self.progress_m - self.progress_m[0])
-
-    def road_mask(self, road: str) -> np.ndarray:
-        k = self.curvature_1pm
-        if road == "straight":
-            return np.abs(k) <= _STRAIGHT_CURVATURE_1PM
-        if road == "left":
-            return k > _STRAIGHT_CURVATURE_1PM
-        if road == "right":
-            return k < -_STRAIGHT_CURVATURE_1PM
-        return np.ones(len(k), dtype=bool)
-
-
-def drive_data(
-    sessions: Sequence[Session | Path | str], name: str, color: str = "k", linestyle: str = "-"
-) -> DriveData:
-    """A drive (or a driver's pooled recordings) from sessions."""
-    parts: dict[str, list[np.ndarray]] = {}
-    tracks = []
-    for s in sessions:
-        session = s if isinstance(s, Session) else Session.open(s)
-        track = load_session_track(session)
-        tracks.append(track)
-        tr = trace_from_session(session, track)
-        progress = tr.progress_m if tr.progress_m is not None else np.zeros(len(tr))
-        k = (
-            track.curvature_at(np.nan_to_num(tr.station_m))
-            if track is not None
-            else np.full(len(tr), np.nan)
-        )
-        cols = {
-            "t_s": tr.t_s,
-            "progress_m": progress,
-            "speed_mps": tr.speed_mps,
-            "target_mps": tr.target_speed_mps,
-            "ax_mps2": tr.ax_mps2,
-            "ay_mps2": tr.ay_mps2,
-            "x_m": np.asarray(session.column("x_m"), float),
-            "y_m": np.asarray(session.column("y_m"), float),
-            "station_m": tr.station_m,
-            "throttle": tr.throttle,
-            "brake": tr.brake,
-            "curvature_1pm": np.asarray(k, float),
-        }
-        for key, arr in cols.items():
-            parts.setdefault(key, []).append(np.asarray(arr, float))
-    if not parts:
-        arrays = {k: np.zeros(0) for k in _ARRAYS}
-    else:
-        arrays = {k: np.concatenate(v) for k, v in parts.items()}
-    names = {t.name for t in tracks if t is not None}
-    track = next((t for t in tracks if t is not None), None) if len(names) == 1 else None
-    return DriveData(name, track, color=color, linestyle=linestyle, **arrays)
-
-
-def _figure(width_px: int, height_px: int, nrows: int, ncols: int, **kw: Any):
-    return plt.subplots(
-        nrows, ncols, figsize=(width_px / DPI, height_px / DPI), dpi=DPI, squeeze=False, **kw
-    )
-
-
-def _save(fig: Any, out_dir: Path, file: str, title: str, caption: str) -> FigureInfo:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    width, height = (int(round(v)) for v in fig.get_size_inches() * DPI)
-    fig.savefig(out_dir / file, dpi=DPI, format="png")
-    plt.close(fig)
-    return FigureInfo(file, title, caption, width, height)
-
-
-def _no_data(ax: Any, text: str = "no data") -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.5")
-
+__all__ = [
+    "DPI",
+    "ROAD_TYPES",
+    "DriveData",
+    "FigureInfo",
+    "curve_exit_stations",
+    "curve_exits",
+    "drive_data",
+    "gg_grid",
+    "speed_along_track",
+    "speed_and_controls",
+    "track_view",
+    "training_curves",
+]
 
 # ----------------------------------------------------------------------------- G-G
 
@@ -191,7 +76,7 @@ def gg_grid(
 ) -> FigureInfo:
     """One row per drive, one column per road type: ay across, ax up, hull and its area."""
     height = max(1, len(drives)) * row_px + 60
-    fig, axes = _figure(width_px, height, max(1, len(drives)), len(roads))
+    fig, axes = new_figure(width_px, height, max(1, len(drives)), len(roads))
     lim = _gg_limit(drives)
     for i, d in enumerate(drives):
         for j, road in enumerate(roads):
@@ -211,7 +96,7 @@ def gg_grid(
             if i == 0:
                 ax.set_title(road)
             if not np.any(m):
-                _no_data(ax)
+                no_data(ax)
                 continue
             ay, axx = d.ay_mps2[m], d.ax_mps2[m]
             ax.scatter(ay, axx, s=1.5, color=d.color, alpha=0.25, rasterized=True, lw=0)
@@ -230,10 +115,10 @@ def gg_grid(
             )
     if not drives:
         for ax in axes[0]:
-            _no_data(ax)
+            no_data(ax)
     fig.suptitle(title)
     fig.subplots_adjust(left=0.09, right=0.98, top=1 - 80 / height, bottom=60 / height, wspace=0.15)
-    return _save(fig, out_dir, file, title, caption)
+    return save_figure(fig, out_dir, file, title, caption)
 
 
 # ----------------------------------------------------------------------------- speed and controls
@@ -260,7 +145,7 @@ def speed_and_controls(
 ) -> FigureInfo:
     """Speed (with the target), throttle and brake against distance; each drive's distance
     to the target marked by a vertical line in its colour, the paper's as grey dots."""
-    fig, axes = _figure(
+    fig, axes = new_figure(
         width_px, height_px, 3, 1, sharex=True, gridspec_kw={"height_ratios": [2.2, 1, 1]}
     )
     sp, th, br = axes[0][0], axes[1][0], axes[2][0]
@@ -308,23 +193,17 @@ def speed_and_controls(
     if any(len(d) for d in drives):
         sp.legend(loc="lower right", fontsize=8)
     else:
-        _no_data(sp)
+        no_data(sp)
     for ax in (sp, th, br):
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.subplots_adjust(left=0.07, right=0.98, top=0.93, hspace=0.08)
-    return _save(fig, out_dir, file, title, caption)
+    return save_figure(fig, out_dir, file, title, caption)
 
 
 def curve_exit_stations(track: Track) -> list[float]:
-    """Stations where an arc hands over to a straight."""
-    pieces = track.pieces
-    out = []
-    for i, p in enumerate(pieces):
-        nxt = pieces[(i + 1) % len(pieces)] if (i + 1 < len(pieces) or track.closed) else None
-        if p.kind == "arc" and nxt is not None and nxt.kind == "straight":
-            out.append(p.start_station_m + p.length_m)
-    return out
+    """Stations where an arc hands over to a straight (the metrics' curve exits)."""
+    return [exit_m for exit_m, _ in curve_exit_spans(track)]
 
 
 def curve_exits(
@@ -344,7 +223,7 @@ def curve_exits(
     exit), each drive's distance back to 95 % of the target marked."""
     exits = [e for e in curve_exit_stations(track) if _passed(drives, e)][:max_exits]
     ncols = max(1, len(exits))
-    fig, axes = _figure(
+    fig, axes = new_figure(
         width_px,
         height_px,
         3,
@@ -393,7 +272,7 @@ def curve_exits(
         for ax in (sp, th, br):
             ax.grid(alpha=0.3)
     if not exits:
-        _no_data(axes[0][0], "no curve exit in these drives")
+        no_data(axes[0][0], "no curve exit in these drives")
     axes[0][0].set_ylabel("speed, m/s")
     axes[1][0].set_ylabel("throttle")
     axes[2][0].set_ylabel("brake")
@@ -403,7 +282,7 @@ def curve_exits(
         axes[0][0].legend(loc="lower right", fontsize=7)
     fig.suptitle(title)
     fig.subplots_adjust(left=0.07, right=0.98, top=0.92, hspace=0.08, wspace=0.05)
-    return _save(fig, out_dir, file, title, caption)
+    return save_figure(fig, out_dir, file, title, caption)
 
 
 def _passed(drives: Sequence[DriveData], station: float) -> bool:
@@ -421,7 +300,7 @@ def speed_along_track(
     height_px: int = 500,
 ) -> FigureInfo:
     """Speed against station with the curves shaded (left blue, right red)."""
-    fig, axes = _figure(width_px, height_px, 1, 1)
+    fig, axes = new_figure(width_px, height_px, 1, 1)
     ax = axes[0][0]
     end = max((float(np.max(d.along_m)) for d in drives if len(d)), default=track.length_m)
     for p in track.pieces:
@@ -437,13 +316,13 @@ def speed_along_track(
         )
         ax.legend(loc="lower right", fontsize=8)
     else:
-        _no_data(ax)
+        no_data(ax)
     ax.set_xlabel("station, m (shaded: left curves blue, right curves red)")
     ax.set_ylabel("speed, m/s")
     ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.subplots_adjust(left=0.06, right=0.98, top=0.88, bottom=0.12)
-    return _save(fig, out_dir, file, title, caption)
+    return save_figure(fig, out_dir, file, title, caption)
 
 
 # ----------------------------------------------------------------------------- track view
@@ -463,7 +342,7 @@ def track_view(
     showed the same in 3D); one panel per drive, one colour scale for all. `track` is drawn
     under panels whose drive does not name its own."""
     n = max(1, len(panels))
-    fig, axes = _figure(width_px, height_px, 1, n)
+    fig, axes = new_figure(width_px, height_px, 1, n)
     values = [d.ax_mps2[np.isfinite(d.ax_mps2)] for d in panels if len(d)]
     flat = np.concatenate(values) if values else np.zeros(0)
     lim = max(0.5, float(np.percentile(np.abs(flat), 99))) if len(flat) else 1.0
@@ -479,7 +358,7 @@ def track_view(
         ax.set_xticks([])
         ax.set_yticks([])
         if len(d) < 2:
-            _no_data(ax)
+            no_data(ax)
             continue
         pts = np.column_stack([d.x_m, d.y_m])
         segs = np.stack([pts[:-1], pts[1:]], axis=1)
@@ -492,12 +371,12 @@ def track_view(
         ax.autoscale_view()
         mappable = lc
     if not panels:
-        _no_data(axes[0][0])
+        no_data(axes[0][0])
     if mappable is not None:
         bar = fig.colorbar(mappable, ax=list(axes[0]), shrink=0.8, pad=0.02)
         bar.set_label("ax, m/s² (blue: accelerating, yellow: cruising, red: braking)")
     fig.suptitle(title)
-    return _save(fig, out_dir, file, title, caption)
+    return save_figure(fig, out_dir, file, title, caption)
 
 
 # ----------------------------------------------------------------------------- training
@@ -514,7 +393,7 @@ def training_curves(
     height_px: int = 500,
 ) -> FigureInfo:
     """Training and validation loss (scaled-action MSE) per epoch, log scale."""
-    fig, axes = _figure(width_px, height_px, 1, 1)
+    fig, axes = new_figure(width_px, height_px, 1, 1)
     ax = axes[0][0]
     drawn = False
     for name, history in histories.items():
@@ -542,10 +421,10 @@ def training_curves(
         ax.set_yscale("log")
         ax.legend(fontsize=8)
     else:
-        _no_data(ax, "no training history")
+        no_data(ax, "no training history")
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss (MSE on scaled actions)")
     ax.grid(alpha=0.3, which="both")
     fig.suptitle(title)
     fig.subplots_adjust(left=0.1, right=0.97, top=0.9, bottom=0.12)
-    return _save(fig, out_dir, file, title, caption)
+    return save_figure(fig, out_dir, file, title, caption)
