@@ -38,23 +38,31 @@ class _DriveBar:
             print(f"warning: left the road {summary.off_road_events} time(s)", file=sys.stderr)
 
 
+def _route(args: argparse.Namespace) -> dict[str, Any]:
+    """What `record` and `drive` share: the track, the limit, the target, the start, the seed
+    (RecordConfig's and DriveConfig's field names)."""
+    return {
+        "track": args.track,
+        "duration_s": args.duration,
+        "laps": args.laps,
+        "distance_m": args.distance,
+        "target_speed_mps": args.target_speed,
+        "target_profile": args.target_profile,
+        "start_station_m": args.start_station,
+        "start_speed_mps": args.start_speed,
+        "seed": args.seed,
+    }
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from ndst_app.workflows.record import RecordConfig, record
 
     cfg = RecordConfig(
         driver=args.driver,
-        track=args.track,
         autodrive=args.autodrive,
         sessions_dir=args.sessions_dir,
-        duration_s=args.duration,
-        laps=args.laps,
-        distance_m=args.distance,
-        target_speed_mps=args.target_speed,
-        target_profile=args.target_profile,
-        start_station_m=args.start_station,
-        start_speed_mps=args.start_speed,
-        seed=args.seed,
         dart_sigma=args.dart,
+        **_route(args),
     )
     bar = _DriveBar(f"record {args.driver}")
     try:
@@ -73,20 +81,12 @@ def cmd_drive(args: argparse.Namespace) -> int:
     from ndst_app.workflows.drive import DriveConfig, drive
 
     cfg = DriveConfig(
-        track=args.track,
         policy=args.policy,
         out_dir=args.out,
         models_dir=args.models_dir,
-        duration_s=args.duration,
-        laps=args.laps,
-        distance_m=args.distance,
-        target_speed_mps=args.target_speed,
-        target_profile=args.target_profile,
-        start_station_m=args.start_station,
-        start_speed_mps=args.start_speed,
         pb=args.pb,
         noise_sigma=args.noise,
-        seed=args.seed,
+        **_route(args),
     )
     bar = _DriveBar(f"drive {args.policy}")
     try:
