@@ -14,26 +14,19 @@ from ndst_app.recording import DriveSummary, StopRule, record_headless
 from ndst_app.sim.targets import parse_target_profile
 from ndst_app.sim.track import load_track
 from ndst_app.types import Observation
+from ndst_app.workflows.route import Route
 
 
 @dataclass(frozen=True)
-class DriveConfig:
+class DriveConfig(Route):
     """One closed-loop drive."""
 
     track: str  # bundled track name or path to a track file
     policy: str  # baseline | personal:NAME[/ID] | scripted:SPEC
     out_dir: Path  # the drive is recorded as a session under this folder
     models_dir: Path = Path("models")  # baseline/ and personal/<driver>/<id>/
-    duration_s: float | None = None  # stop after this much simulated time
-    laps: int | None = None  # stop after this many laps (closed tracks)
-    distance_m: float | None = None  # stop after this distance along the track
-    target_speed_mps: float | None = None  # one set speed; None: the profile or the track's
-    target_profile: str | None = None  # random[:SEED] or guided[:SEED]
-    start_station_m: float = 0.0  # where the car starts
-    start_speed_mps: float = 0.0  # its speed there
     pb: str | None = None  # personal policies: "on" (default) or "off"
     noise_sigma: float = 0.0  # correlated steering noise while driving (fraction of full lock)
-    seed: int = 0  # noise seed (a scripted driver's seed too)
     label: str | None = None  # the session's driver name; None: the policy's (baseline, ...)
 
 

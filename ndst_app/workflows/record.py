@@ -10,26 +10,19 @@ from typing import Any
 
 from ndst_app.recording import DriveSummary
 from ndst_app.types import Observation
+from ndst_app.workflows.route import Route
 
 __all__ = ["RecordConfig", "RecordResult", "record"]
 
 
 @dataclass(frozen=True)
-class RecordConfig:
+class RecordConfig(Route):
     """One headless recording."""
 
     driver: str  # driver name (letters, digits, _ . -): the session's folder
     track: str  # bundled track name or path to a track file
     autodrive: str  # PRESET[:key=value,...] or persona:NAME[:key=value,...]
     sessions_dir: Path = Path("sessions")  # the session is written under sessions_dir/driver
-    duration_s: float | None = None  # stop after this much simulated time
-    laps: int | None = None  # stop after this many laps (closed tracks)
-    distance_m: float | None = None  # stop after this distance along the track
-    target_speed_mps: float | None = None  # one set speed; None: the profile or the track's
-    target_profile: str | None = None  # random[:SEED] or guided[:SEED]
-    start_station_m: float = 0.0  # where the car starts
-    start_speed_mps: float = 0.0  # its speed there
-    seed: int = 0  # seed of the driver's noise
     dart_sigma: float = 0.0  # DART steering disturbance (fraction of full lock); labels clean
 
 
