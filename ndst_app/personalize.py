@@ -26,8 +26,9 @@ from ndst_app.drivers.envelope import DriverEnvelope
 from ndst_app.modelstore import ModelStore
 from ndst_app.nn.checkpoint import WEIGHTS_NAME, file_sha256, load_bdm
 from ndst_app.nn.dataset import DriveArrays, load_drive_arrays, usable_rows
+from ndst_app.nn.fit import budget_train_config
 from ndst_app.nn.preprocess import ActionScale
-from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
+from ndst_app.nn.train import Progress, StopEvent, compute_features, train_pb
 from ndst_app.personalize_config import PersonalizeConfig
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.version import code_version
@@ -222,16 +223,8 @@ def personalize(
     stage("lookahead_s")
 
     out_dir = store.claim(driver) if given_dir is None else given_dir
-    train_cfg = TrainConfig(
-        epochs=cfg.epochs,
-        batch_size=cfg.batch_size,
-        lr=cfg.lr,
-        patience_epochs=cfg.patience_epochs,
-        val_fraction=cfg.val_fraction,
-        seed=cfg.seed,
-        num_threads=cfg.threads,
-        resumable=False,  # a PB's optimiser state is 45 MB and the run takes a minute
-    )
+    # A PB's optimiser state is 45 MB and the run takes a minute: not resumable.
+    train_cfg = budget_train_config(cfg, resumable=False)
     card_extra = {
         "driver": driver,
         "input_config": bdm_card["input_config"],

@@ -67,6 +67,17 @@ class TrainConfig:
             )
 
 
+# The budget fields a user-level config names as TrainConfig does (its `threads` is num_threads).
+BUDGET_FIELDS = ("epochs", "batch_size", "lr", "patience_epochs", "val_fraction", "seed")
+
+
+def budget_train_config(budget: Any, **changes: Any) -> TrainConfig:
+    """The TrainConfig of a user-level config (PersonalizeConfig, TrainBaselineConfig): its
+    budget fields and `threads`, with `changes` over them."""
+    values = {name: getattr(budget, name) for name in BUDGET_FIELDS}
+    return TrainConfig(**values, num_threads=budget.threads, **changes)
+
+
 @dataclass(frozen=True)
 class Progress:
     """One progress report, sent per batch (throttled), per epoch and once at the end."""

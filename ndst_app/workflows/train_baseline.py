@@ -51,7 +51,7 @@ def train_baseline(
     `generation_progress` (episodes done, episodes) the recording's."""
     from ndst_app.baseline import BaselineRecipe, generate_baseline_data
     from ndst_app.baseline import train_baseline as run
-    from ndst_app.nn.fit import TrainConfig
+    from ndst_app.nn.fit import budget_train_config
 
     recipe = None
     frames = 0
@@ -59,15 +59,7 @@ def train_baseline(
         recipe = BaselineRecipe(samples=cfg.generate, seed=cfg.seed)
         episodes = generate_baseline_data(recipe, cfg.data, cfg.workers, generation_progress)
         frames = sum(e[1] for e in episodes)
-    train_cfg = TrainConfig(
-        epochs=cfg.epochs,
-        batch_size=cfg.batch_size,
-        lr=cfg.lr,
-        patience_epochs=cfg.patience_epochs,
-        val_fraction=cfg.val_fraction,
-        seed=cfg.seed,
-        num_threads=cfg.threads,
-    )
+    train_cfg = budget_train_config(cfg)
     r = run(cfg.data, cfg.out, train_cfg, recipe, cfg.resume, progress, log=log)
     return TrainBaselineResult(
         model_path=Path(r["model_path"]) if r.get("model_path") else None,
