@@ -104,11 +104,11 @@ def run_task(
     task: DriveTask, progress: Callable[[float, str], None] | None = None
 ) -> dict[str, Any]:
     """Drive one task to a session (with metrics.json beside it); returns its summary."""
-    from ndst_app.analysis.metrics import session_metrics, write_metrics_json
     from ndst_app.config import WorldConfig
     from ndst_app.policies import make_driver, parse_policy
     from ndst_app.recording import record_headless
     from ndst_app.sim.track import load_track
+    from ndst_app.workflows.drive import score
 
     start = time.monotonic()
     spec = parse_policy(task.policy)
@@ -150,13 +150,7 @@ def run_task(
         progress=(lambda f, obs: progress(f, f"{obs.speed_mps:4.1f} m/s")) if progress else None,
         config=WorldConfig(render=task.render),
     )
-    assert summary.path is not None
-    metrics = session_metrics(summary.path)
-    # The world counts laps and off-road events exactly; the session only estimates them.
-    metrics["laps_completed"] = summary.laps
-    metrics["off_road_events"] = summary.off_road_events
-    metrics["stalled"] = stop.stalled
-    write_metrics_json(summary.path / "metrics.json", metrics)
+    score(summary, stalled=stop.stalled)
     return {
         "key": task.key,
         "session": str(summary.path),

@@ -43,7 +43,6 @@ def drive(
     cfg: DriveConfig, progress: Callable[[float, Observation], None] | None = None
 ) -> DriveResult:
     """Drive `cfg.policy` once; ValueError for a bad policy, track or option."""
-    from ndst_app.analysis.metrics import session_metrics, write_metrics_json
     from ndst_app.data.names import validate_driver_name
     from ndst_app.policies import make_driver, parse_policy
 
@@ -96,9 +95,19 @@ def drive(
         noise_seed=cfg.seed + 7,
         progress=progress,
     )
+    return DriveResult(summary.path, score(summary), summary)
+
+
+def score(summary: DriveSummary, **extra: Any) -> dict[str, Any]:
+    """A recorded drive's metrics (and `extra` entries), written as metrics.json in its
+    session folder."""
+    from ndst_app.analysis.metrics import session_metrics, write_metrics_json
+
+    assert summary.path is not None
     metrics = session_metrics(summary.path)
     # The world knows laps and off-road events exactly; the session only estimates them.
     metrics["laps_completed"] = summary.laps
     metrics["off_road_events"] = summary.off_road_events
+    metrics |= extra
     write_metrics_json(summary.path / "metrics.json", metrics)
-    return DriveResult(summary.path, metrics, summary)
+    return metrics
