@@ -7,9 +7,12 @@ headless-Chromium tests `browser`, and `.ci/run` runs them as its second step.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -43,3 +46,23 @@ def baseline_models(tmp_path: Path) -> Path:
     models = tmp_path / "models"
     untrained_baseline(models)
     return models
+
+
+@contextlib.contextmanager
+def headless_app(
+    sessions_dir: Path, models_dir: Path, controller: int | None = None, **changes: Any
+) -> Iterator[Any]:
+    """The app on a free port without a browser or a model warm-up (AppConfig `changes` over
+    that), the tab `controller` in control; its loop and server stopped afterwards."""
+    from ndst_app.app.server import App
+    from ndst_app.app.settings import AppConfig
+
+    settings = {"port": 0, "open_browser": False, "warm_up_models": False} | changes
+    app = App(AppConfig(sessions_dir=sessions_dir, models_dir=models_dir, **settings))
+    try:
+        if controller is not None:
+            app.hub.set_controller(controller)
+        yield app
+    finally:
+        app.loop.shutdown()
+        app.server.stop()

@@ -7,11 +7,10 @@ follows the programme the way someone watching the HUD would; the loop is steppe
 
 import numpy as np
 import pytest
+from conftest import headless_app
 
 from ndst_app.app import state as st
 from ndst_app.app.panels import TARGET_FREE, TARGET_GUIDED
-from ndst_app.app.server import App
-from ndst_app.app.settings import AppConfig
 from ndst_app.data.session import list_sessions
 from ndst_app.drivers.human import HumanDriver
 from ndst_app.drivers.scripted import PRESETS, ScriptedDriver
@@ -23,21 +22,11 @@ CID = 3
 
 @pytest.fixture
 def app(tmp_path):
-    cfg = AppConfig(
-        sessions_dir=tmp_path / "sessions",
-        models_dir=tmp_path / "models",  # no baseline: the app still drives and records
-        port=0,
-        open_browser=False,
-        warm_up_models=False,
-        driver="gina",
-    )
-    app = App(cfg)
-    app.hub.set_controller(CID)
-    person = ScriptedDriver(app.loop.track, PRESETS["style-b"])
-    app.loop.human_driver = HumanDriver(person.act)
-    yield app
-    app.loop.shutdown()
-    app.server.stop()
+    # No baseline in models: the app still drives and records.
+    with headless_app(tmp_path / "sessions", tmp_path / "models", CID, driver="gina") as app:
+        person = ScriptedDriver(app.loop.track, PRESETS["style-b"])
+        app.loop.human_driver = HumanDriver(person.act)
+        yield app
 
 
 def tick(app, n=1):

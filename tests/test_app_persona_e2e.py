@@ -12,11 +12,10 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import headless_app
 
 from ndst_app.app import state as st
 from ndst_app.app.persona_input import PersonaInput
-from ndst_app.app.server import App
-from ndst_app.app.settings import AppConfig
 from ndst_app.app.state import Mode
 from ndst_app.data.session import list_sessions
 from ndst_app.drivers.persona import PERSONAS, PersonaKeys
@@ -44,19 +43,8 @@ def wait_until(app, pred, timeout_s, what, sleep_s=0.0):
 def app(tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e")
     shutil.copytree(SHIPPED, root / "models" / "baseline")
-    cfg = AppConfig(
-        sessions_dir=root / "sessions",
-        models_dir=root / "models",
-        port=0,
-        open_browser=False,
-        warm_up_models=False,
-        driver=DRIVER,
-    )
-    app = App(cfg)
-    app.hub.set_controller(CID)
-    yield app
-    app.loop.shutdown()
-    app.server.stop()
+    with headless_app(root / "sessions", root / "models", CID, driver=DRIVER) as app:
+        yield app
 
 
 def drive_persona(app, seconds: float, seed: int) -> None:

@@ -5,12 +5,13 @@ the input hub (as the injected script would send them) and the loop is stepped b
 control step per tick(), so nothing here depends on how fast the machine is.
 """
 
+import contextlib
 import json
 import time
 
 import numpy as np
 import pytest
-from conftest import untrained_baseline
+from conftest import headless_app, untrained_baseline
 
 from ndst_app.app import state as st
 from ndst_app.app.bench import record_scripted
@@ -41,27 +42,14 @@ def dirs(tmp_path_factory):
 
 @pytest.fixture
 def make_app(dirs, tmp_path):
-    apps = []
+    with contextlib.ExitStack() as apps:
 
-    def make(**kw):
-        cfg = AppConfig(
-            sessions_dir=kw.pop("sessions_dir", dirs / "sessions"),
-            models_dir=dirs / "models",
-            port=0,
-            open_browser=False,
-            warm_up_models=False,
-            budget=kw.pop("budget", TrainBudget(epochs=1, patience_epochs=1, chunk_s=1.0)),
-            **kw,
-        )
-        app = App(cfg)
-        app.hub.set_controller(CID)
-        apps.append(app)
-        return app
+        def make(**kw):
+            sessions = kw.pop("sessions_dir", dirs / "sessions")
+            kw.setdefault("budget", TrainBudget(epochs=1, patience_epochs=1, chunk_s=1.0))
+            return apps.enter_context(headless_app(sessions, dirs / "models", CID, **kw))
 
-    yield make
-    for app in apps:
-        app.loop.shutdown()
-        app.server.stop()
+        yield make
 
 
 class Tab:

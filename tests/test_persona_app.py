@@ -8,11 +8,10 @@ the recorder's human take all run as for a person. No model is needed to record.
 
 import numpy as np
 import pytest
+from conftest import headless_app
 
 from ndst_app.app import state as st
 from ndst_app.app.persona_input import PersonaInput
-from ndst_app.app.server import App
-from ndst_app.app.settings import AppConfig
 from ndst_app.data.session import list_sessions
 from ndst_app.drivers.persona import PERSONAS, PersonaDriver, PersonaKeys
 from ndst_app.sim.world import World
@@ -24,19 +23,8 @@ CID = 11  # the pretend tab
 
 @pytest.fixture
 def app(tmp_path):
-    cfg = AppConfig(
-        sessions_dir=tmp_path / "sessions",
-        models_dir=tmp_path / "models",
-        port=0,
-        open_browser=False,
-        warm_up_models=False,
-        driver="pat",
-    )
-    app = App(cfg)
-    app.hub.set_controller(CID)
-    yield app
-    app.loop.shutdown()
-    app.server.stop()
+    with headless_app(tmp_path / "sessions", tmp_path / "models", CID, driver="pat") as app:
+        yield app
 
 
 def test_a_persona_records_a_human_take_from_standstill(app):

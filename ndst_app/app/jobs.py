@@ -22,7 +22,7 @@ from typing import Any
 
 from ndst_app.app.settings import TrainBudget
 from ndst_app.data.names import validate_driver_name
-from ndst_app.data.session import new_id_dir
+from ndst_app.modelstore import ModelStore
 
 FEATURES_SHARE = 0.1  # share of the progress bar for caching the BDM's features
 
@@ -128,7 +128,7 @@ class PersonalizeJob:
         self.models_dir = Path(models_dir)
         self.budget = budget
         # Claiming the folder now keeps two jobs started in the same second apart.
-        self.model_id = new_id_dir(self.models_dir / "personal" / self.driver).name
+        self.model_id = ModelStore(self.models_dir).claim(self.driver).name
         self.state = JobState(epochs=budget.epochs)
         ctx = mp.get_context("spawn")  # fork would copy the server's threads and sockets
         self._events = ctx.Queue()
@@ -152,7 +152,7 @@ class PersonalizeJob:
 
     @property
     def out_dir(self) -> Path:
-        return self.models_dir / "personal" / self.driver / self.model_id
+        return ModelStore(self.models_dir).model_dir(self.driver, self.model_id)
 
     def start(self) -> None:
         self._proc.start()
