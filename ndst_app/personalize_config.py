@@ -32,7 +32,7 @@ class PersonalizeConfig:
     # throttle differences of 0.01, which at scale 1 are lost next to the x10 steering.
     longitudinal_scale: float = 1.0
     # After training, refit the PB's linear output layer by least squares with dropout off
-    # (nn/train.refit_pb_head): removes the dropout train/drive shift, kept only if the
+    # (nn.train.refit_pb_head): removes the dropout train/drive shift, kept only if the
     # validation loss improves.
     head_refit: bool = True
     # Not the authors' (the default recipe; `paper()` turns it off): a fifth PB input, the
@@ -40,7 +40,7 @@ class PersonalizeConfig:
     # that load; driving then needs the track too (the CLI and the app give it).
     lookahead: bool = True
     # Not the authors' (default recipe): after early stopping has chosen the epoch count, train
-    # again on every row, the validation chunks too (nn/train.train_pb).
+    # again on every row, the validation chunks too (nn.train.train_pb).
     retrain_all_rows: bool = True
     # Not the authors' (default recipe): the PB learns the driver's intended pedal, the
     # throttle - brake averaged over this centred window (analysis/training_rows.py), not a

@@ -2,7 +2,7 @@
 
 The body of `ndst-app personalize`, of the app's Personalize job, of `reproduce`'s step 2 and
 of the benches and scripts that personalize. The recipe and budget are one
-`PersonalizeConfig` (ndst_app/personalize.py); a new option is a field there, and the CLI's
+`PersonalizeConfig` (ndst_app/personalize_config.py); a new option is a field there, and the CLI's
 flags and `reproduce`'s follow from it.
 """
 
