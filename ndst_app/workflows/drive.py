@@ -10,18 +10,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ndst_app.recording import DriveSummary, StopRule, record_headless
+from ndst_app.recording import DriveSummary
 from ndst_app.sim.targets import parse_target_profile
 from ndst_app.sim.track import load_track
 from ndst_app.types import Observation
-from ndst_app.workflows.route import Route
+from ndst_app.workflows.route import Route, record_route
 
 
 @dataclass(frozen=True)
 class DriveConfig(Route):
     """One closed-loop drive."""
 
-    track: str  # bundled track name or path to a track file
     policy: str  # baseline | personal:NAME[/ID] | scripted:SPEC
     out_dir: Path  # the drive is recorded as a session under this folder
     models_dir: Path = Path("models")  # baseline/ and personal/<driver>/<id>/
@@ -50,10 +49,7 @@ def drive(
     if cfg.pb is not None and spec.kind != "personal":
         raise ValueError("pb on/off applies to personal policies only")
     track = load_track(cfg.track)
-    if cfg.laps is not None and not track.closed:
-        raise ValueError(f"track '{track.name}' is open: use a duration or distance, not laps")
     profile = parse_target_profile(cfg.target_profile, track, cfg.target_speed_mps)
-    stop = StopRule(duration_s=cfg.duration_s, laps=cfg.laps, distance_m=cfg.distance_m)
     described: dict[str, Any] = {}
 
     def make(config):
@@ -69,31 +65,23 @@ def drive(
         f"constant:{cfg.target_speed_mps}" if cfg.target_speed_mps is not None else "track"
     )
     extra = {
-        "seed": cfg.seed,
-        "target_profile": target,
-        "start_station_m": cfg.start_station_m,
-        "start_speed_mps": cfg.start_speed_mps,
         "policy": cfg.policy,
         "pb": cfg.pb or ("on" if spec.kind == "personal" else "none"),
         "driver_model": described,
         "noise_sigma": cfg.noise_sigma,
     }
-    source = "scripted" if spec.kind == "scripted" else "policy"
-    summary = record_headless(
+    summary = record_route(
+        cfg,
         track,
-        str(cfg.track),
         profile,
-        stop,
+        target,
         make,
         Path(cfg.out_dir),
         validate_driver_name(cfg.label) if cfg.label is not None else spec.label,
-        source,
+        "scripted" if spec.kind == "scripted" else "policy",
         extra,
-        start_station_m=cfg.start_station_m,
-        start_speed_mps=cfg.start_speed_mps,
-        noise_sigma=cfg.noise_sigma,
-        noise_seed=cfg.seed + 7,
-        progress=progress,
+        cfg.noise_sigma,
+        progress,
     )
     return DriveResult(summary.path, score(summary), summary)
 

@@ -10,7 +10,7 @@ from typing import Any
 
 from ndst_app.recording import DriveSummary
 from ndst_app.types import Observation
-from ndst_app.workflows.route import Route
+from ndst_app.workflows.route import Route, record_route
 
 __all__ = ["RecordConfig", "RecordResult", "record"]
 
@@ -20,7 +20,6 @@ class RecordConfig(Route):
     """One headless recording."""
 
     driver: str  # driver name (letters, digits, _ . -): the session's folder
-    track: str  # bundled track name or path to a track file
     autodrive: str  # PRESET[:key=value,...] or persona:NAME[:key=value,...]
     sessions_dir: Path = Path("sessions")  # the session is written under sessions_dir/driver
     dart_sigma: float = 0.0  # DART steering disturbance (fraction of full lock); labels clean
@@ -41,19 +40,15 @@ def record(
     """Drive `cfg.autodrive` once and record it; ValueError for a bad name, track or option."""
     from ndst_app.data.names import validate_driver_name
     from ndst_app.drivers.autodrive import make_autodriver, validate_autodrive
-    from ndst_app.recording import StopRule, record_headless
     from ndst_app.sim.targets import parse_target_profile
     from ndst_app.sim.track import load_track
 
     driver_name = validate_driver_name(cfg.driver)
     validate_autodrive(cfg.autodrive)
     track = load_track(cfg.track)
-    if cfg.laps is not None and not track.closed:
-        raise ValueError(f"track '{track.name}' is open: use --duration or --distance, not --laps")
     profile = parse_target_profile(
         cfg.target_profile, track, cfg.target_speed_mps, cfg.start_station_m
     )
-    stop = StopRule(duration_s=cfg.duration_s, laps=cfg.laps, distance_m=cfg.distance_m)
     # A guided take names its seed, so that the session says which programme it followed.
     target = (
         getattr(profile, "spec", None)
@@ -67,29 +62,18 @@ def record(
         described.update(driver.describe())
         return driver, None
 
-    extra = {
-        "seed": cfg.seed,
-        "target_profile": target,
-        "start_station_m": cfg.start_station_m,
-        "start_speed_mps": cfg.start_speed_mps,
-        "autodrive": cfg.autodrive,
-        "driver_model": described,
-        "dart_sigma": cfg.dart_sigma,
-    }
-    summary = record_headless(
+    extra = {"autodrive": cfg.autodrive, "driver_model": described, "dart_sigma": cfg.dart_sigma}
+    summary = record_route(
+        cfg,
         track,
-        str(cfg.track),
         profile,
-        stop,
+        target,
         make,
         Path(cfg.sessions_dir),
         driver_name,
         "scripted",
         extra,
-        start_station_m=cfg.start_station_m,
-        start_speed_mps=cfg.start_speed_mps,
-        noise_sigma=cfg.dart_sigma,
-        noise_seed=cfg.seed + 7,
-        progress=progress,
+        cfg.dart_sigma,
+        progress,
     )
     return RecordResult(summary.path, summary, tuple(getattr(profile, "notes", ())))

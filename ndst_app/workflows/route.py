@@ -2,16 +2,24 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
-__all__ = ["Route"]
+from ndst_app.recording import DriveSummary, StopRule, record_headless
+from ndst_app.sim.track import Track
+from ndst_app.types import Observation
+
+__all__ = ["Route", "record_route"]
 
 
-# kw_only: a config's own required fields (track, policy, ...) stay its first positional ones.
+# kw_only: a config's own required fields (policy, driver, ...) stay its first positional ones.
 @dataclass(frozen=True, kw_only=True)
 class Route:
-    """The stop rule, the target speeds and the start of one headless drive."""
+    """The track, the stop rule, the target speeds and the start of one headless drive."""
 
+    track: str  # bundled track name or path to a track file
     duration_s: float | None = None  # stop after this much simulated time
     laps: int | None = None  # stop after this many laps (closed tracks)
     distance_m: float | None = None  # stop after this distance along the track
@@ -20,3 +28,46 @@ class Route:
     start_station_m: float = 0.0  # where the car starts
     start_speed_mps: float = 0.0  # its speed there
     seed: int = 0  # the driver's noise seed (the injected noise's too)
+
+
+def record_route(
+    route: Route,
+    track: Track,
+    profile: Any,
+    target: str,
+    make: Callable[[Any], Any],
+    out_dir: Path,
+    label: str,
+    source: str,
+    extra: dict[str, Any],
+    noise_sigma: float,
+    progress: Callable[[float, Observation], None] | None,
+) -> DriveSummary:
+    """Drive `route` on `track` with the driver `make` builds and record it under
+    `out_dir/label`; meta.extra holds the route (seed, target, start) and then `extra`.
+    ValueError for laps on an open track."""
+    if route.laps is not None and not track.closed:
+        raise ValueError(f"track '{track.name}' is open: use a duration or distance, not laps")
+    stop = StopRule(duration_s=route.duration_s, laps=route.laps, distance_m=route.distance_m)
+    common = {
+        "seed": route.seed,
+        "target_profile": target,
+        "start_station_m": route.start_station_m,
+        "start_speed_mps": route.start_speed_mps,
+    }
+    return record_headless(
+        track,
+        route.track,
+        profile,
+        stop,
+        make,
+        Path(out_dir),
+        label,
+        source,
+        common | extra,
+        start_station_m=route.start_station_m,
+        start_speed_mps=route.start_speed_mps,
+        noise_sigma=noise_sigma,
+        noise_seed=route.seed + 7,
+        progress=progress,
+    )
