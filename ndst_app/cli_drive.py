@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,19 @@ class _DriveBar:
             print(f"warning: left the road {summary.off_road_events} time(s)", file=sys.stderr)
 
 
+def _with_bar(label: str, run: Callable[[_DriveBar], Any]) -> Any:
+    """`run(bar)` with a progress bar that is closed whatever happens, the summary's line
+    (and an off-road warning) after a finished drive."""
+    bar = _DriveBar(label)
+    try:
+        result = run(bar)
+    except BaseException:
+        bar.close()
+        raise
+    bar.close(result.summary)
+    return result
+
+
 def _route(args: argparse.Namespace) -> dict[str, Any]:
     """What `record` and `drive` share: the track, the limit, the target, the start, the seed
     (RecordConfig's and DriveConfig's field names)."""
@@ -64,13 +78,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         dart_sigma=args.dart,
         **_route(args),
     )
-    bar = _DriveBar(f"record {args.driver}")
-    try:
-        result = record(cfg, bar)
-    except BaseException:
-        bar.close()
-        raise
-    bar.close(result.summary)
+    result = _with_bar(f"record {args.driver}", lambda bar: record(cfg, bar))
     for note in result.notes:
         print(f"note: {note}", file=sys.stderr)
     print(result.path)
@@ -88,15 +96,10 @@ def cmd_drive(args: argparse.Namespace) -> int:
         noise_sigma=args.noise,
         **_route(args),
     )
-    bar = _DriveBar(f"drive {args.policy}")
     try:
-        result = drive(cfg, bar)
-    except BaseException as e:
-        bar.close()
-        if isinstance(e, ValueError):
-            raise UserError(str(e)) from None
-        raise
-    bar.close(result.summary)
+        result = _with_bar(f"drive {args.policy}", lambda bar: drive(cfg, bar))
+    except ValueError as e:
+        raise UserError(str(e)) from None
     metrics = result.metrics
     keys = (
         "distance_m",
