@@ -2,15 +2,17 @@
 options are defined. The CLI's `personalize` and `reproduce` flags are built from its fields
 (ndst_app/cliflags.py), the app's job, benches and scripts derive theirs from its defaults.
 
-No torch here: the CLI builds its flags from this module at every start.
+Only the standard library at import: the CLI builds its flags from this module at every
+start.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ndst_app.analysis.training_rows import IntentConfig
+if TYPE_CHECKING:
+    from ndst_app.analysis.training_rows import IntentConfig
 
 __all__ = ["PersonalizeConfig"]
 
@@ -86,6 +88,8 @@ class PersonalizeConfig:
 
     @property
     def intent(self) -> IntentConfig:
+        from ndst_app.analysis.training_rows import IntentConfig
+
         return IntentConfig(
             pedal_window_s=self.pedal_window_s, waits_target_zero=self.waits_target_zero
         )
