@@ -10,30 +10,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ndst_app.recording import DriveSummary, StopRule, record_headless
+from ndst_app.recording import DriveSummary
 from ndst_app.sim.targets import parse_target_profile
 from ndst_app.sim.track import load_track
 from ndst_app.types import Observation
+from ndst_app.workflows.route import Route, record_route
 
 
 @dataclass(frozen=True)
-class DriveConfig:
+class DriveConfig(Route):
     """One closed-loop drive."""
 
-    track: str  # bundled track name or path to a track file
     policy: str  # baseline | personal:NAME[/ID] | scripted:SPEC
     out_dir: Path  # the drive is recorded as a session under this folder
     models_dir: Path = Path("models")  # baseline/ and personal/<driver>/<id>/
-    duration_s: float | None = None  # stop after this much simulated time
-    laps: int | None = None  # stop after this many laps (closed tracks)
-    distance_m: float | None = None  # stop after this distance along the track
-    target_speed_mps: float | None = None  # one set speed; None: the profile or the track's
-    target_profile: str | None = None  # random[:SEED] or guided[:SEED]
-    start_station_m: float = 0.0  # where the car starts
-    start_speed_mps: float = 0.0  # its speed there
     pb: str | None = None  # personal policies: "on" (default) or "off"
     noise_sigma: float = 0.0  # correlated steering noise while driving (fraction of full lock)
-    seed: int = 0  # noise seed (a scripted driver's seed too)
     label: str | None = None  # the session's driver name; None: the policy's (baseline, ...)
 
 
@@ -50,7 +42,6 @@ def drive(
     cfg: DriveConfig, progress: Callable[[float, Observation], None] | None = None
 ) -> DriveResult:
     """Drive `cfg.policy` once; ValueError for a bad policy, track or option."""
-    from ndst_app.analysis.metrics import session_metrics, write_metrics_json
     from ndst_app.data.names import validate_driver_name
     from ndst_app.policies import make_driver, parse_policy
 
@@ -58,10 +49,7 @@ def drive(
     if cfg.pb is not None and spec.kind != "personal":
         raise ValueError("pb on/off applies to personal policies only")
     track = load_track(cfg.track)
-    if cfg.laps is not None and not track.closed:
-        raise ValueError(f"track '{track.name}' is open: use a duration or distance, not laps")
     profile = parse_target_profile(cfg.target_profile, track, cfg.target_speed_mps)
-    stop = StopRule(duration_s=cfg.duration_s, laps=cfg.laps, distance_m=cfg.distance_m)
     described: dict[str, Any] = {}
 
     def make(config):
@@ -77,35 +65,37 @@ def drive(
         f"constant:{cfg.target_speed_mps}" if cfg.target_speed_mps is not None else "track"
     )
     extra = {
-        "seed": cfg.seed,
-        "target_profile": target,
-        "start_station_m": cfg.start_station_m,
-        "start_speed_mps": cfg.start_speed_mps,
         "policy": cfg.policy,
         "pb": cfg.pb or ("on" if spec.kind == "personal" else "none"),
         "driver_model": described,
         "noise_sigma": cfg.noise_sigma,
     }
-    source = "scripted" if spec.kind == "scripted" else "policy"
-    summary = record_headless(
+    summary = record_route(
+        cfg,
         track,
-        str(cfg.track),
         profile,
-        stop,
+        target,
         make,
         Path(cfg.out_dir),
         validate_driver_name(cfg.label) if cfg.label is not None else spec.label,
-        source,
+        "scripted" if spec.kind == "scripted" else "policy",
         extra,
-        start_station_m=cfg.start_station_m,
-        start_speed_mps=cfg.start_speed_mps,
-        noise_sigma=cfg.noise_sigma,
-        noise_seed=cfg.seed + 7,
-        progress=progress,
+        cfg.noise_sigma,
+        progress,
     )
+    return DriveResult(summary.path, score(summary), summary)
+
+
+def score(summary: DriveSummary, **extra: Any) -> dict[str, Any]:
+    """A recorded drive's metrics (and `extra` entries), written as metrics.json in its
+    session folder."""
+    from ndst_app.analysis.metrics import session_metrics, write_metrics_json
+
+    assert summary.path is not None
     metrics = session_metrics(summary.path)
     # The world knows laps and off-road events exactly; the session only estimates them.
     metrics["laps_completed"] = summary.laps
     metrics["off_road_events"] = summary.off_road_events
+    metrics |= extra
     write_metrics_json(summary.path / "metrics.json", metrics)
-    return DriveResult(summary.path, metrics, summary)
+    return metrics
