@@ -45,6 +45,23 @@ def _finite(text: str) -> float:
     return v
 
 
+def _budget(kind: type, limit: float, unit: str):
+    """A drive's limit: positive, finite and within its budget (ndst_app/limits.py)."""
+    from ndst_app.limits import budget_problem
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+        problem = budget_problem("it", v, limit, unit)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem.removeprefix("it "))
+        return v
+
+    return parse
+
+
 def _dirs(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sessions-dir", type=Path, default=Path("sessions"), help="recordings (./sessions)"
@@ -83,6 +100,12 @@ def _drive_setup(args: argparse.Namespace):
     return track, profile, stop, extra
 
 
+_NO_PROGRESS_WARNING = (
+    "warning: stopped early: the car moved less than 0.5 m along the track in {:g} s "
+    "(status no_progress)"
+)
+
+
 def _run_headless(args, out_dir: Path, label: str, source: str, make, extra: dict, noise: float):
     from ndst_app.progress import ProgressBar
     from ndst_app.recording import record_headless
@@ -106,6 +129,8 @@ def _run_headless(args, out_dir: Path, label: str, source: str, make, extra: dic
         progress=lambda f, obs: bar.update(f * 100, f"{obs.speed_mps:4.1f} m/s"),
     )
     bar.close(f"{summary.frames} frames, {summary.distance_m:.0f} m")
+    if summary.status == "no_progress":
+        print(_NO_PROGRESS_WARNING.format(stop.no_progress_s), file=sys.stderr)
     if summary.off_road_events:
         print(f"warning: left the road {summary.off_road_events} time(s)", file=sys.stderr)
     return summary
@@ -164,7 +189,10 @@ def cmd_drive(args: argparse.Namespace) -> int:
     if result.summary.off_road_events:
         print(f"warning: left the road {result.summary.off_road_events} time(s)", file=sys.stderr)
     metrics = result.metrics
+    if result.summary.status == "no_progress":
+        print(_NO_PROGRESS_WARNING.format(cfg.no_progress_s), file=sys.stderr)
     keys = (
+        "status",
         "distance_m",
         "off_road_events",
         "mean_abs_lateral_offset_m",
@@ -416,14 +444,31 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _limit_and_target_args(p: argparse.ArgumentParser) -> None:
+    from ndst_app.limits import MAX_DISTANCE_M, MAX_DURATION_S, MAX_LAPS
+
     limit = p.add_mutually_exclusive_group(required=True)
-    limit.add_argument("--duration", type=_positive(float), metavar="S", help="seconds to drive")
-    limit.add_argument("--laps", type=_positive(int), metavar="N", help="laps of a closed track")
-    limit.add_argument("--distance", type=_positive(float), metavar="M", help="metres to drive")
+    limit.add_argument(
+        "--duration",
+        type=_budget(float, MAX_DURATION_S, " s"),
+        metavar="S",
+        help=f"seconds to drive (at most {MAX_DURATION_S:g})",
+    )
+    limit.add_argument(
+        "--laps",
+        type=_budget(int, MAX_LAPS, ""),
+        metavar="N",
+        help=f"laps of a closed track (at most {MAX_LAPS})",
+    )
+    limit.add_argument(
+        "--distance",
+        type=_budget(float, MAX_DISTANCE_M, " m"),
+        metavar="M",
+        help=f"metres to drive (at most {MAX_DISTANCE_M:g})",
+    )
     target = p.add_mutually_exclusive_group()
     target.add_argument(
         "--target-speed",
-        type=float,
+        type=_finite,
         metavar="V",
         help="constant target speed, m/s (default: the track's speed zones, else 20)",
     )
@@ -535,11 +580,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--pb", choices=("on", "off"), help="personal policies: PB on (default) or off")
     _limit_and_target_args(p)
-    p.add_argument("--start-speed", type=float, default=0.0, metavar="V", help="m/s (0)")
-    p.add_argument("--start-station", type=float, default=0.0, metavar="M", help="start station")
+    p.add_argument("--start-speed", type=_finite, default=0.0, metavar="V", help="m/s (0)")
+    p.add_argument("--start-station", type=_finite, default=0.0, metavar="M", help="start station")
     p.add_argument(
         "--noise",
-        type=float,
+        type=_finite,
         default=0.0,
         metavar="SIGMA",
         help="correlated steering noise injected while driving (fraction of full lock)",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from typing import TextIO
@@ -13,7 +14,10 @@ class ProgressBar:
     def __init__(
         self, total: float, label: str = "", unit: str = "", stream: TextIO | None = None
     ) -> None:
-        self.total = max(float(total), 1e-9)
+        total = float(total)
+        if not math.isfinite(total):
+            raise ValueError(f"a progress bar needs a finite total, got {total}")
+        self.total = max(total, 1e-9)
         self.label = label
         self.unit = unit
         self.stream = stream or sys.stderr
@@ -23,7 +27,8 @@ class ProgressBar:
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
     def update(self, done: float, note: str = "") -> None:
-        self.done = done
+        # A NaN would print as "nan/100" and make every later estimate NaN: keep the last.
+        self.done = done if math.isfinite(done) else self.done
         now = time.monotonic()
         # A terminal gets a live bar; a log file gets a line every 10 s.
         interval = 0.2 if self._tty else 10.0
@@ -32,13 +37,14 @@ class ProgressBar:
             self._draw(note)
 
     def _draw(self, note: str) -> None:
-        frac = min(1.0, self.done / self.total)
+        frac = max(0.0, min(1.0, self.done / self.total))
         elapsed = time.monotonic() - self._start
-        eta = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
+        # Before the first progress there is no estimate: say so instead of "eta nan".
+        eta = f"{elapsed * (1 - frac) / frac:4.0f}s" if frac > 0 else "   ?s"
         bar = "#" * int(frac * 30)
         text = (
             f"\r{self.label} [{bar:<30}] {frac * 100:5.1f}% "
-            f"{self.done:.0f}/{self.total:.0f}{self.unit} {elapsed:5.0f}s eta {eta:4.0f}s {note}"
+            f"{self.done:.0f}/{self.total:.0f}{self.unit} {elapsed:5.0f}s eta {eta} {note}"
         )
         self.stream.write(text[:160].ljust(100) if self._tty else text[1:].rstrip() + "\n")
         self.stream.flush()

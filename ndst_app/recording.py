@@ -14,6 +14,14 @@ from ndst_app.config import WorldConfig
 from ndst_app.data.session import SessionWriter
 from ndst_app.drivers.base import Driver
 from ndst_app.drivers.noise import CorrelatedNoise
+from ndst_app.limits import (
+    MAX_DISTANCE_M,
+    MAX_DURATION_S,
+    MAX_LAPS,
+    NO_PROGRESS_M,
+    NO_PROGRESS_S,
+    budget_problem,
+)
 from ndst_app.sim.targets import TargetProfile
 from ndst_app.sim.track import Track
 from ndst_app.sim.world import World
@@ -28,10 +36,21 @@ class StopRule:
     laps: int | None = None  # completed laps of a closed track
     distance_m: float | None = None  # distance along the track
     stop_off_road: bool = False  # end the drive when a wheel leaves the road
+    # End the drive when the car has moved less than NO_PROGRESS_M along the track for this
+    # much simulated time (a policy that never launches); None: never.
+    no_progress_s: float | None = NO_PROGRESS_S
 
     def __post_init__(self) -> None:
         if self.duration_s is None and self.laps is None and self.distance_m is None:
             raise ValueError("a drive needs a limit: duration, laps or distance")
+        for problem in (
+            budget_problem("duration", self.duration_s, MAX_DURATION_S, " s"),
+            budget_problem("laps", self.laps, MAX_LAPS, ""),
+            budget_problem("distance", self.distance_m, MAX_DISTANCE_M, " m"),
+            budget_problem("no-progress time", self.no_progress_s, MAX_DURATION_S, " s"),
+        ):
+            if problem is not None:
+                raise ValueError(problem)
 
     def done(self, world: World, obs: Observation) -> bool:
         return (
@@ -41,6 +60,14 @@ class StopRule:
             or world.at_end()
             or (self.stop_off_road and obs.off_road)
         )
+
+    def reason(self, world: World, obs: Observation) -> str:
+        """Which limit ended the drive: the drive's `status` in its metrics."""
+        if self.stop_off_road and obs.off_road:
+            return "off_road"
+        if world.at_end():
+            return "end_of_track"
+        return "limit"
 
     def fraction(self, world: World, obs: Observation) -> float:
         parts = []
@@ -90,6 +117,25 @@ class DriveSummary:
     distance_m: float  # distance along the track
     laps: int  # completed laps
     off_road_events: int  # times the car went from on-road to off-road
+    # "limit" (duration, laps or distance reached), "end_of_track", "off_road", or
+    # "no_progress" (the car moved less than NO_PROGRESS_M in the StopRule's no_progress_s)
+    status: str = "limit"
+
+
+class ProgressWatch:
+    """Says when the car has moved less than NO_PROGRESS_M along the track for `limit_s`."""
+
+    def __init__(self, limit_s: float | None) -> None:
+        self.limit_s = limit_s
+        self._since_t_s = 0.0
+        self._at_m = 0.0
+
+    def stalled(self, obs: Observation) -> bool:
+        if self.limit_s is None:
+            return False
+        if abs(obs.progress_m - self._at_m) >= NO_PROGRESS_M:
+            self._since_t_s, self._at_m = obs.t_s, obs.progress_m
+        return obs.t_s - self._since_t_s >= self.limit_s
 
 
 def run_drive(
@@ -106,12 +152,20 @@ def run_drive(
     `steering_noise` disturbs the applied steering only: the recorded label stays the clean
     driver command (DART), and the same hook injects noise into a policy under test.
     `info` supplies extra columns (a policy's BDM and PB outputs) after each `act`.
+    A car that makes no progress for `stop.no_progress_s` ends the drive with that status.
     """
     driver.reset()
     obs = world.observe(0)
     off_road_events = 0
     was_off = obs.off_road
-    while not stop.done(world, obs):
+    watch = ProgressWatch(stop.no_progress_s)
+    while True:
+        if stop.done(world, obs):
+            status = stop.reason(world, obs)
+            break
+        if watch.stalled(obs):
+            status = "no_progress"
+            break
         label = driver.act(obs)
         if writer is not None:
             writer.append(telemetry_row(obs, label, info() if info else None), obs.image)
@@ -125,7 +179,7 @@ def run_drive(
         if progress is not None:
             progress(stop.fraction(world, obs), obs)
     path = writer.close(complete=True) if writer is not None else None
-    return DriveSummary(path, obs.frame, obs.t_s, obs.progress_m, obs.lap, off_road_events)
+    return DriveSummary(path, obs.frame, obs.t_s, obs.progress_m, obs.lap, off_road_events, status)
 
 
 def describe_world(world: World) -> dict:

@@ -500,7 +500,7 @@ def test_lerobot_export_names_a_non_finite_command(tmp_path, capsys):
     ("piece", "field", "value", "named"),
     [
         (1, "angle_deg", 5e-324, "pieces[1]: its length 0.0 m"),
-        (0, "length_m", 1e308, "pieces[2]: the track grows beyond the range of a float"),
+        (0, "length_m", 1e308, "pieces[0]: the track grows longer than the limit of 1000000 m"),
     ],
 )
 def test_track_geometry_at_the_ends_of_float_is_refused(tmp_path, piece, field, value, named):

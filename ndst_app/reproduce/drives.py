@@ -55,6 +55,7 @@ class StallStop:
         self.stall_s = stall_s
         self._moving_t_s = 0.0
         self.stalled = False
+        self.no_progress_s = rule.no_progress_s
 
     def done(self, world: Any, obs: Any) -> bool:
         if obs.speed_mps >= STANDSTILL_MPS or obs.target_speed_mps < STANDSTILL_MPS:
@@ -62,6 +63,9 @@ class StallStop:
         elif self.stall_s is not None and obs.t_s - self._moving_t_s >= self.stall_s:
             self.stalled = True
         return self.stalled or self.rule.done(world, obs)
+
+    def reason(self, world: Any, obs: Any) -> str:
+        return "stalled" if self.stalled else self.rule.reason(world, obs)
 
     def fraction(self, world: Any, obs: Any) -> float:
         return self.rule.fraction(world, obs)
@@ -156,6 +160,7 @@ def run_task(
     metrics["laps_completed"] = summary.laps
     metrics["off_road_events"] = summary.off_road_events
     metrics["stalled"] = stop.stalled
+    metrics["status"] = summary.status
     write_metrics_json(summary.path / "metrics.json", metrics)
     return {
         "key": task.key,

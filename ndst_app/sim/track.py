@@ -23,6 +23,12 @@ from ndst_app.jsonvalues import finite_number, short_repr
 TRACKS_DIR = Path(__file__).resolve().parents[2] / "assets" / "tracks"
 CLOSE_TOLERANCE_M = 0.5
 CLOSE_TOLERANCE_DEG = 0.5
+# Limits of a track file (docs/formats.md, "Limits"): the bundled tracks have 1-19 pieces and
+# 15 km at most. The road meshes and the camera's bodies grow with the piece count, so a file
+# of 10^5 one-metre pieces would take tens of seconds and a gigabyte before the first step.
+MAX_TRACK_FILE_BYTES = 4_000_000
+MAX_PIECES = 10_000
+MAX_TRACK_LENGTH_M = 1_000_000.0
 
 
 class TrackError(ValueError):
@@ -149,7 +155,48 @@ class Track:
         """
         px = np.atleast_1d(np.asarray(x_m, dtype=float))[:, None]
         py = np.atleast_1d(np.asarray(y_m, dtype=float))[:, None]
-        s0, length, k, x0, y0, h0 = self._arrays()
+        if hint_station_m is None:
+            return self._project_on(np.arange(len(self.pieces)), px, py, None, window_m)
+        # Only the pieces overlapping the window can hold a candidate near the hint, so a step
+        # costs the same on a track of many pieces as on one of a few.
+        near = self._pieces_near(float(hint_station_m), window_m)
+        found = self._project_on(near, px, py, float(hint_station_m), window_m)
+        if found is not None:
+            return found
+        return self._project_on(
+            np.arange(len(self.pieces)), px, py, float(hint_station_m), window_m, True
+        )
+
+    def _pieces_near(self, station_m: float, window_m: float) -> np.ndarray:
+        """Indices of the pieces overlapping [station - window, station + window]."""
+        starts, lengths = self._arrays()[:2]
+        n = len(self.pieces)
+        lo, hi = station_m - window_m, station_m + window_m
+        if self.closed and (hi - lo >= self.length_m):
+            return np.arange(n)
+        spans = [(lo, hi)]
+        if self.closed:
+            spans = [(lo + k * self.length_m, hi + k * self.length_m) for k in (-1, 0, 1)]
+        out = []
+        for a, b in spans:
+            first = max(0, int(np.searchsorted(starts + lengths, a, side="left")))
+            last = min(n, int(np.searchsorted(starts, b, side="right")))
+            if first < last:
+                out.append(np.arange(first, last))
+        return np.unique(np.concatenate(out)) if out else np.arange(min(n, 1))
+
+    def _project_on(
+        self,
+        idx: np.ndarray,
+        px: np.ndarray,
+        py: np.ndarray,
+        hint_station_m: float | None,
+        window_m: float,
+        every_piece: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """`project` over the pieces `idx`; None when a point has no candidate near the hint
+        among them, unless they are `every_piece` (then such a point searches them all)."""
+        s0, length, k, x0, y0, h0 = (a[idx] for a in self._arrays())
         tx0, ty0 = np.cos(h0), np.sin(h0)
         # Straights: clamp the projection onto the segment.
         along = np.clip((px - x0) * tx0 + (py - y0) * ty0, 0.0, length)
@@ -175,12 +222,15 @@ class Track:
         dx, dy = px - qx, py - qy
         dist2 = dx * dx + dy * dy
         if hint_station_m is not None:
-            gap = np.abs(s0 + u - float(hint_station_m))
+            gap = np.abs(s0 + u - hint_station_m)
             if self.closed:
                 gap = np.minimum(gap, self.length_m - gap)
             far = gap > window_m
+            lost = far.all(axis=1, keepdims=True)
+            if lost.any() and not every_piece:
+                return None
             # A hint far from every candidate (a teleported car) falls back to the global search.
-            dist2 = np.where(far & ~far.all(axis=1, keepdims=True), np.inf, dist2)
+            dist2 = np.where(far & ~lost, np.inf, dist2)
         best = np.argmin(dist2, axis=1)
         rows = np.arange(px.shape[0])
         station = s0[best] + u[rows, best]
@@ -273,6 +323,11 @@ def build_pieces(
     """Chain piece specifications from a start pose (x, y, heading_rad)."""
     if not isinstance(specs, list | tuple) or not specs:
         raise TrackError(f"{where}: 'pieces' must be a non-empty list")
+    if len(specs) > MAX_PIECES:
+        raise TrackError(
+            f"{where}: field 'pieces' holds {len(specs)} pieces, more than the limit of "
+            f"{MAX_PIECES}"
+        )
     x, y, h = start
     s = 0.0
     pieces = []
@@ -304,6 +359,10 @@ def build_pieces(
         # Each piece finite is not enough: 1e308 m twice overflows the station or the pose.
         if not all(math.isfinite(v) for v in (x, y, h, s)):
             raise TrackError(f"{here}: the track grows beyond the range of a float there")
+        if s > MAX_TRACK_LENGTH_M:
+            raise TrackError(
+                f"{here}: the track grows longer than the limit of {MAX_TRACK_LENGTH_M:.0f} m there"
+            )
     return tuple(pieces)
 
 
@@ -384,6 +443,15 @@ def track_path(name_or_path: str | Path) -> Path:
 def load_track(name_or_path: str | Path) -> Track:
     """Load and validate a track by bundled name or by path."""
     path = track_path(name_or_path)
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise TrackError(f"{path}: cannot read: {e}") from e
+    if size > MAX_TRACK_FILE_BYTES:
+        raise TrackError(
+            f"{path}: the file has {size} bytes, more than the limit of "
+            f"{MAX_TRACK_FILE_BYTES} for a track"
+        )
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as e:

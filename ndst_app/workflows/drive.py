@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ndst_app.limits import NO_PROGRESS_S
 from ndst_app.recording import DriveSummary, StopRule, record_headless
 from ndst_app.sim.targets import parse_target_profile
 from ndst_app.sim.track import load_track
@@ -35,6 +36,9 @@ class DriveConfig:
     noise_sigma: float = 0.0  # correlated steering noise while driving (fraction of full lock)
     seed: int = 0  # noise seed (a scripted driver's seed too)
     label: str | None = None  # the session's driver name; None: the policy's (baseline, ...)
+    # End the drive, status "no_progress", when the car has moved less than 0.5 m along the
+    # track for this much simulated time (a PB that never launches); None: never.
+    no_progress_s: float | None = NO_PROGRESS_S
 
 
 @dataclass(frozen=True)
@@ -61,7 +65,12 @@ def drive(
     if cfg.laps is not None and not track.closed:
         raise ValueError(f"track '{track.name}' is open: use a duration or distance, not laps")
     profile = parse_target_profile(cfg.target_profile, track, cfg.target_speed_mps)
-    stop = StopRule(duration_s=cfg.duration_s, laps=cfg.laps, distance_m=cfg.distance_m)
+    stop = StopRule(
+        duration_s=cfg.duration_s,
+        laps=cfg.laps,
+        distance_m=cfg.distance_m,
+        no_progress_s=cfg.no_progress_s,
+    )
     described: dict[str, Any] = {}
 
     def make(config):
@@ -107,5 +116,7 @@ def drive(
     # The world knows laps and off-road events exactly; the session only estimates them.
     metrics["laps_completed"] = summary.laps
     metrics["off_road_events"] = summary.off_road_events
+    # Why the drive ended: a distance never reached because the car stood still says so here.
+    metrics["status"] = summary.status
     write_metrics_json(summary.path / "metrics.json", metrics)
     return DriveResult(summary.path, metrics, summary)
