@@ -729,6 +729,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return _broken_pipe()
+    except OSError as e:
+        # A full disk or an unwritable folder: one line naming the file, not a traceback.
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"ndst-app {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
 
 
 def _broken_pipe() -> int:

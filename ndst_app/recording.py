@@ -168,7 +168,16 @@ def run_drive(
             break
         label = driver.act(obs)
         if writer is not None:
-            writer.append(telemetry_row(obs, label, info() if info else None), obs.image)
+            try:
+                writer.append(telemetry_row(obs, label, info() if info else None), obs.image)
+            except OSError as e:
+                # A full disk: one line naming the session; what is on disk stays readable.
+                raise OSError(
+                    e.errno,
+                    f"cannot write the session ({e.strerror or e}); the rows written so far "
+                    "are kept and it reads back incomplete",
+                    str(writer.path),
+                ) from e
         applied = label
         if steering_noise is not None:
             applied = Control(label.steering + steering_noise.sample(), label.throttle, label.brake)

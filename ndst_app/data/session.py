@@ -637,9 +637,10 @@ class SessionWriter:
             return
         try:
             self.close(complete=False)
-        except Exception:
-            # The original exception matters more than a failure to finish the files.
-            log.exception("could not close session %s after an error", self.path)
+        except Exception as e:
+            # The original exception matters more than a failure to finish the files (a full
+            # disk fails both): one line, not a second traceback.
+            log.warning("could not close session %s after an error: %s", self.path, e)
 
     def __repr__(self) -> str:
         state = "discarded" if self._discarded else "closed" if self._closed else "open"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import io
 import json
 import math
 import os
@@ -77,18 +78,38 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write beside the target then rename, so a reader or a crash never sees half a file."""
+    """Write beside the target then rename, so a reader or a crash never sees half a file.
+
+    The file gets the mode of any file the user creates (0644 under the usual umask), not
+    mkstemp's 0600: a model is shared like a session. A write that fails (a full disk) is
+    an OSError naming the target, not the temporary file.
+    """
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())
         write(tmp)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from e
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _torch_bytes(obj: Any) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return buffer.getvalue()
 
 
 def _architecture(model: nn.Module) -> str:
@@ -141,7 +162,9 @@ def save_model(directory: str | os.PathLike[str], model: nn.Module, card: dict[s
         k: v.detach().to("cpu", memory_format=torch.contiguous_format, copy=True)
         for k, v in model.state_dict().items()
     }
-    _atomic_write(weights, lambda p: torch.save(state, p))
+    # Serialised in memory, written by Python: a full disk is then an OSError, where torch's
+    # own file writer raises a RuntimeError about its zip container.
+    _atomic_write(weights, lambda p: p.write_bytes(_torch_bytes(state)))
     full["weights_sha256"] = file_sha256(weights)
     text = json.dumps(_jsonable(full), indent=2, sort_keys=True, allow_nan=False) + "\n"
     _atomic_write(directory / CARD_NAME, lambda p: p.write_text(text, encoding="utf-8"))
