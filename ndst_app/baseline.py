@@ -198,7 +198,7 @@ def train_baseline(
 ) -> dict:
     """Train the BDM on every complete session under `data_dir` and write its model card."""
     from ndst_app.data.session import list_sessions
-    from ndst_app.nn.dataset import load_drive_arrays
+    from ndst_app.nn.dataset import load_drive_arrays, require_validation_chunks
     from ndst_app.nn.preprocess import ActionScale, InputConfig
     from ndst_app.nn.train import train_bdm
 
@@ -208,6 +208,7 @@ def train_baseline(
     input_cfg = InputConfig()
     log(f"loading {len(sessions)} sessions from {data_dir}")
     arrays = load_drive_arrays([s.path for s in sessions], input_cfg, threads=cfg.num_threads)
+    require_validation_chunks(arrays, 10.0)  # load_drive_arrays' default chunk
     tracks = sorted({s.meta.track for s in sessions})
     recipe_file = Path(data_dir) / RECIPE_FILE
     if recipe is None and recipe_file.is_file():

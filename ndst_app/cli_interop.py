@@ -8,6 +8,7 @@ which `cli.main` prints before exiting with code 2.
 from __future__ import annotations
 
 import argparse
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -42,9 +43,24 @@ _port = port_type(1)
 
 def _seconds(text: str) -> float:
     try:
-        return float(text)
+        v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected seconds, got '{text}'") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds, got {text}")
+    return v
+
+
+# Unix seconds up to the year 2286: there a float still resolves microseconds, so the rows'
+# times stay apart and `import` reads the export back (1e308 + t_s is 1e308 for every row).
+MAX_EPOCH_S = 1e10
+
+
+def _epoch(text: str) -> float:
+    v = _seconds(text)
+    if not 0 <= v <= MAX_EPOCH_S:
+        raise argparse.ArgumentTypeError(f"must be Unix seconds in 0..{MAX_EPOCH_S:g}, got {text}")
+    return v
 
 
 def _bar(label: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
@@ -252,7 +268,7 @@ def add_parsers(sub: Any, dirs: Callable[[argparse.ArgumentParser], None]) -> No
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument(
         "--start-epoch",
-        type=_seconds,
+        type=_epoch,
         metavar="S",
         help="oscar: linux_time of the first row, Unix seconds (default: the session's "
         "creation time)",

@@ -25,7 +25,12 @@ from ndst_app.data.names import validate_driver_name, validate_session_id
 from ndst_app.data.session import Session, SessionError, fsync_dir, list_sessions, new_id_dir
 from ndst_app.drivers.envelope import DriverEnvelope
 from ndst_app.nn.checkpoint import CARD_NAME, WEIGHTS_NAME, file_sha256, load_bdm
-from ndst_app.nn.dataset import DriveArrays, load_drive_arrays, usable_rows
+from ndst_app.nn.dataset import (
+    DriveArrays,
+    load_drive_arrays,
+    require_validation_chunks,
+    usable_rows,
+)
 from ndst_app.nn.preprocess import ActionScale
 from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
 from ndst_app.policies import baseline_dir
@@ -259,6 +264,7 @@ def personalize(
     input_cfg = InputConfig.from_dict(bdm_card["input_config"])
     stage("baseline_s")
     arrays = load_drive_arrays([s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads)
+    require_validation_chunks(arrays, cfg.chunk_s)  # before the minute of feature caching
     stage("decode_s")
     left_out = {Path(k).name: v for k, v in arrays.left_out.items() if v}
     if left_out:

@@ -32,9 +32,11 @@ HZ = 20.0
 ROW_COLUMNS = [c for c in TELEMETRY_COLUMNS if c not in ("frame", "image", "source")]
 
 
-def make_session(root: Path, n: int = 30, driver: str = "alice", images: bool = True) -> Path:
+def make_session(
+    root: Path, n: int = 30, driver: str = "alice", images: bool = True, full_size: bool = False
+) -> Path:
     w = SessionWriter(root, driver, "circuit-train", "human", HZ)
-    image = np.full((16, 32, 3), 90, np.uint8)
+    image = np.full((160, 320, 3) if full_size else (16, 32, 3), 90, np.uint8)
     for i in range(n):
         row = {c: 0.0 for c in ROW_COLUMNS}
         row.update(t_s=i / HZ, speed_mps=10.0, vx_mps=10.0, x_m=0.5 * i, station_m=0.5 * i)
@@ -594,3 +596,191 @@ def test_impossible_values_make_a_session_damaged_untrainable_and_unscored(
     assert cli_main(["metrics", str(path)]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and what in err[0] and "telemetry.csv" in err[0]
+
+
+# -- 6. messages that named no file (issue 17, item 7) ------------------------------------------
+def test_a_one_row_session_cannot_personalize_and_the_message_names_it(
+    tmp_path, capsys, baseline_models
+):
+    session = make_session(tmp_path / "s", n=1, full_size=True)
+    code, _, err = run(
+        capsys,
+        "personalize",
+        "--driver",
+        "alice",
+        "--epochs",
+        "1",
+        "--no-lookahead",
+        "--sessions-dir",
+        str(tmp_path / "s"),
+        "--models-dir",
+        str(baseline_models),
+    )
+    line = [x for x in err.strip().splitlines() if x.startswith("ndst-app")]
+    assert code == 2 and len(line) == 1 and "Traceback" not in err
+    assert str(session) in line[0] and "chunk_split" not in line[0]
+    assert "needs at least 2" in line[0]
+    assert not (baseline_models / "personal" / "alice").exists() or not any(
+        (baseline_models / "personal" / "alice").iterdir()
+    )
+
+
+def test_training_arrays_name_the_file_of_a_non_finite_speed(tmp_path):
+    pytest.importorskip("torch")
+    from ndst_app.nn.dataset import load_drive_arrays
+    from ndst_app.nn.preprocess import InputConfig
+
+    session = make_session(tmp_path / "s", n=10, full_size=True)
+    csv_path = session / "telemetry.csv"
+    lines = csv_path.read_text().splitlines()
+    speed = lines[0].split(",").index("speed_mps")
+    cells = lines[5].split(",")
+    cells[speed] = "nan"
+    lines[5] = ",".join(cells)
+    csv_path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(SessionError) as e:
+        load_drive_arrays([session], InputConfig(), threads=1)
+    message = str(e.value)
+    assert message.startswith(str(csv_path)) and "speed_mps" in message and "row 4" in message
+    assert "contains NaN" not in message
+
+
+def test_an_analysis_error_deep_in_metrics_names_the_session(tmp_path, capsys, monkeypatch):
+    from ndst_app.analysis import metrics
+
+    session = make_session(tmp_path / "s", n=10)
+
+    def domain_error(_):
+        raise ValueError("math domain error")
+
+    monkeypatch.setattr(metrics, "session_metrics", domain_error)
+    code, _, err = run(capsys, "metrics", str(session))
+    line = one_error_line(err)
+    assert code == 2 and str(session) in line and "math domain error" in line
+
+
+def set_cell(session: Path, row: int, column: str, value: str) -> Path:
+    csv_path = session / "telemetry.csv"
+    lines = csv_path.read_text().splitlines()
+    cells = lines[row + 1].split(",")
+    cells[lines[0].split(",").index(column)] = value
+    lines[row + 1] = ",".join(cells)
+    csv_path.write_text("\n".join(lines) + "\n")
+    return csv_path
+
+
+def test_lerobot_export_of_values_beyond_json_names_the_file(tmp_path, capsys):
+    # 1e300 is finite, its variance is not: "Out of range float values are not JSON compliant".
+    session = make_session(tmp_path / "s", n=10)
+    csv_path = set_cell(session, 3, "yaw_rate_rps", "1e300")
+    out = tmp_path / "ds"
+    code, _, err = run(capsys, "export", str(session), "--format", "lerobot", "--out", str(out))
+    line = one_error_line(err)
+    assert code == 2 and str(csv_path) in line and "yaw_rate_rps" in line
+    assert "JSON" not in line and not out.exists()
+
+
+def test_oscar_import_of_values_beyond_a_measurement_names_the_line(tmp_path, capsys):
+    csv_path = tmp_path / "run.csv"
+    rows = [f"img{i}.jpg,0.01,0.5,0,{1000 + i / 15},5,5,0,0,0,0,{i},0,0,10" for i in range(5)]
+    rows[2] = rows[2].replace(",0,0,10", ",1e300,0,10")
+    csv_path.write_text("\n".join(rows) + "\n")
+    code, _, err = run(
+        capsys,
+        "import",
+        "--format",
+        "oscar",
+        str(csv_path),
+        "--driver",
+        "imp",
+        "--sessions-dir",
+        str(tmp_path / "s"),
+    )
+    line = one_error_line(err)
+    assert code == 2 and f"{csv_path}: line 3: column pos_y" in line
+    assert not (tmp_path / "s").exists() or not list((tmp_path / "s").rglob("meta.json"))
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "1e308", "-5"])
+def test_export_start_epoch_must_be_a_time_import_can_read(tmp_path, capsys, value):
+    session = make_session(tmp_path / "s", n=3)
+    with pytest.raises(SystemExit) as e:
+        main(
+            ["export", str(session), "--format", "oscar", "--out", str(tmp_path / "o")]
+            + [f"--start-epoch={value}"]
+        )
+    assert e.value.code == 2
+    assert "argument --start-epoch:" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_meta_claiming_an_impossible_rate_is_damaged_naming_the_field(tmp_path):
+    session = make_session(tmp_path / "s", n=3)
+    damage_meta(session, (session / "meta.json").read_text().replace("20.0", "1e308", 1))
+    sessions, broken = scan_sessions(tmp_path / "s")
+    assert not sessions and "control_hz" in broken[0].error and "meta.json" in broken[0].error
+
+
+def pb_card_dir(tmp_path: Path, baseline_models: Path) -> tuple[Path, str]:
+    from ndst_app.nn.bdm import BDM
+    from ndst_app.nn.checkpoint import file_sha256, save_model
+    from ndst_app.nn.pb import PB
+    from ndst_app.nn.preprocess import ActionScale
+
+    sha = file_sha256(baseline_models / "baseline" / "model.pt")
+    folder = baseline_models / "personal" / "x" / "20260101-000000-0000"
+    card = {"action_scale": ActionScale(), "parent_bdm_sha256": sha}
+    save_model(folder, PB(BDM().road_features_size), card)
+    return folder, sha
+
+
+@pytest.mark.parametrize(
+    ("edit", "named"),
+    [
+        (lambda t, c: "[" * 100_000 + "]" * 100_000, "nested too deeply"),
+        (lambda t, c: t.replace('"format_version": ', '"x": 1' + "0" * 5000 + ', "y": '), "JSON"),
+        (lambda t, c: json.dumps(c | {"parent_bdm_sha256": 12345}), "parent_bdm_sha256"),
+        (lambda t, c: json.dumps(c | {"parent_bdm_sha256": None}), "parent_bdm_sha256"),
+        (lambda t, c: json.dumps(c | {"road_features_size": 10**12}), "road_features_size"),
+        (lambda t, c: json.dumps(c | {"lookahead_size": 10**12}), "lookahead_size"),
+        (lambda t, c: json.dumps(c | {"lookahead_size": "abc"}), "lookahead_size"),
+    ],
+)
+def test_hostile_cards_are_one_line_naming_the_card(tmp_path, capsys, baseline_models, edit, named):
+    pytest.importorskip("torch")
+    from ndst_app.nn.checkpoint import ModelError, load_pb
+
+    folder, sha = pb_card_dir(tmp_path, baseline_models)
+    text = (folder / "card.json").read_text()
+    (folder / "card.json").write_text(edit(text, json.loads(text)))
+    with pytest.raises(ModelError, match=named) as e:
+        load_pb(folder, bdm_sha256=sha)
+    assert str(e.value).startswith(str(folder / "card.json"))
+    code, _, err = run(
+        capsys,
+        "drive",
+        "--track",
+        "circuit-test",
+        "--policy",
+        "personal:x",
+        "--duration",
+        "1",
+        "--out",
+        str(tmp_path / "d"),
+        "--models-dir",
+        str(baseline_models),
+    )
+    lines = [x for x in err.strip().splitlines() if x.startswith("ndst-app")]
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err
+    assert str(folder / "card.json") in lines[0]
+
+
+def test_training_arrays_name_a_frame_of_the_wrong_size(tmp_path):
+    pytest.importorskip("torch")
+    from ndst_app.nn.dataset import load_drive_arrays
+    from ndst_app.nn.preprocess import InputConfig
+
+    session = make_session(tmp_path / "s", n=3)
+    with pytest.raises(SessionError, match="the frame is 32x16 pixels") as e:
+        load_drive_arrays([session], InputConfig(), threads=1)
+    assert str(e.value).startswith(str(session / "frames"))

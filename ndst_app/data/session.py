@@ -64,6 +64,7 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+MAX_CONTROL_HZ = 10_000.0  # rows per second a meta.json may claim (the recorders write 20)
 
 SCHEMA_VERSION = 1
 SOURCES = ("human", "scripted", "policy")
@@ -241,6 +242,10 @@ class SessionMeta:
         frame_count = d["frame_count"]
         if not _is_int(frame_count) or frame_count < 0:
             raise fail(f"frame_count must be a non-negative integer, got {frame_count!r}")
+        control_hz = number("control_hz", positive=True)
+        if control_hz > MAX_CONTROL_HZ:
+            # 1e308 Hz passes as a number and overflows the first rows-per-second count.
+            raise fail(f"control_hz must be at most {MAX_CONTROL_HZ:g}, got {control_hz!r}")
 
         return cls(
             schema_version=SCHEMA_VERSION,
@@ -248,7 +253,7 @@ class SessionMeta:
             driver=name("driver", validate_driver_name),
             track=text("track"),
             source=source,
-            control_hz=number("control_hz", positive=True),
+            control_hz=control_hz,
             camera=obj("camera"),
             vehicle=obj("vehicle"),
             app_version=text("app_version"),

@@ -254,6 +254,8 @@ def export_lerobot(
             state_names.append(name)
         else:
             notes.append(f"observation.state leaves out {name}: unknown (NaN) in some rows")
+    for e in episodes:
+        _check_magnitude(e, state_names)
 
     image_shape: tuple[int, int, int] | None = None
     if has_images:
@@ -350,6 +352,23 @@ def _check_finite(episode: _Episode, columns: Sequence[str]) -> None:
             raise InteropError(
                 f"{s.path / 'telemetry.csv'}: column {name} is {values[bad[0]]} at row {row} "
                 f"({bad.size} row(s) not finite): fix or exclude them before exporting"
+            )
+
+
+# Beyond what a session can hold (data/session.py calls larger values impossible), and where
+# the dataset's variance would overflow into JSON that names no file.
+_MAX_ABS_VALUE = 1e7
+
+
+def _check_magnitude(episode: _Episode, columns: Sequence[str]) -> None:
+    s = episode.session
+    for name in columns:
+        values = s.column(name)[episode.rows]
+        bad = np.flatnonzero(np.abs(values) > _MAX_ABS_VALUE)
+        if bad.size:
+            raise InteropError(
+                f"{s.path / 'telemetry.csv'}: column {name} is {values[bad[0]]:g} at row "
+                f"{int(episode.rows[bad[0]])}, beyond +-{_MAX_ABS_VALUE:g}: not a measurement"
             )
 
 

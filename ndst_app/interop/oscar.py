@@ -57,6 +57,12 @@ OSCAR_COLUMNS: tuple[str, ...] = (
     "goal_vel",
 )
 _NUMERIC = OSCAR_COLUMNS[1:]
+# What a session may hold (data/session.py refuses larger values as impossible): an import
+# of 1e300 m would be a session no reader can use.
+_MAX_ABS_VALUE = 1e7
+# Unix seconds up to the year 2286 (as `export --start-epoch`): beyond, a float no longer
+# tells the rows' times apart.
+_MAX_EPOCH_S = 1e10
 # Below this speed the velocity direction is noise, not a heading.
 _MOVING_MPS = 0.5
 # Half-width of the window of the derivatives we compute (speed -> ax, yaw -> yaw rate).
@@ -133,6 +139,12 @@ def read_oscar_csv(path: Path | str, allow_truncated: bool = False) -> OscarTabl
             if not math.isfinite(v):
                 raise InteropError(
                     f"{path}: line {lineno}: column {name}: {cell!r} is not a number"
+                )
+            limit = _MAX_EPOCH_S if name == "linux_time" else _MAX_ABS_VALUE
+            if abs(v) > limit:
+                raise InteropError(
+                    f"{path}: line {lineno}: column {name}: {cell[:40]!r} is beyond "
+                    f"+-{limit:g}, not a measurement"
                 )
             row.append(v)
         names.append(cells[0])

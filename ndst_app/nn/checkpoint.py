@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from ndst_app import __version__
+from ndst_app.jsonvalues import short_repr
 from ndst_app.nn.bdm import BDM
 from ndst_app.nn.pb import PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig
@@ -46,6 +47,10 @@ REQUIRED_CARD_FIELDS: dict[str, tuple[str, ...]] = {
     "BDM": (*_COMMON_FIELDS, "input_config", "road_features_size"),
     "PB": (*_COMMON_FIELDS, "road_features_size", "parent_bdm_sha256"),
 }
+
+
+# Far above any network here (the BDM's road features: 7,040 values; the look-ahead: 8 bins).
+MAX_FEATURES = 1_000_000
 
 
 class ModelError(ValueError):
@@ -181,8 +186,11 @@ def read_card(directory: str | os.PathLike[str]) -> dict[str, Any]:
         raise ModelError(f"{card_path} is missing")
     try:
         card = json.loads(card_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelError(f"{card_path} is not valid JSON: {exc}") from exc
+    except RecursionError:
+        raise ModelError(f"{card_path}: nested too deeply to be a model card") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        # ValueError: JSONDecodeError, and integers beyond Python's digit limit.
+        raise ModelError(f"{card_path} is not valid JSON: {exc}") from None
     if not isinstance(card, dict):
         raise ModelError(f"{card_path} must hold a JSON object")
     arch = card.get("architecture")
@@ -202,10 +210,27 @@ def read_card(directory: str | os.PathLike[str]) -> dict[str, Any]:
             InputConfig.from_dict(card["input_config"])
     except ValueError as exc:
         raise ModelError(f"{card_path}: {exc}") from exc
-    size = card["road_features_size"]
-    if isinstance(size, bool) or not isinstance(size, int) or size <= 0:
-        raise ModelError(f"{card_path}: road_features_size must be a positive integer")
+    for key, limit in (("road_features_size", MAX_FEATURES), ("lookahead_size", MAX_FEATURES)):
+        if key not in card and key == "lookahead_size":
+            continue
+        size = card[key]
+        lowest = 1 if key == "road_features_size" else 0
+        if isinstance(size, bool) or not isinstance(size, int) or not lowest <= size <= limit:
+            # A size of 10^12 would have torch allocate petabytes before any check.
+            raise ModelError(
+                f"{card_path}: {key} must be an integer in {lowest}..{limit}, "
+                f"got {short_repr(size)}"
+            )
+    for key in ("weights_sha256", "parent_bdm_sha256"):
+        if key in card and not _is_sha256(card[key]):
+            raise ModelError(
+                f"{card_path}: {key} must be 64 hex digits, got {short_repr(card[key])}"
+            )
     return card
+
+
+def _is_sha256(v: object) -> bool:
+    return isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v)
 
 
 def _load_weights(directory: Path, card: dict[str, Any], model: nn.Module) -> None:

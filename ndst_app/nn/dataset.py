@@ -37,6 +37,23 @@ class DriveArrays:
         return len(self.speeds_mps)
 
 
+# What the networks take from a row besides its image; each must be a number.
+_FINITE_COLUMNS = ("t_s", "speed_mps", "target_speed_mps", "steering", "throttle", "brake")
+
+
+def require_validation_chunks(arrays: DriveArrays, chunk_s: float) -> None:
+    """Training validates on whole chunks of driving and needs two of them: a SessionError
+    naming the sessions when there is less (a 1-row session, 5 s of driving)."""
+    chunks = len(np.unique(arrays.groups))
+    if chunks < 2:
+        names = ", ".join(arrays.sessions)
+        raise SessionError(
+            f"{names}: {len(arrays)} usable row(s) make {chunks} chunk(s) of {chunk_s:g} s; "
+            f"training holds whole chunks out for validation and needs at least 2 "
+            f"(more than {chunk_s:g} s of driving)"
+        )
+
+
 def usable_rows(session: Session) -> np.ndarray:
     """The rows a network trains on: not excluded by cleaning, with a camera frame."""
     has_image = session.column("image") != ""
@@ -55,7 +72,8 @@ def load_drive_arrays(
     rows = [usable_rows(s) for s in sessions]
     total = int(sum(len(r) for r in rows))
     if total == 0:
-        raise SessionError("no usable frames in the given sessions (excluded or telemetry-only)")
+        names = ", ".join(str(s.path) for s in sessions)
+        raise SessionError(f"{names}: no usable frames (excluded or telemetry-only)")
     images = np.empty((total, input_cfg.height_px, input_cfg.width_px, 3), np.uint8)
     jobs = []
     offset = 0
@@ -68,6 +86,12 @@ def load_drive_arrays(
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise SessionError(f"{path}: cannot decode the frame")
+        size = (input_cfg.source_height_px, input_cfg.source_width_px)
+        if bgr.shape[:2] != size:
+            raise SessionError(
+                f"{path}: the frame is {bgr.shape[1]}x{bgr.shape[0]} pixels, the network "
+                f"takes {size[1]}x{size[0]}"
+            )
         images[k] = crop_resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), input_cfg)
 
     done = 0
@@ -80,6 +104,15 @@ def load_drive_arrays(
     def col(name: str) -> np.ndarray:
         return np.concatenate([s.column(name)[r] for s, r in zip(sessions, rows, strict=True)])
 
+    for name in _FINITE_COLUMNS:
+        for s, r in zip(sessions, rows, strict=True):
+            bad = np.flatnonzero(~np.isfinite(s.column(name)[r]))
+            if bad.size:
+                # The trainer would say "speeds: contains NaN" without saying where.
+                raise SessionError(
+                    f"{s.path / 'telemetry.csv'}: column {name} is not finite in "
+                    f"{bad.size} training row(s), first at row {int(r[bad[0]])}"
+                )
     chunk = [
         i * 1_000_000 + np.floor(s.column("t_s")[r] / chunk_s).astype(np.int64)
         for i, (s, r) in enumerate(zip(sessions, rows, strict=True))
