@@ -20,10 +20,12 @@ import viser
 from viser import _messages
 
 from ndst_app.app import state as st
+from ndst_app.app.gui_values import GuiValues
 from ndst_app.app.input import InputHub
 from ndst_app.app.input_js import input_script
 from ndst_app.app.plots import PlotsView
 from ndst_app.app.settings import AppConfig
+from ndst_app.limits import MAX_DISTANCE_M, MAX_DURATION_S
 from ndst_app.sim.track import bundled_track_names
 
 INPUT_BROWSER = "Browser: keyboard / gamepad"
@@ -266,6 +268,7 @@ class Panels:
             ab_start_speed, start_ab, stop_ab, ab_result, stats, plots, target_mode,
             guided_seed, guided_note,
         )  # fmt: skip
+        self._register_values(h)
         self._wire(h)
         self.accepted = {
             "driver": driver.value,
@@ -280,11 +283,25 @@ class Panels:
         }
         return h
 
+    def _register_values(self, h: Handles) -> None:
+        """Every input widget, held to its own range and options (app/gui_values.py)."""
+        self.values = GuiValues()
+        self.values.register_all(
+            (h.driver, h.track, h.zones, h.set_speed, h.input_source, h.rerun, h.clean_session)
+            + (h.epochs, h.lookahead, h.retrain_all_rows, h.model, h.pb_on, h.record_auto)
+            + (h.ab_model, h.ab_start_speed, h.target_mode)
+        )
+        self.values.register(h.guided_seed, high=2**31 - 1)
+        self.values.register(h.ab_distance, high=MAX_DISTANCE_M)
+        self.values.register(h.clean_from, high=MAX_DURATION_S)
+        self.values.register(h.clean_to, high=MAX_DURATION_S)
+
     def _wire(self, h: Handles) -> None:
         put = self.commands.put
 
         def action(make: Callable[[Any], st.Command]) -> Callable[[Any], None]:
             def cb(event: Any) -> None:
+                self.values.accept_all()  # the action reads other widgets
                 if self.allowed(event):
                     put(make(event))
 
@@ -292,6 +309,9 @@ class Panels:
 
         def setting(key: str, make: Callable[[Any], st.Command]) -> Callable[[Any], None]:
             def cb(event: Any) -> None:
+                if not self.values.accept(event.target):
+                    return  # a value the widget cannot send: put back, nothing done
+                self.values.accept_all()  # the command reads other widgets too
                 if self.allowed(event):
                     self.accepted[key] = event.target.value
                     put(make(event))
