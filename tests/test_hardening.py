@@ -784,3 +784,57 @@ def test_training_arrays_name_a_frame_of_the_wrong_size(tmp_path):
     with pytest.raises(SessionError, match="the frame is 32x16 pixels") as e:
         load_drive_arrays([session], InputConfig(), threads=1)
     assert str(e.value).startswith(str(session / "frames"))
+
+
+# -- 7. minor: loopback hosts, the real bind address ---------------------------------------------
+@pytest.mark.parametrize(
+    ("host", "loop"),
+    [("127.0.0.1", True), ("127.0.0.2", True), ("127.255.0.9", True), ("::1", True)]
+    + [("localhost", True), ("", False), ("0.0.0.0", False), ("::", False), ("10.0.0.1", False)]
+    + [("example.invalid", False)],
+)
+def test_only_loopback_addresses_count_as_loopback(host, loop):
+    from ndst_app.app.address import is_loopback
+    from ndst_app.app.settings import AppConfig
+
+    assert is_loopback(host) is loop and AppConfig(host=host).loopback is loop
+
+
+def test_the_ready_line_says_where_the_server_really_listens():
+    from ndst_app.app.address import listening_on
+
+    assert listening_on("", 8080) == "every IPv4 and IPv6 address, port 8080"
+    assert listening_on("0.0.0.0", 80) == "every IPv4 address (0.0.0.0), port 80"
+    assert listening_on("10.1.2.3", 80) == "10.1.2.3:80"
+    assert listening_on("fe80::1", 80) == "[fe80::1]:80"
+
+
+@pytest.mark.slow  # spawns the server
+@pytest.mark.parametrize(("host", "warns"), [("127.0.0.2", False), ("", True)])
+def test_serve_warns_only_off_loopback_and_prints_the_bind_address(tmp_path, host, warns):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ndst_app.cli", "serve", "--no-browser", "--port", "0"]
+        + [f"--host={host}", "--sessions-dir", str(tmp_path / "s")]
+        + ["--models-dir", str(tmp_path / "m")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        ready = ""
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and "is ready at" not in ready:
+            ready = proc.stdout.readline()
+            if not ready and proc.poll() is not None:
+                break
+        assert "is ready at" in ready, proc.stderr.read()
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=60)
+    assert ("warning: serving on" in err) is warns
+    if host == "":
+        assert "listening on every IPv4 and IPv6 address" in ready
+        assert "serving on every IPv4 and IPv6 address" in err
+    else:
+        assert "listening on" not in ready and "127.0.0.2" in ready

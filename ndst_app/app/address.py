@@ -6,10 +6,18 @@ second, before importing viser and the simulator.
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 import threading
 
-__all__ = ["bind_problem"]
+__all__ = ["bind_problem", "is_loopback", "listening_on"]
+
+# What viser binds for these: every address, which a URL cannot show.
+_EVERY_ADDRESS = {
+    "": "every IPv4 and IPv6 address",
+    "0.0.0.0": "every IPv4 address (0.0.0.0)",
+    "::": "every IPv6 address (::)",
+}
 
 # getaddrinfo has no timeout of its own; a resolver that never answers must not hang serve.
 RESOLVE_TIMEOUT_S = 3.0
@@ -56,3 +64,22 @@ def bind_problem(host: str, port: int) -> str | None:
     except OSError as e:
         return f"cannot listen on {host!r} ({addr[0]}): {e.strerror or e}"
     return None
+
+
+def is_loopback(host: str) -> bool:
+    """Only this machine can connect: localhost or any address of 127.0.0.0/8 or ::1."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def listening_on(host: str, port: int) -> str:
+    """Where the server really listens, for the ready line (a URL shows one address only)."""
+    every = _EVERY_ADDRESS.get(host)
+    if every is not None:
+        return f"{every}, port {port}"
+    shown = f"[{host}]" if ":" in host and not host.startswith("[") else host
+    return f"{shown}:{port}"

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import viser
 
-from ndst_app.app.address import bind_problem
+from ndst_app.app.address import bind_problem, listening_on
 from ndst_app.app.input import InputHub
 from ndst_app.app.loop import SimLoop
 from ndst_app.app.panels import Panels
@@ -104,7 +104,8 @@ def serve(args: argparse.Namespace) -> int:
         return 2
     if not cfg.loopback:
         print(
-            f"warning: serving on {cfg.host}: anyone who can reach this address can drive, "
+            f"warning: serving on {listening_on(cfg.host, cfg.port)}: anyone who can reach "
+            "this address can drive, "
             "record and train. Use --host 127.0.0.1 to keep it local.",
             file=sys.stderr,
         )
@@ -127,7 +128,10 @@ def serve(args: argparse.Namespace) -> int:
         app.start()
         if app.port != cfg.port and cfg.port != 0:
             print(f"port {cfg.port} is taken; using {app.port}", file=sys.stderr)
-        print(f"ndst-app is ready at {app.url} ({time.perf_counter() - t0:.1f} s)", flush=True)
+        where = "" if cfg.loopback else f", listening on {listening_on(cfg.host, app.port)}"
+        print(
+            f"ndst-app is ready at {app.url} ({time.perf_counter() - t0:.1f} s{where})", flush=True
+        )
         if not app.loop.baseline_ok:
             print(f"note: {app.loop.baseline_note}", file=sys.stderr)
         if cfg.open_browser:

@@ -7,8 +7,6 @@ from pathlib import Path
 
 from ndst_app.app.input import RampConfig
 
-LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
-
 
 @dataclass(frozen=True)
 class TrainBudget:
@@ -61,4 +59,6 @@ class AppConfig:
 
     @property
     def loopback(self) -> bool:
-        return self.host in LOOPBACK_HOSTS
+        from ndst_app.app.address import is_loopback
+
+        return is_loopback(self.host)
