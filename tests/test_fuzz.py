@@ -6,6 +6,9 @@ Every example must end in exactly one of two outcomes: a correct result, or a cl
 (a TrackError/SessionError naming the file; on the command line exit code 2 and one line on
 stderr naming the file). Anything else, a traceback included, fails the test.
 
+Also model cards through `load_pb` and the driver's policy loader, and the authors' CSV
+through `ndst-app import`.
+
 The default tier tries a few dozen examples per case class; the `slow` tests try many more.
 `python -m pytest -s tests/test_fuzz.py` prints how many examples each class tried and how
 they ended (the counts include the examples Hypothesis replays while shrinking a failure).
@@ -17,6 +20,7 @@ import contextlib
 import io
 import json
 import math
+import os
 import shutil
 import tempfile
 from collections import Counter
@@ -59,6 +63,10 @@ def print_counts() -> Iterator[None]:
     print(f"\n{'fuzz case class':<44} {'tried':>6} {'clean error':>12} {'correct':>8}")
     for case, c in sorted(COUNTS.items()):
         print(f"{case:<44} {c['tried']:>6} {c[CLEAN]:>12} {c[CORRECT]:>8}")
+    # scripts/fuzz_counts.py reads the counts from here (docs/results.md, "Hardening").
+    target = os.environ.get("NDST_FUZZ_COUNTS")
+    if target:
+        Path(target).write_text(json.dumps({k: dict(v) for k, v in COUNTS.items()}, indent=1))
 
 
 def fuzz_settings(examples: int) -> Callable:
@@ -421,3 +429,152 @@ def test_fuzzed_telemetry_and_frames_long(
     template: Path, workdir: Path, edits: list[tuple]
 ) -> None:
     check_telemetry(template, workdir, edits)
+
+
+# -- model cards ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def pb_template(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """A models folder with a baseline and one personal model of driver `x`."""
+    pytest.importorskip("torch")
+    from conftest import untrained_baseline
+
+    from ndst_app.nn.bdm import BDM
+    from ndst_app.nn.checkpoint import file_sha256, save_model
+    from ndst_app.nn.pb import PB
+    from ndst_app.nn.preprocess import ActionScale
+
+    models = tmp_path_factory.mktemp("fuzz-models")
+    untrained_baseline(models)
+    sha = file_sha256(models / "baseline" / "model.pt")
+    folder = models / "personal" / "x" / "20260101-000000-0000"
+    card = {"action_scale": ActionScale(), "parent_bdm_sha256": sha}
+    save_model(folder, PB(BDM().road_features_size), card)
+    return folder, sha
+
+
+CARD_PATHS = [
+    (k,)
+    for k in (
+        "format_version",
+        "architecture",
+        "action_scale",
+        "training_data",
+        "metrics",
+        "code_version",
+        "weights_sha256",
+        "road_features_size",
+        "lookahead_size",
+        "parent_bdm_sha256",
+        "lookahead",
+        "envelope",
+        "unknown",
+    )
+] + [("action_scale", "steering"), ("action_scale", "throttle"), ("action_scale", "brake")]
+
+
+def card_outcome(folder: Path, sha: str) -> str:
+    from ndst_app.nn.checkpoint import ModelError, load_pb
+    from ndst_app.policies import envelope_of, lookahead_of, parse_policy, personal_dir
+
+    try:
+        _, loaded = load_pb(folder, bdm_sha256=sha)
+        # What driving reads from the card next: the look-ahead and envelope settings.
+        cards = {"pb": loaded, "pb_dir": str(folder)}
+        lookahead_of(cards)
+        envelope_of(cards)
+    except ModelError as e:
+        # The card, or the weights it does not describe (model.pt beside it).
+        clean_message(str(e), folder)
+        return CLEAN
+    assert personal_dir(folder.parents[2], parse_policy("personal:x")) == folder
+    return CORRECT
+
+
+def check_card(pb_template: tuple[Path, str], text: str) -> None:
+    folder, sha = pb_template
+    card = folder / "card.json"
+    original = card.read_text()
+    try:
+        card.write_text(text)
+        tally("card.json: load_pb + the driver's settings", card_outcome(folder, sha))
+    finally:
+        card.write_text(original)
+
+
+def card_texts(pb_template: tuple[Path, str]) -> st.SearchStrategy[str]:
+    folder, _ = pb_template
+    return mutated_json(json.loads((folder / "card.json").read_text()), CARD_PATHS)
+
+
+@FAST
+@given(data=st.data())
+def test_fuzzed_cards(pb_template: tuple[Path, str], data: st.DataObject) -> None:
+    check_card(pb_template, data.draw(card_texts(pb_template)))
+
+
+@pytest.mark.slow
+@LONG
+@given(data=st.data())
+def test_fuzzed_cards_long(pb_template: tuple[Path, str], data: st.DataObject) -> None:
+    check_card(pb_template, data.draw(card_texts(pb_template)))
+
+
+# -- the authors' CSV (`ndst-app import`) -----------------------------------------------------
+OSCAR_ROWS = [
+    [f"img{i}.jpg", "0.01", "0.5", "0", f"{1000 + i / 15:.4f}", "5", "5", "0", "0", "0", "0"]
+    + [f"{i * 0.33:.2f}", "0", "0", "10"]
+    for i in range(20)
+]
+csv_edit = st.one_of(
+    st.tuples(st.just("cell"), st.integers(0, 19), st.integers(0, 14), CELLS),
+    st.tuples(st.just("drop"), st.integers(0, 19)),
+    st.tuples(st.just("swap"), st.integers(0, 19), st.integers(0, 19)),
+    st.tuples(st.just("truncate"), st.integers(0, 2000)),
+    st.tuples(st.just("extra cell"), st.integers(0, 19)),
+)
+
+
+def csv_text(edits: list[tuple]) -> str:
+    rows = [list(r) for r in OSCAR_ROWS]
+    for edit in edits:
+        op = edit[0]
+        if op == "cell" and edit[1] < len(rows):
+            rows[edit[1]][edit[2]] = edit[3].replace(",", ";").replace("\n", " ")
+        elif op == "drop" and edit[1] < len(rows):
+            del rows[edit[1]]
+        elif op == "swap" and max(edit[1:]) < len(rows):
+            a, b = edit[1:]
+            rows[a], rows[b] = rows[b], rows[a]
+        elif op == "extra cell" and edit[1] < len(rows):
+            rows[edit[1]].append("1")
+    text = "\n".join(",".join(r) for r in rows) + "\n"
+    truncate = [e[1] for e in edits if e[0] == "truncate"]
+    return text[: truncate[0]] if truncate else text
+
+
+def check_csv(workdir: Path, edits: list[tuple], track: bool) -> None:
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        path = Path(d) / "run.csv"
+        path.write_text(csv_text(edits), encoding="utf-8")
+        argv = [str(path), "--format", "oscar", "--driver", "imp", "--sessions-dir", f"{d}/s"]
+        outcome = cli_outcome("import", path, *argv, *(["--track", "circuit-train"] * track))
+        if outcome == CORRECT:
+            # What was imported reads back, damaged or not, and never with a traceback.
+            sessions, broken = scan_sessions(Path(d) / "s")
+            assert len(sessions) + len(broken) == 1
+            for b in broken:
+                clean_message(b.error, b.path)
+        tally("oscar CSV: ndst-app import" + (" --track" if track else ""), outcome)
+
+
+@FAST
+@given(edits=st.lists(csv_edit, min_size=1, max_size=4), track=st.booleans())
+def test_fuzzed_oscar_csv(workdir: Path, edits: list[tuple], track: bool) -> None:
+    check_csv(workdir, edits, track)
+
+
+@pytest.mark.slow
+@LONG
+@given(edits=st.lists(csv_edit, min_size=1, max_size=6), track=st.booleans())
+def test_fuzzed_oscar_csv_long(workdir: Path, edits: list[tuple], track: bool) -> None:
+    check_csv(workdir, edits, track)

@@ -194,7 +194,7 @@ def read_card(directory: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(card, dict):
         raise ModelError(f"{card_path} must hold a JSON object")
     arch = card.get("architecture")
-    if arch not in REQUIRED_CARD_FIELDS:
+    if not isinstance(arch, str) or arch not in REQUIRED_CARD_FIELDS:
         raise ModelError(f"{card_path}: unknown architecture {arch!r} (expected BDM or PB)")
     missing = [f for f in REQUIRED_CARD_FIELDS[arch] if f not in card]
     if missing:

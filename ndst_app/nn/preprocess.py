@@ -14,6 +14,10 @@ import cv2
 import numpy as np
 import torch
 
+from ndst_app.jsonvalues import finite_number, short_repr
+
+MAX_PIXELS = 10_000  # an image side a card may give (the camera renders 320x160)
+
 
 def _card_numbers(cls: type, data: dict[str, Any], what: str) -> dict[str, int | float]:
     """The fields of a frozen dataclass read from a card entry; each must be a number."""
@@ -26,8 +30,11 @@ def _card_numbers(cls: type, data: dict[str, Any], what: str) -> dict[str, int |
             # another crop would then be fed the wrong pixels without any error.
             raise ValueError(f"{what}: missing field '{f.name}'")
         value = data[f.name]
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{what}: field '{f.name}' must be a number, got {value!r}")
+        if finite_number(value) is None:
+            # 1e400 or a 400-digit integer is a number to JSON and an overflow to torch.
+            raise ValueError(
+                f"{what}: field '{f.name}' must be a finite number, got {short_repr(value)}"
+            )
         values[f.name] = value
     return values
 
@@ -74,6 +81,9 @@ class InputConfig:
         values = _card_numbers(cls, data, "input_config")
         if any(int(v) != v for v in values.values()):
             raise ValueError(f"input_config: sizes must be whole numbers, got {values}")
+        if any(abs(v) > MAX_PIXELS for v in values.values()):
+            # A network of such an input would be allocated before anything else is checked.
+            raise ValueError(f"input_config: sizes must be at most {MAX_PIXELS} pixels")
         return cls(**{k: int(v) for k, v in values.items()})
 
 
