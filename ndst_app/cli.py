@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ndst_app import __version__
+from ndst_app.limits import NO_PROGRESS_M
 
 
 class UserError(Exception):
@@ -43,23 +44,6 @@ def _finite(text: str) -> float:
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
     return v
-
-
-def _budget(kind: type, limit: float, unit: str):
-    """A drive's limit: positive, finite and within its budget (ndst_app/limits.py)."""
-    from ndst_app.limits import budget_problem
-
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
-        problem = budget_problem("it", v, limit, unit)
-        if problem is not None:
-            raise argparse.ArgumentTypeError(problem.removeprefix("it "))
-        return v
-
-    return parse
 
 
 def _dirs(p: argparse.ArgumentParser) -> None:
@@ -101,7 +85,7 @@ def _drive_setup(args: argparse.Namespace):
 
 
 _NO_PROGRESS_WARNING = (
-    "warning: stopped early: the car moved less than 0.5 m along the track in {:g} s "
+    "warning: stopped early: the car moved less than {:g} m along the track in {:g} s "
     "(status no_progress)"
 )
 
@@ -130,7 +114,7 @@ def _run_headless(args, out_dir: Path, label: str, source: str, make, extra: dic
     )
     bar.close(f"{summary.frames} frames, {summary.distance_m:.0f} m")
     if summary.status == "no_progress":
-        print(_NO_PROGRESS_WARNING.format(stop.no_progress_s), file=sys.stderr)
+        print(_NO_PROGRESS_WARNING.format(NO_PROGRESS_M, stop.no_progress_s), file=sys.stderr)
     if summary.off_road_events:
         print(f"warning: left the road {summary.off_road_events} time(s)", file=sys.stderr)
     return summary
@@ -190,7 +174,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         print(f"warning: left the road {result.summary.off_road_events} time(s)", file=sys.stderr)
     metrics = result.metrics
     if result.summary.status == "no_progress":
-        print(_NO_PROGRESS_WARNING.format(cfg.no_progress_s), file=sys.stderr)
+        print(_NO_PROGRESS_WARNING.format(NO_PROGRESS_M, cfg.no_progress_s), file=sys.stderr)
     keys = (
         "status",
         "distance_m",
@@ -444,24 +428,24 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _limit_and_target_args(p: argparse.ArgumentParser) -> None:
-    from ndst_app.limits import MAX_DISTANCE_M, MAX_DURATION_S, MAX_LAPS
+    from ndst_app.limits import MAX_DISTANCE_M, MAX_DURATION_S, MAX_LAPS, budget_arg
 
     limit = p.add_mutually_exclusive_group(required=True)
     limit.add_argument(
         "--duration",
-        type=_budget(float, MAX_DURATION_S, " s"),
+        type=budget_arg(float, MAX_DURATION_S, " s"),
         metavar="S",
         help=f"seconds to drive (at most {MAX_DURATION_S:g})",
     )
     limit.add_argument(
         "--laps",
-        type=_budget(int, MAX_LAPS, ""),
+        type=budget_arg(int, MAX_LAPS, ""),
         metavar="N",
         help=f"laps of a closed track (at most {MAX_LAPS})",
     )
     limit.add_argument(
         "--distance",
-        type=_budget(float, MAX_DISTANCE_M, " m"),
+        type=budget_arg(float, MAX_DISTANCE_M, " m"),
         metavar="M",
         help=f"metres to drive (at most {MAX_DISTANCE_M:g})",
     )

@@ -8,7 +8,9 @@ reach: a day of 20 Hz frames is about 1.7 million JPEGs.
 
 from __future__ import annotations
 
+import argparse
 import math
+from collections.abc import Callable
 
 MAX_DURATION_S = 86_400.0  # one day of simulated time
 MAX_DISTANCE_M = 2_000_000.0  # 2,000 km: a day at 23 m/s
@@ -17,14 +19,30 @@ NO_PROGRESS_S = 60.0  # a drive ends when the car has moved less than NO_PROGRES
 NO_PROGRESS_M = 0.5  # along the track; a stop of the target profiles holds 3 s
 
 
-def budget_problem(name: str, value: float | int | None, limit: float, unit: str) -> str | None:
-    """What is wrong with one budget (`name` as the user wrote it), or None when it is fine."""
+def budget_problem(value: float | int | None, limit: float, unit: str) -> str | None:
+    """What is wrong with one budget ("must be ..., got ..."), or None when it is fine."""
     if value is None:
         return None
     if isinstance(value, float) and not math.isfinite(value):
-        return f"{name} must be a finite number, got {value}"
+        return f"must be a finite number, got {value}"
     if not value > 0:
-        return f"{name} must be > 0, got {value}"
+        return f"must be > 0, got {value}"
     if value > limit:
-        return f"{name} must be at most {limit:g}{unit}, got {value:g}{unit}"
+        return f"must be at most {limit:g}{unit}, got {value:g}{unit}"
     return None
+
+
+def budget_arg(kind: type, limit: float, unit: str) -> Callable[[str], float | int]:
+    """An argparse type for a drive's limit: a number, positive, finite, within `limit`."""
+
+    def parse(text: str) -> float | int:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+        problem = budget_problem(v, limit, unit)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem)
+        return v
+
+    return parse

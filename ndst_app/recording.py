@@ -43,14 +43,15 @@ class StopRule:
     def __post_init__(self) -> None:
         if self.duration_s is None and self.laps is None and self.distance_m is None:
             raise ValueError("a drive needs a limit: duration, laps or distance")
-        for problem in (
-            budget_problem("duration", self.duration_s, MAX_DURATION_S, " s"),
-            budget_problem("laps", self.laps, MAX_LAPS, ""),
-            budget_problem("distance", self.distance_m, MAX_DISTANCE_M, " m"),
-            budget_problem("no-progress time", self.no_progress_s, MAX_DURATION_S, " s"),
+        for name, value, limit, unit in (
+            ("duration", self.duration_s, MAX_DURATION_S, " s"),
+            ("laps", self.laps, MAX_LAPS, ""),
+            ("distance", self.distance_m, MAX_DISTANCE_M, " m"),
+            ("no-progress time", self.no_progress_s, MAX_DURATION_S, " s"),
         ):
+            problem = budget_problem(value, limit, unit)
             if problem is not None:
-                raise ValueError(problem)
+                raise ValueError(f"{name} {problem}")
 
     def done(self, world: World, obs: Observation) -> bool:
         return (
