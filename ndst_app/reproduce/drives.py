@@ -55,7 +55,8 @@ class StallStop:
         self.stall_s = stall_s
         self._moving_t_s = 0.0
         self.stalled = False
-        self.no_progress_s = rule.no_progress_s
+        # run_drive's no-progress end; a stand-in rule without one (tests) has none.
+        self.no_progress_s = getattr(rule, "no_progress_s", None)
 
     def done(self, world: Any, obs: Any) -> bool:
         if obs.speed_mps >= STANDSTILL_MPS or obs.target_speed_mps < STANDSTILL_MPS:
