@@ -41,14 +41,31 @@ def dirs(p: argparse.ArgumentParser) -> None:
 
 
 def limit_and_target_args(p: argparse.ArgumentParser) -> None:
+    from ndst_app.limits import MAX_DISTANCE_M, MAX_DURATION_S, MAX_LAPS, budget_arg
+
     limit = p.add_mutually_exclusive_group(required=True)
-    limit.add_argument("--duration", type=positive(float), metavar="S", help="seconds to drive")
-    limit.add_argument("--laps", type=positive(int), metavar="N", help="laps of a closed track")
-    limit.add_argument("--distance", type=positive(float), metavar="M", help="metres to drive")
+    limit.add_argument(
+        "--duration",
+        type=budget_arg(float, MAX_DURATION_S, " s"),
+        metavar="S",
+        help=f"seconds to drive (at most {MAX_DURATION_S:g})",
+    )
+    limit.add_argument(
+        "--laps",
+        type=budget_arg(int, MAX_LAPS, ""),
+        metavar="N",
+        help=f"laps of a closed track (at most {MAX_LAPS})",
+    )
+    limit.add_argument(
+        "--distance",
+        type=budget_arg(float, MAX_DISTANCE_M, " m"),
+        metavar="M",
+        help=f"metres to drive (at most {MAX_DISTANCE_M:g})",
+    )
     target = p.add_mutually_exclusive_group()
     target.add_argument(
         "--target-speed",
-        type=float,
+        type=finite,
         metavar="V",
         help="constant target speed, m/s (default: the track's speed zones, else 20)",
     )

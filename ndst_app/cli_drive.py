@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ndst_app.cli_args import UserError, dirs, finite, limit_and_target_args
+from ndst_app.limits import NO_PROGRESS_M
 
 __all__ = ["add_parsers", "cmd_drive", "cmd_metrics", "cmd_record"]
 
@@ -35,6 +36,12 @@ class _DriveBar:
             note = "" if summary is None else f"{summary.frames} frames, {summary.distance_m:.0f} m"
             self.bar.close(note)
             self.bar = None
+        if summary is not None and summary.status == "no_progress":
+            print(
+                f"warning: stopped early: the car moved less than {NO_PROGRESS_M:g} m along the "
+                "track for too long (status no_progress)",
+                file=sys.stderr,
+            )
         if summary is not None and summary.off_road_events:
             print(f"warning: left the road {summary.off_road_events} time(s)", file=sys.stderr)
 
@@ -102,6 +109,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         raise UserError(str(e)) from None
     metrics = result.metrics
     keys = (
+        "status",
         "distance_m",
         "off_road_events",
         "mean_abs_lateral_offset_m",
@@ -190,11 +198,11 @@ def add_parsers(sub: Any) -> None:
     )
     p.add_argument("--pb", choices=("on", "off"), help="personal policies: PB on (default) or off")
     limit_and_target_args(p)
-    p.add_argument("--start-speed", type=float, default=0.0, metavar="V", help="m/s (0)")
-    p.add_argument("--start-station", type=float, default=0.0, metavar="M", help="start station")
+    p.add_argument("--start-speed", type=finite, default=0.0, metavar="V", help="m/s (0)")
+    p.add_argument("--start-station", type=finite, default=0.0, metavar="M", help="start station")
     p.add_argument(
         "--noise",
-        type=float,
+        type=finite,
         default=0.0,
         metavar="SIGMA",
         help="correlated steering noise injected while driving (fraction of full lock)",

@@ -25,7 +25,12 @@ from ndst_app.data.session import Session, SessionError, list_sessions
 from ndst_app.drivers.envelope import DriverEnvelope
 from ndst_app.modelstore import ModelStore
 from ndst_app.nn.checkpoint import WEIGHTS_NAME, file_sha256, load_bdm
-from ndst_app.nn.dataset import DriveArrays, load_drive_arrays, usable_rows
+from ndst_app.nn.dataset import (
+    DriveArrays,
+    load_drive_arrays,
+    require_validation_chunks,
+    usable_rows,
+)
 from ndst_app.nn.fit import budget_train_config
 from ndst_app.nn.preprocess import ActionScale
 from ndst_app.nn.train import Progress, StopEvent, compute_features, train_pb
@@ -190,6 +195,7 @@ def personalize(
     input_cfg = InputConfig.from_dict(bdm_card["input_config"])
     stage("baseline_s")
     arrays = load_drive_arrays([s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads)
+    require_validation_chunks(arrays, cfg.chunk_s)  # before the minute of feature caching
     stage("decode_s")
     left_out = {Path(k).name: v for k, v in arrays.left_out.items() if v}
     if left_out:

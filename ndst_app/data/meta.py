@@ -12,7 +12,14 @@ from typing import Any
 
 from ndst_app import __version__
 from ndst_app.data.names import InvalidNameError, validate_driver_name, validate_session_id
-from ndst_app.data.schema import META_FILE, SCHEMA_VERSION, SOURCES, SessionError, is_int
+from ndst_app.data.schema import (
+    MAX_CONTROL_HZ,
+    META_FILE,
+    SCHEMA_VERSION,
+    SOURCES,
+    SessionError,
+    is_int,
+)
 from ndst_app.fileio import write_json
 from ndst_app.jsonvalues import finite_number, short_repr
 
@@ -141,13 +148,18 @@ class SessionMeta:
         if not is_int(frame_count) or frame_count < 0:
             raise fail(f"frame_count must be a non-negative integer, got {frame_count!r}")
 
+        control_hz = number("control_hz", positive=True)
+        if control_hz > MAX_CONTROL_HZ:
+            # 1e308 Hz passes as a number and overflows the first rows-per-second count.
+            raise fail(f"control_hz must be at most {MAX_CONTROL_HZ:g}, got {control_hz!r}")
+
         return cls(
             schema_version=SCHEMA_VERSION,
             session_id=name("session_id", validate_session_id),
             driver=name("driver", validate_driver_name),
             track=text("track"),
             source=source,
-            control_hz=number("control_hz", positive=True),
+            control_hz=control_hz,
             camera=obj("camera"),
             vehicle=obj("vehicle"),
             app_version=text("app_version"),

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 SCHEMA_VERSION = 1
 SOURCES = ("human", "scripted", "policy")
+MAX_CONTROL_HZ = 10_000.0  # rows per second a meta.json may claim (the recorders write 20)
 META_FILE = "meta.json"
 TELEMETRY_FILE = "telemetry.csv"
 FRAMES_DIR = "frames"

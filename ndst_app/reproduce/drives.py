@@ -55,6 +55,8 @@ class StallStop:
         self.stall_s = stall_s
         self._moving_t_s = 0.0
         self.stalled = False
+        # run_drive's no-progress end; a stand-in rule without one (tests) has none.
+        self.no_progress_s = getattr(rule, "no_progress_s", None)
 
     def done(self, world: Any, obs: Any) -> bool:
         if obs.speed_mps >= STANDSTILL_MPS or obs.target_speed_mps < STANDSTILL_MPS:
@@ -62,6 +64,9 @@ class StallStop:
         elif self.stall_s is not None and obs.t_s - self._moving_t_s >= self.stall_s:
             self.stalled = True
         return self.stalled or self.rule.done(world, obs)
+
+    def reason(self, world: Any, obs: Any) -> str:
+        return "stalled" if self.stalled else self.rule.reason(world, obs)
 
     def fraction(self, world: Any, obs: Any) -> float:
         return self.rule.fraction(world, obs)

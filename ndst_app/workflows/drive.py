@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ndst_app.limits import NO_PROGRESS_S
 from ndst_app.recording import DriveSummary
 from ndst_app.sim.targets import parse_target_profile
 from ndst_app.sim.track import load_track
@@ -27,6 +28,9 @@ class DriveConfig(Route):
     pb: str | None = None  # personal policies: "on" (default) or "off"
     noise_sigma: float = 0.0  # correlated steering noise while driving (fraction of full lock)
     label: str | None = None  # the session's driver name; None: the policy's (baseline, ...)
+    # End the drive, status "no_progress", when the car has moved less than 0.5 m along the
+    # track for this much simulated time (a PB that never launches); None: never.
+    no_progress_s: float | None = NO_PROGRESS_S
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,7 @@ def drive(
         extra,
         cfg.noise_sigma,
         progress,
+        no_progress_s=cfg.no_progress_s,
     )
     return DriveResult(summary.path, score(summary), summary)
 
@@ -96,6 +101,8 @@ def score(summary: DriveSummary, **extra: Any) -> dict[str, Any]:
     # The world knows laps and off-road events exactly; the session only estimates them.
     metrics["laps_completed"] = summary.laps
     metrics["off_road_events"] = summary.off_road_events
+    # Why the drive ended: a distance never reached because the car stood still says so here.
+    metrics["status"] = summary.status
     metrics |= extra
     write_metrics_json(summary.path / "metrics.json", metrics)
     return metrics

@@ -42,13 +42,20 @@ def record_route(
     extra: dict[str, Any],
     noise_sigma: float,
     progress: Callable[[float, Observation], None] | None,
+    no_progress_s: float | None = None,
 ) -> DriveSummary:
     """Drive `route` on `track` with the driver `make` builds and record it under
     `out_dir/label`; meta.extra holds the route (seed, target, start) and then `extra`.
-    ValueError for laps on an open track."""
+    ValueError for laps on an open track. `no_progress_s`: end the drive (status
+    "no_progress") when the car has made no progress for that long; None: never."""
     if route.laps is not None and not track.closed:
         raise ValueError(f"track '{track.name}' is open: use a duration or distance, not laps")
-    stop = StopRule(duration_s=route.duration_s, laps=route.laps, distance_m=route.distance_m)
+    stop = StopRule(
+        duration_s=route.duration_s,
+        laps=route.laps,
+        distance_m=route.distance_m,
+        no_progress_s=no_progress_s,
+    )
     common = {
         "seed": route.seed,
         "target_profile": target,
