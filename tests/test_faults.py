@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from ndst_app.cli import main
-from ndst_app.data import session as session_module
+from ndst_app.data import writer as writer_module
 from ndst_app.data.session import TELEMETRY_COLUMNS, Session, SessionWriter
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,16 +80,16 @@ def test_disk_full_while_writing_a_frame_is_one_line_and_the_rows_survive(
 ):
     monkeypatch.setattr(Path, "write_bytes", full_after(30, ".jpg"))
     # The disk stays full: finishing meta.json fails too, which must not add a traceback.
-    real_meta = session_module._atomic_write_json
+    real_meta = writer_module.write_json
     calls = []
 
-    def meta_then_full(path, obj):
+    def meta_then_full(path, obj, **kw):
         calls.append(path)
         if len(calls) > 1:
             raise OSError(ENOSPC.errno, ENOSPC.strerror)
-        real_meta(path, obj)
+        real_meta(path, obj, **kw)
 
-    monkeypatch.setattr(session_module, "_atomic_write_json", meta_then_full)
+    monkeypatch.setattr(writer_module, "write_json", meta_then_full)
     code = main([*RECORD, "--duration", "10", "--sessions-dir", str(tmp_path)])
     line = error_line(capsys.readouterr().err, "record")
     path = only_session(tmp_path)
@@ -122,7 +122,7 @@ def test_disk_full_while_writing_telemetry_is_one_line_and_the_rows_survive(
         real = open(file, *args, **kwargs)  # noqa: SIM115 (the writer closes it)
         return FillingFile(real, 12_000) if Path(file).name == "telemetry.csv" else real
 
-    monkeypatch.setattr(session_module, "open", open_filling, raising=False)
+    monkeypatch.setattr(writer_module, "open", open_filling, raising=False)
     code = main([*RECORD, "--duration", "30", "--sessions-dir", str(tmp_path)])
     line = error_line(capsys.readouterr().err, "record")
     path = only_session(tmp_path)
