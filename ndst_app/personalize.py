@@ -7,7 +7,6 @@ cached outputs and road features (computed once per run) reach the PB's training
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
 import time
@@ -27,7 +26,8 @@ from ndst_app.drivers.envelope import DriverEnvelope
 from ndst_app.nn.checkpoint import CARD_NAME, WEIGHTS_NAME, file_sha256, load_bdm
 from ndst_app.nn.dataset import DriveArrays, load_drive_arrays, usable_rows
 from ndst_app.nn.preprocess import ActionScale
-from ndst_app.nn.train import Progress, StopEvent, TrainConfig, compute_features, train_pb
+from ndst_app.nn.stopping import StopEvent, Stopped, check_stop
+from ndst_app.nn.train import Progress, TrainConfig, compute_features, train_pb
 from ndst_app.policies import baseline_dir
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.version import code_version
@@ -211,8 +211,32 @@ def personalize(
     model_id: str | None = None,
 ) -> dict[str, Any]:
     """Train and save `models/personal/<driver>/<id>/`; returns the result with `model_dir`
-    and `stages`, the wall seconds of each stage (what `ndst-app bench --personalize` shows)."""
+    and `stages`, the wall seconds of each stage (what `ndst-app bench --personalize` shows).
+
+    `stop` is polled per batch in every stage (decoding, feature caching, training); a stopped
+    run returns `stopped: True` and `model_dir: None` and leaves no folder it created."""
+    try:
+        return _personalize(
+            driver, sessions_dir, models_dir, cfg, session_ids, progress, stop, log, model_id
+        )
+    except Stopped as e:
+        log(str(e))
+        return {"stopped": True, "model_dir": None, "model_path": None, "epochs_done": 0}
+
+
+def _personalize(
+    driver: str,
+    sessions_dir: Path,
+    models_dir: Path,
+    cfg: PersonalizeConfig | None,
+    session_ids: Sequence[str] | None,
+    progress: Callable[[Progress], None] | None,
+    stop: StopEvent | None,
+    log: Callable[[str], None],
+    model_id: str | None,
+) -> dict[str, Any]:
     cfg = cfg or PersonalizeConfig()
+    check_stop(stop, "starting")
     start = mark = time.perf_counter()
     stages: dict[str, float] = {}
 
@@ -251,6 +275,7 @@ def personalize(
         log("warning: the data cannot teach these situations: " + "; ".join(coverage.gaps))
 
     stage("sessions_s")
+    check_stop(stop, "reading the sessions")
     bdm_path = baseline_dir(models_dir)
     bdm, bdm_card = load_bdm(bdm_path)
     bdm_sha = file_sha256(bdm_path / "model.pt")
@@ -258,7 +283,15 @@ def personalize(
 
     input_cfg = InputConfig.from_dict(bdm_card["input_config"])
     stage("baseline_s")
-    arrays = load_drive_arrays([s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads)
+
+    def decoded(done: int, total: int) -> None:
+        if progress is not None:
+            rate = done / max(time.perf_counter() - mark, 1e-9)
+            progress(Progress("decode", 0, 0, done, total, None, None, None, rate, None))
+
+    arrays = load_drive_arrays(
+        [s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads, decoded, stop
+    )
     stage("decode_s")
     left_out = {Path(k).name: v for k, v in arrays.left_out.items() if v}
     if left_out:
@@ -278,7 +311,7 @@ def personalize(
     torch.set_num_threads(cfg.threads)
     try:
         bdm_actions, features = compute_features(
-            bdm, arrays.images, arrays.speeds_mps, progress=progress
+            bdm, arrays.images, arrays.speeds_mps, progress=progress, stop=stop
         )
     finally:
         torch.set_num_threads(previous_threads)
@@ -290,6 +323,7 @@ def personalize(
         ahead = lookahead_inputs(sessions, arrays.session_rows, arrays.stations_m, ahead_cfg)
         log(f"look-ahead input: {ahead_cfg.size} bins of {ahead_cfg.bin_m:g} m (an option)")
     stage("lookahead_s")
+    check_stop(stop, "computing the look-ahead input")
 
     out_dir = new_id_dir(driver_dir) if given_dir is None else given_dir
     train_cfg = TrainConfig(
@@ -346,17 +380,27 @@ def personalize(
             retrain_all_rows=cfg.retrain_all_rows,
         )
         publish_model(work, out_dir, result)
+        if not result.get("model_path") and given_dir is None:
+            _remove_empty(out_dir, driver_dir)  # a stopped run: no empty id folder stays
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         if given_dir is None:
-            with contextlib.suppress(OSError):
-                out_dir.rmdir()  # the id this run claimed, still empty
+            _remove_empty(out_dir, driver_dir)  # the id this run claimed, still empty
         raise
     stage("train_pb_s")
     result["stages"] = {**stages, **result.get("stages", {}), "total_s": mark - start}
     result["model_dir"] = str(out_dir) if result.get("model_path") else None
     result["coverage"] = coverage.to_dict()
     return result
+
+
+def _remove_empty(*folders: Path) -> None:
+    """Remove each folder in turn while it is empty (an id, then its driver's folder)."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
 
 
 def publish_model(work: Path, out_dir: Path, result: dict[str, Any]) -> None:

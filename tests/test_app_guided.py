@@ -64,9 +64,9 @@ def test_guided_take_is_the_default_and_records_its_stop(app):
     guidance = loop.target.upcoming(loop.obs[0].progress_m)
     assert guidance is not None and guidance.next_mps is not None and guidance.in_m > 0
     # The HUD says it, and the speed plot has targets ahead of now.
-    loop.views.hud()
+    loop.views.hud(loop.snapshot())
     assert f"next: {guidance.next_mps:.0f} m/s in" in h.hud.content
-    loop.views.plots()
+    loop.views.plots(loop.snapshot())
     t, _, _, ahead = (np.asarray(a) for a in h.plots.live_speed.handle.data)
     assert np.isfinite(ahead[t > loop.obs[0].t_s]).any()
     saw_stop_hud = False
@@ -75,7 +75,7 @@ def test_guided_take_is_the_default_and_records_its_stop(app):
         tick(app)
         o = loop.obs[0]
         if loop.target.upcoming(o.progress_m).stopping and not saw_stop_hud:
-            loop.views.hud()
+            loop.views.hud(loop.snapshot())
             saw_stop_hud = "STOP: stand still" in h.hud.content
         if o.speed_mps < 0.1 and o.target_speed_mps == 0.0:
             stood_s += loop.dt_s
@@ -97,6 +97,6 @@ def test_guided_take_is_the_default_and_records_its_stop(app):
     # Free driving again: the HUD has no guidance line.
     app.loop.commands.put(st.SetTarget(CID, True, 20.0, guided=False))
     tick(app)
-    loop.views.hud()
+    loop.views.hud(loop.snapshot())
     assert "next:" not in h.hud.content and not h.zones.disabled
     assert TARGET_FREE in h.target_mode.options

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from ndst_app.app import modes
 from ndst_app.app import state as st
 from ndst_app.app.persona_input import PersonaInput
 from ndst_app.app.server import App
@@ -114,7 +115,7 @@ def test_a_guided_take_personalized_with_the_defaults_launches_laps_and_compares
     assert loop.mode is Mode.AUTOPILOT, "the autopilot stopped before the lap: it left the road"
     assert loop.obs[0].lap >= 1
     counts = loop.autopilot.driver.rule_counts
-    loop.views.hud()
+    loop.views.hud(loop.snapshot())
     if any(counts.values()):
         assert "Guard" in loop.h.hud.content
     app.commands.put(st.StopDrive(CID))
@@ -127,7 +128,7 @@ def test_a_guided_take_personalized_with_the_defaults_launches_laps_and_compares
     drive_persona(app, 60.0, seed=1)
     app.commands.put(st.StopRecording(CID))
     loop.tick()
-    wait_until(app, lambda: loop._reference_session() is not None, 60.0, "the reference", 0.01)
+    wait_until(app, lambda: modes.reference_session(loop) is not None, 60.0, "the reference", 0.01)
 
     app.commands.put(st.StartAB(CID, model=model, distance_m=600.0, start_speed_mps=0.0))
     wait_until(app, lambda: loop.mode is Mode.AB, 120.0, "the A/B drive", 0.01)

@@ -142,7 +142,9 @@ def test_silent_input_brakes_and_pauses_without_frozen_rows(make_app):
     drive(app, tab, 30, ["KeyW"], hidden=True)  # the tab was hidden: silence
     assert app.loop.recorder.paused and app.loop.human_driver.silent
     assert app.loop.obs[0].speed_mps < moving - 2.0  # it brakes
-    app.loop.views.hud()  # refreshed at its own rate in the loop; now, for the check
+    app.loop.views.hud(
+        app.loop.snapshot()
+    )  # refreshed at its own rate in the loop; now, for the check
     assert "PAUSED" in app.loop.h.hud.content
     app.hub.forget(CID)  # ...and then closed
     app.loop.tick()
@@ -158,6 +160,16 @@ def test_silent_input_brakes_and_pauses_without_frozen_rows(make_app):
     assert np.all(s.column("brake")[:40] == 0.0)
 
 
+def discard(app, tab):
+    """Discard take, then the confirmation it shows (the take it names)."""
+    app.commands.put(st.AskDiscard(CID))
+    drive(app, tab, 1)
+    assert app.loop.h.discard_confirm.visible
+    app.commands.put(st.DiscardTake(CID, app.loop.panels.discard_offer))
+    drive(app, tab, 1)
+    assert not app.loop.h.discard_confirm.visible
+
+
 def test_discard_deletes_the_take_during_and_after(make_app):
     app = make_app(driver="finn")
     tab = Tab(app)
@@ -165,17 +177,48 @@ def test_discard_deletes_the_take_during_and_after(make_app):
     drive(app, tab, 25, ["KeyW"])
     path = app.loop.recorder.writer.path
     assert path.is_dir()
-    app.commands.put(st.DiscardTake(CID))
-    drive(app, tab, 1)
+    discard(app, tab)
     assert not path.exists() and app.loop.recorder.writer is None
     app.commands.put(st.Record(CID))
     drive(app, tab, 25, ["KeyW"])
     app.commands.put(st.StopRecording(CID))
     drive(app, tab, 1)
     (s,) = sessions_of(app, "finn")
-    app.commands.put(st.DiscardTake(CID))
-    drive(app, tab, 1)
+    discard(app, tab)
     assert not s.path.exists() and sessions_of(app, "finn") == []
+
+
+def test_discard_asks_naming_the_take_and_refuses_another_driver_s(make_app):
+    app = make_app(driver="kurt")
+    tab = Tab(app)
+    h = app.loop.h
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 10, ["KeyW"])
+    app.commands.put(st.StopRecording(CID))
+    drive(app, tab, 1)
+    (s,) = sessions_of(app, "kurt")
+    name = f"kurt/{s.meta.session_id}"
+    app.commands.put(st.AskDiscard(CID))
+    drive(app, tab, 1)
+    # The confirmation names the take; nothing is deleted by the first click.
+    assert h.discard_confirm.visible and h.discard_confirm.label == f"Confirm discard {name}"
+    assert name in h.drive_status.content and s.path.exists()
+    # Another driver is shown: the offer is withdrawn, and kurt's take is not theirs to delete.
+    h.driver.value = "lena"  # as typing would: the callback queues SetDriver
+    drive(app, tab, 1)
+    assert not h.discard_confirm.visible and h.discard.disabled
+    app.commands.put(st.DiscardTake(CID, name))
+    app.commands.put(st.AskDiscard(CID))
+    drive(app, tab, 1)
+    assert s.path.exists() and not h.discard_confirm.visible
+    assert "No take of **lena**" in h.drive_status.content
+    # Back to kurt: a confirmation naming another take than the one offered deletes nothing.
+    h.driver.value = "kurt"
+    app.commands.put(st.AskDiscard(CID))
+    drive(app, tab, 1)
+    app.commands.put(st.DiscardTake(CID, "kurt/20000101-000000"))
+    drive(app, tab, 1)
+    assert s.path.exists() and "Not discarded" in h.drive_status.content
 
 
 def test_an_unsafe_driver_name_writes_nothing(make_app, tmp_path):

@@ -27,6 +27,7 @@ from ndst_app.app import state as st
 from ndst_app.app.server import App
 from ndst_app.app.settings import AppConfig, TrainBudget
 from ndst_app.app.state import Mode
+from ndst_app.app.stats import percentile
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -147,22 +148,34 @@ def _wait(pred: Any, timeout_s: float) -> bool:
 
 
 def _measure(app: App, seconds: float) -> dict[str, float | None]:
+    """The loop's figures over `seconds` (every step, not only the Stats tab's last 10 s)."""
     loop = app.loop
-    loop.stats = st.TickStats()
-    overruns0 = loop.stats.overruns
+    steps: list[tuple[float, float, float]] = []
+    behind0 = loop.stats.behind_total
     plots0 = loop.h.plots.updates
     t0 = time.monotonic()
-    time.sleep(seconds)
-    s = loop.stats_dict()
+    last = loop.clock()
+    while time.monotonic() - t0 < seconds:
+        time.sleep(min(1.0, max(0.0, seconds - (time.monotonic() - t0))))
+        new = loop.stats.steps_after(last)
+        if new:
+            steps += new
+            last = new[-1][0]
+    periods = [p for _, p, _ in steps]
+    work = [w for _, _, w in steps]
+    wall = time.monotonic() - t0
     return {
-        "period_ms_p50": s["period_ms_p50"],
-        "period_ms_p95": s["period_ms_p95"],
-        "period_ms_max": s["period_ms_max"],
-        "work_ms_p50": s["work_ms_p50"],
-        "work_ms_p95": s["work_ms_p95"],
-        "overruns": s["overruns"] - overruns0,
+        "steps": len(steps),
+        "period_ms_p50": percentile(periods, 50),
+        "period_ms_p95": percentile(periods, 95),
+        "period_ms_p99": percentile(periods, 99),
+        "period_ms_max": max(periods) if periods else None,
+        "work_ms_p50": percentile(work, 50),
+        "work_ms_p95": percentile(work, 95),
+        "behind_per_min": (loop.stats.behind_total - behind0) * 60.0 / wall,
         # Two charts are visible at a time (speed and G-G): per chart, half of this.
-        "plot_updates_per_s": (loop.h.plots.updates - plots0) / (time.monotonic() - t0),
+        "plot_updates_per_s": (loop.h.plots.updates - plots0) / wall,
+        "load_average_1min": os.getloadavg()[0],
     }
 
 

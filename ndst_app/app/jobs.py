@@ -24,7 +24,13 @@ from ndst_app.app.settings import TrainBudget
 from ndst_app.data.names import validate_driver_name
 from ndst_app.data.session import new_id_dir
 
-FEATURES_SHARE = 0.1  # share of the progress bar for caching the BDM's features
+# Shares of the progress bar by stage, about their shares of a 5-minute take's wall time with
+# the default recipe (docs/results.md, "Personalize wall time"); the head refit is the rest.
+DECODE_SHARE = 0.10  # reading and cropping the frames
+FEATURES_SHARE = 0.17  # caching the BDM's features
+FIRST_RUN_SHARE = 0.50  # the training run that early stopping ends (all of it without a retrain)
+RETRAIN_SHARE = 0.20  # the second run on all rows (the default recipe)
+MIN_ETA_FRACTION = 0.02  # below this share done, a whole-job ETA would be a guess
 
 
 @dataclass(frozen=True)
@@ -100,16 +106,33 @@ def _worker(
         )
 
 
-def progress_fraction(p: dict[str, Any]) -> float:
-    """0..1 over the whole run: feature caching first, then the epochs."""
-    if p.get("done"):
-        return 1.0
+def progress_fraction(p: dict[str, Any], runs_done: int = 0, retrain: bool = False) -> float:
+    """0..1 over the whole job: decoding, feature caching, then the training run(s).
+
+    runs_done: training runs already ended (the second run on all rows starts its epochs at 1
+    again); retrain: the job trains that second run."""
     batches = max(1, int(p.get("batches") or 1))
+    part = min(1.0, p.get("batch", 0) / batches)
+    if p.get("stage") == "decode":
+        return DECODE_SHARE * part
     if p.get("stage") == "features":
-        return FEATURES_SHARE * min(1.0, p.get("batch", 0) / batches)
+        return DECODE_SHARE + FEATURES_SHARE * part
     epochs = max(1, int(p.get("epochs") or 1))
-    done_epochs = max(0, int(p.get("epoch", 1)) - 1) + min(1.0, p.get("batch", 0) / batches)
-    return FEATURES_SHARE + (1.0 - FEATURES_SHARE) * min(1.0, done_epochs / epochs)
+    # A run that early stopping ends is done before its last epoch.
+    run = 1.0 if p.get("done") else min(1.0, (max(0, int(p.get("epoch", 1)) - 1) + part) / epochs)
+    before = DECODE_SHARE + FEATURES_SHARE
+    if not retrain:
+        return before + (FIRST_RUN_SHARE + RETRAIN_SHARE) * run
+    if runs_done == 0:
+        return before + FIRST_RUN_SHARE * run
+    return before + FIRST_RUN_SHARE + RETRAIN_SHARE * run
+
+
+def whole_job_eta_s(fraction: float, elapsed_s: float) -> float | None:
+    """Seconds left of the whole job at the pace so far, None until enough is done to say."""
+    if not fraction >= MIN_ETA_FRACTION or not elapsed_s > 0:
+        return None
+    return max(0.0, elapsed_s * (1.0 - min(fraction, 1.0)) / fraction)
 
 
 @dataclass
@@ -128,6 +151,7 @@ class JobState:
     error: str | None = None
     finished: bool = False
     cancelled: bool = False
+    runs_done: int = 0  # training runs ended (a retrain on all rows is a second run)
 
 
 class PersonalizeJob:
@@ -199,9 +223,13 @@ class PersonalizeJob:
     def _apply(self, kind: str, data: Any) -> None:
         s = self.state
         if kind == "progress":
-            s.fraction = max(s.fraction, progress_fraction(data))
+            s.fraction = max(
+                s.fraction, progress_fraction(data, s.runs_done, self.budget.retrain_all_rows)
+            )
+            if data.get("stage") == "train" and data.get("done"):
+                s.runs_done += 1
             s.stage = data.get("stage", s.stage)
-            s.eta_s = data.get("eta_s")
+            s.eta_s = whole_job_eta_s(s.fraction, time.monotonic() - self.started_s)
             s.epoch, s.epochs = int(data.get("epoch") or 0), int(data.get("epochs") or s.epochs)
             if s.stage == "train" and data.get("train_loss") is not None:
                 x = s.epoch - 1 + min(1.0, data.get("batch", 0) / max(1, data.get("batches", 1)))
@@ -224,11 +252,18 @@ class PersonalizeJob:
         elif kind == "cancelled":
             s.result, s.finished, s.cancelled, s.stage = data, True, True, "cancelled"
             # A cancelled run leaves no half-trained model behind in the list.
-            shutil.rmtree(self.out_dir, ignore_errors=True)
+            self._remove_claim()
         elif kind == "error":
             s.error = str(data.get("message")) if isinstance(data, dict) else str(data)
             s.finished, s.stage = True, "error"
-            shutil.rmtree(self.out_dir, ignore_errors=True)
+            self._remove_claim()
+
+    def _remove_claim(self) -> None:
+        """The id folder claimed at the start, and the driver's folder if nothing else is in
+        it: a failed or cancelled job leaves no empty `models/personal/<driver>/`."""
+        shutil.rmtree(self.out_dir, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            self.out_dir.parent.rmdir()
 
     def reap(self) -> bool:
         """Collect the ended process without waiting; True once it is gone."""

@@ -24,6 +24,8 @@ from ndst_app.app.input import InputHub
 from ndst_app.app.input_js import input_script
 from ndst_app.app.plots import PlotsView
 from ndst_app.app.settings import AppConfig
+from ndst_app.app.texts import AB_IDLE_TEXT, CLEAN_IDLE_TEXT, IDLE_TEXT, KEYS_HELP
+from ndst_app.app.timeline import PLOT_OPTIONS, PLOT_SERIES, plot_data
 from ndst_app.sim.track import bundled_track_names
 
 INPUT_BROWSER = "Browser: keyboard / gamepad"
@@ -89,6 +91,8 @@ class Handles:
     target_mode: Any
     guided_seed: Any
     guided_note: Any
+    discard_confirm: Any  # hidden until *Discard take* names the take it would delete
+    clean_plot: Any  # the chosen session's speed over its own time, with the range
 
 
 @dataclass
@@ -120,6 +124,8 @@ class Panels:
         self._lock = threading.Lock()
         # The values the loop accepted, to put back what a watcher changed.
         self.accepted: dict[str, Any] = {}
+        # The take the confirmation button names ("driver/session id"), set by the loop.
+        self.discard_offer: str | None = None
         self.h = self._build()
         server.on_client_connect(self._client_connected)
         server.on_client_disconnect(self._client_left)
@@ -164,12 +170,12 @@ class Panels:
                 "Stop recording", icon=viser.Icon.PLAYER_STOP, disabled=True
             )
             discard = gui.add_button("Discard take", icon=viser.Icon.TRASH, disabled=True)
+            discard_confirm = gui.add_button(
+                "Confirm discard", color="red", icon=viser.Icon.TRASH, visible=False
+            )
             reset_car = gui.add_button("Reset to start", icon=viser.Icon.ARROW_BACK_UP)
             back_on_road = gui.add_button("Back on road", icon=viser.Icon.ROAD)
-            drive_status = gui.add_markdown(
-                "Keys: **W/S** or **Up/Down** throttle and brake, **A/D** or **Left/Right** "
-                "steer, **Space** brake."
-            )
+            drive_status = gui.add_markdown(KEYS_HELP)
             sessions = gui.add_markdown("")
             rerun = gui.add_checkbox(
                 "Log to Rerun", False, hint="the live drive, step by step, in Rerun"
@@ -177,14 +183,18 @@ class Panels:
             rerun_status = gui.add_markdown("")
             with gui.add_folder("Clean a session", expand_by_default=False):
                 clean_session = gui.add_dropdown("Session", (NO_SESSION,), initial_value=NO_SESSION)
-                clean_from = gui.add_number("From s", 0.0, min=0.0, step=1.0)
-                clean_to = gui.add_number("To s", 10.0, min=0.0, step=1.0)
+                clean_plot = gui.add_uplot(
+                    plot_data(None, 0.0, 0.0),
+                    PLOT_SERIES,
+                    **PLOT_OPTIONS,  # timeline.py
+                )
+                # In the take's own time: 0 s is its first row, whatever the sim clock said.
+                clean_from = gui.add_number("From s (take time)", 0.0, min=0.0, step=1.0)
+                clean_to = gui.add_number("To s (take time)", 10.0, min=0.0, step=1.0)
                 exclude_range = gui.add_button("Exclude the range", icon=viser.Icon.SCISSORS)
                 exclude_session = gui.add_button("Exclude the session", icon=viser.Icon.ERASER)
                 include_all = gui.add_button("Use all of it again", icon=viser.Icon.RESTORE)
-                clean_status = gui.add_markdown(
-                    "Excluded rows stay on disk but are left out of Personalize."
-                )
+                clean_status = gui.add_markdown(CLEAN_IDLE_TEXT)
         with tabs.add_tab("Coverage", viser.Icon.CHART_DOTS):
             coverage = gui.add_html("")
         with tabs.add_tab("Personalize", viser.Icon.USER):
@@ -204,7 +214,7 @@ class Panels:
             personalize = gui.add_button("Personalize", color="green", icon=viser.Icon.SPARKLES)
             cancel = gui.add_button("Cancel training", icon=viser.Icon.X, disabled=True)
             progress = gui.add_progress_bar(0.0, animated=False)
-            job_status = gui.add_markdown("Trains your PB from your sessions in the background.")
+            job_status = gui.add_markdown(IDLE_TEXT)
             loss_plot = gui.add_uplot(
                 (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan)),
                 (
@@ -243,10 +253,7 @@ class Panels:
             ab_start_speed = gui.add_number("Start speed m/s", 0.0, min=0.0, max=40.0, step=1.0)
             start_ab = gui.add_button("Start A/B", color="orange", icon=viser.Icon.ARROWS_SPLIT)
             stop_ab = gui.add_button("Stop A/B", icon=viser.Icon.PLAYER_STOP, disabled=True)
-            ab_result = gui.add_markdown(
-                "A (baseline, translucent) and B (your personal model) drive the same track "
-                "at once; at the end, a style table against your own drive."
-            )
+            ab_result = gui.add_markdown(AB_IDLE_TEXT)
         with tabs.add_tab("Stats", viser.Icon.GAUGE):
             stats = gui.add_markdown("")
         panel = gui.add_panel()
@@ -264,7 +271,7 @@ class Panels:
             personalize, cancel, progress, job_status, loss_plot, models, model, pb_on,
             record_auto, start_auto, stop_auto, hand_back, auto_status, ab_model, ab_distance,
             ab_start_speed, start_ab, stop_ab, ab_result, stats, plots, target_mode,
-            guided_seed, guided_note,
+            guided_seed, guided_note, discard_confirm, clean_plot,
         )  # fmt: skip
         self._wire(h)
         self.accepted = {
@@ -326,7 +333,10 @@ class Panels:
         )
         h.record.on_click(action(lambda e: st.Record(e.client_id)))
         h.stop_recording.on_click(action(lambda e: st.StopRecording(e.client_id)))
-        h.discard.on_click(action(lambda e: st.DiscardTake(e.client_id)))
+        h.discard.on_click(action(lambda e: st.AskDiscard(e.client_id)))
+        h.discard_confirm.on_click(
+            action(lambda e: st.DiscardTake(e.client_id, self.discard_offer or ""))
+        )
         h.reset_car.on_click(action(lambda e: st.ResetCar(e.client_id)))
         h.back_on_road.on_click(action(lambda e: st.BackOnRoad(e.client_id)))
         h.personalize.on_click(
@@ -374,6 +384,10 @@ class Panels:
                 float(h.clean_to.value),
             )
 
+        # Which session's timeline is shown, and its range: views only, for every tab.
+        h.clean_session.on_update(lambda e: put(st.ChooseCleanSession(None, e.target.value)))
+        h.clean_from.on_update(lambda e: put(st.CleanRangeChanged(None)))
+        h.clean_to.on_update(lambda e: put(st.CleanRangeChanged(None)))
         h.exclude_range.on_click(action(clean("range")))
         h.exclude_session.on_click(action(clean("session")))
         h.include_all.on_click(action(clean("clear")))

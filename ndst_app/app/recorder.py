@@ -3,7 +3,7 @@
 The writer fsyncs every second, so a closed tab or a crash loses at most that much. Rows are
 only written while someone drives: a pause (silent input, a takeover of an autopilot drive)
 writes nothing, so the session never holds frozen rows of a car nobody steers. The last
-closed take is kept so that "Discard take" can still delete it.
+closed take is kept so that "Discard take" can still delete it, for its own driver only.
 """
 
 from __future__ import annotations
@@ -15,6 +15,11 @@ from ndst_app.app.live_coverage import LiveCoverage
 from ndst_app.data.session import SessionWriter
 from ndst_app.recording import telemetry_row
 from ndst_app.types import Control, Observation
+
+
+def take_name(w: SessionWriter) -> str:
+    """How a take is named to the person: driver/session id."""
+    return f"{w.driver}/{w.session_id}"
 
 
 class Recorder:
@@ -95,10 +100,17 @@ class Recorder:
         self.coverage.clear_take()
         return w
 
-    def discard(self) -> Path | None:
-        """Delete the open take, or else the last closed one."""
+    def take_of(self, driver: str) -> SessionWriter | None:
+        """The take *Discard* would delete for this driver: the open take, or else the last
+        closed one, and only when it is this driver's (never another driver's take)."""
         w = self.writer or self.last_take
-        if w is None:
+        return w if w is not None and driver and w.driver == driver else None
+
+    def discard(self, driver: str, name: str) -> Path | None:
+        """Delete the driver's take named `driver/session_id` (what the confirmation showed);
+        None when that is no longer the take `take_of(driver)` gives."""
+        w = self.take_of(driver)
+        if w is None or take_name(w) != name:
             return None
         w.discard()
         self.writer = self.last_take = None

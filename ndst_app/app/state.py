@@ -7,8 +7,7 @@ happens at a step boundary, on the one thread that owns the world and the pybull
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
@@ -64,8 +63,23 @@ class StopRecording(Command):
 
 
 @dataclass(frozen=True)
+class AskDiscard(Command):
+    pass  # *Discard take*: name the current driver's take and ask to confirm
+
+
+@dataclass(frozen=True)
 class DiscardTake(Command):
-    pass
+    take: str = ""  # "driver/session id" as the confirmation named it
+
+
+@dataclass(frozen=True)
+class ChooseCleanSession(Command):
+    session_id: str = ""  # show this session's timeline in *Clean a session*
+
+
+@dataclass(frozen=True)
+class CleanRangeChanged(Command):
+    pass  # From or To changed: redraw the range on the timeline
 
 
 @dataclass(frozen=True)
@@ -130,7 +144,7 @@ class CleanSession(Command):
 
     session_id: str = ""
     action: str = "range"  # "range": exclude from_s..to_s; "session": all of it; "clear"
-    from_s: float = 0.0
+    from_s: float = 0.0  # in the take's own time (0 at its first row), not the sim clock
     to_s: float = 0.0
 
 
@@ -262,27 +276,3 @@ class Guidance:
     next_mps: float | None  # the target after the next change (None: no change planned)
     in_m: float | None  # how far ahead it comes (0 during a stop: it comes after the hold)
     stopping: bool  # a stop is in force: stand still until the launch
-
-
-@dataclass
-class TickStats:
-    """Per-step timings kept by the loop (ms)."""
-
-    periods_ms: list[float] = field(default_factory=list)
-    work_ms: list[float] = field(default_factory=list)
-    overruns: int = 0
-
-    def add(self, period_ms: float, work_ms: float, keep: int) -> None:
-        self.periods_ms.append(period_ms)
-        self.work_ms.append(work_ms)
-        del self.periods_ms[:-keep]
-        del self.work_ms[:-keep]
-
-
-def percentile(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    s = sorted(values)
-    k = (len(s) - 1) * q / 100.0
-    lo, hi = math.floor(k), math.ceil(k)
-    return s[lo] + (s[hi] - s[lo]) * (k - lo)

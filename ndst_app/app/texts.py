@@ -293,3 +293,41 @@ def style_table_markdown(
     else:
         lines.append(f"**Closer to you: {verdict.closer}**: {verdict.reason}")
     return "\n".join(lines)
+
+
+# What a tab says when it has nothing of the current driver to show (at start, and after a
+# driver change clears the previous driver's results).
+KEYS_HELP = (
+    "Keys: **W/S** or **Up/Down** throttle and brake, **A/D** or **Left/Right** steer, "
+    "**Space** brake."
+)
+IDLE_TEXT = "Trains your PB from your sessions in the background."
+AB_IDLE_TEXT = (
+    "A (baseline, translucent) and B (your personal model) drive the same track at once; at "
+    "the end, a style table against your own drive."
+)
+CLEAN_IDLE_TEXT = "Excluded rows stay on disk but are left out of Personalize."
+
+
+def stats_markdown(s: Mapping[str, Any]) -> str:
+    """The Stats tab: rates over recent windows (app/stats.py), not counts since the start."""
+
+    def f(v: float | None) -> str:
+        return "-" if v is None else f"{v:.1f}"
+
+    training = " *while training*" if s.get("training") else ""
+    return "\n".join(
+        [
+            f"**Control loop** over the last {s['window_s']:.0f} s ({s['steps']} steps, "
+            f"target period 50 ms){training}",
+            "",
+            f"- period p50 {f(s['period_ms_p50'])} ms, p95 {f(s['period_ms_p95'])} ms, "
+            f"p99 {f(s['period_ms_p99'])} ms",
+            f"- work per step p50 {f(s['work_ms_p50'])} ms, p95 {f(s['work_ms_p95'])} ms",
+            f"- steps behind schedule: {s['behind_per_min']:.1f} per minute",
+            f"- key event to applied command: p50 {f(s['key_to_command_ms_p50'])} ms, "
+            f"p95 {f(s['key_to_command_ms_p95'])} ms (last {s['key_samples']} key events)",
+            f"- of which key event to server: p50 {f(s['key_transit_ms_p50'])} ms",
+            f"- plot updates: {s['plot_updates_per_s']:.1f} per second",
+        ]
+    )

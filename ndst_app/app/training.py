@@ -15,6 +15,7 @@ import numpy as np
 
 from ndst_app.app.jobs import JobState, PersonalizeJob
 from ndst_app.app.settings import AppConfig
+from ndst_app.app.texts import IDLE_TEXT
 
 
 def loss_plot_data(s: JobState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -45,15 +46,27 @@ def loss_scales(s: JobState) -> dict[str, Any]:
     return {"x": {"time": False}, "y": {"range": (0.0, nice_ceiling(max(values, default=1.0)))}}
 
 
+STAGE_TEXT = {
+    "starting": "Starting the training process",
+    "decode": "Reading the frames",
+    "features": "Caching the baseline's features",
+}
+
+
 def status_text(s: JobState) -> str:
-    if s.stage in ("features", "starting"):
-        what = "Reading frames and caching the baseline's features"
+    if s.stage in STAGE_TEXT:
+        what = STAGE_TEXT[s.stage]
     else:
         what = f"Epoch {s.epoch} of {s.epochs}"
-    eta = f", ETA {s.eta_s:.0f} s" if s.eta_s is not None else ""
+        if s.runs_done >= 1:
+            what += " (again on all rows)"
+    eta = f", ETA {s.eta_s:.0f} s for the whole job" if s.eta_s is not None else ""
     loss = f", loss {s.train_loss[-1][1]:.4f}" if s.train_loss else ""
     val = f", validation {s.val_loss[-1][1]:.4f}" if s.val_loss else ""
     return f"{what}: {100 * s.fraction:.0f} %{eta}{loss}{val}."
+
+
+CANCELLING_TEXT = "**Cancelling...** (waiting for the training process to stop)"
 
 
 class Training:
@@ -91,7 +104,17 @@ class Training:
     def cancel(self) -> None:
         if self.busy:
             self.job.cancel()
-            self.h.job_status.content = "Cancelling..."
+            self.h.job_status.content = CANCELLING_TEXT
+
+    def clear(self) -> None:
+        """Forget the last job's results in the tab (another driver is shown); a job still
+        running keeps its progress, which names its driver."""
+        if self.busy:
+            return
+        self.h.progress.value = 0.0
+        self.h.progress.animated = False
+        self.h.job_status.content = IDLE_TEXT
+        self.h.loss_plot.data = loss_plot_data(JobState())
 
     def poll(self) -> tuple[bool, str | None]:
         """(the job just ended, the new model's key or None)."""
@@ -112,7 +135,8 @@ class Training:
                 self.h.loss_plot.scales = self._scales = scales
             self.h.loss_plot.data = loss_plot_data(s)
         if not s.finished:
-            self.h.job_status.content = status_text(s)
+            # Progress still arrives while the process stops: the click must not look ignored.
+            self.h.job_status.content = CANCELLING_TEXT if job.cancelling else status_text(s)
             return False, None
         self.h.progress.animated = False
         key = None

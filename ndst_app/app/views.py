@@ -1,36 +1,52 @@
 """What the loop shows, each at its own rate: scene and chase camera, plots, HUD, camera image.
 
-Every refresh reads the loop's state and writes GUI handles; none of them changes the drive.
-Rates are wall-clock (a refresh is about what the person sees), and a late step skips a
-refresh rather than sending a burst to catch up.
+Every refresh renders a snapshot of the loop (snapshot.py) or the plain values it is given,
+and writes GUI handles; none of them reads or changes the loop's own state. Rates are
+wall-clock (a refresh is about what the person sees), and a late step skips a refresh rather
+than sending a burst to catch up. Nothing is encoded for nobody: without a tab connected the
+camera image (a JPEG per refresh) is not sent.
 """
 
 from __future__ import annotations
 
 import logging
 import warnings
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
 
 from ndst_app.app import texts
 from ndst_app.app.ab import AB_A, AB_B, LABELS
-from ndst_app.app.panels import NO_SESSION
+from ndst_app.app.panels import NO_SESSION, Panels
+from ndst_app.app.scene import SceneView
+from ndst_app.app.settings import AppConfig
+from ndst_app.app.snapshot import ButtonState, Snapshot
 from ndst_app.app.state import Mode
 
-if TYPE_CHECKING:
-    from ndst_app.app.loop import SimLoop
-
 log = logging.getLogger(__name__)
+
+
+class ViewSource(Protocol):
+    """What the periodic refreshes read (the loop)."""
+
+    def snapshot(self) -> Snapshot: ...
+
+    def stats_dict(self) -> dict[str, Any]: ...
+
+    def take_rows(self) -> int: ...
+
+    def coverage_args(self) -> tuple[Any, Any, str]: ...
 
 
 class Views:
     """The loop's GUI refreshes."""
 
-    def __init__(self, loop: SimLoop) -> None:
-        self.loop = loop
-        self.h = loop.h
+    def __init__(self, panels: Panels, scene: SceneView, cfg: AppConfig) -> None:
+        self.panels = panels
+        self.scene_view = scene
+        self.cfg = cfg
+        self.h = panels.h
         self._due: dict[str, float] = {}
         self._newest_session: str | None = None
 
@@ -42,35 +58,42 @@ class Views:
         self._due[key] = max(due + 1.0 / hz, now)
         return True
 
-    def refresh(self, now: float) -> None:
+    def refresh(self, now: float, source: ViewSource) -> None:
         # One wake-up of viser's event loop for the whole refresh, not one per message
         # (each costs a socket write on this thread).
-        with self.loop.panels.server.atomic():
-            self._refresh(now)
+        with self.panels.server.atomic():
+            self._refresh(now, source)
 
-    def _refresh(self, now: float) -> None:
-        cfg = self.loop.cfg
-        if self._due_now("scene", now, cfg.scene_hz):
-            self.scene()
-        if self._due_now("plot", now, cfg.plot_hz):
-            self.plots()
-        if self._due_now("hud", now, cfg.hud_hz):
-            self.hud()
-        if self._due_now("image", now, cfg.panel_image_hz):
-            self.image()
-        rows = self.loop.recorder.coverage.take_rows
-        if self._due_now("coverage", now, cfg.coverage_hz) and rows:
-            self.coverage()
+    def _refresh(self, now: float, source: ViewSource) -> None:
+        cfg = self.cfg
+        due = [
+            name
+            for name, hz in (
+                ("scene", cfg.scene_hz),
+                ("plot", cfg.plot_hz),
+                ("hud", cfg.hud_hz),
+                ("image", cfg.panel_image_hz),
+            )
+            if self._due_now(name, now, hz)
+        ]
+        if due:
+            snap = source.snapshot()
+            for name in due:
+                getattr(self, name if name != "plot" else "plots")(snap)
+        if source.take_rows() and self._due_now("coverage", now, cfg.coverage_hz):
+            self.coverage(*source.coverage_args())
         if self._due_now("stats", now, 1.0):
-            self.stats()
+            self.stats(source.stats_dict())
 
     # -- 3D -----------------------------------------------------------------------------
-    def scene(self) -> None:
-        loop = self.loop
-        loop.scene.update_cars([(o.x_m, o.y_m, o.yaw_rad) for o in loop.obs])
-        followed = loop.obs[0]
-        position, look_at = loop.scene.chase_camera(followed.x_m, followed.y_m, followed.yaw_rad)
-        for v in loop.panels.clients():
+    def scene(self, snap: Snapshot) -> None:
+        obs = [c.obs for c in snap.cars]
+        self.scene_view.update_cars([(o.x_m, o.y_m, o.yaw_rad) for o in obs])
+        followed = obs[0]
+        position, look_at = self.scene_view.chase_camera(
+            followed.x_m, followed.y_m, followed.yaw_rad
+        )
+        for v in self.panels.clients():
             if v.chase.value:
                 self.set_camera(v.client, position, look_at)
 
@@ -86,40 +109,27 @@ class Views:
             log.debug("camera update failed", exc_info=True)
 
     def overview_camera(self, client_id: int | None) -> None:
-        position, look_at = self.loop.scene.overview()
-        for v in self.loop.panels.clients():
+        position, look_at = self.scene_view.overview()
+        for v in self.panels.clients():
             if v.client.client_id == client_id:
                 self.set_camera(v.client, position, look_at)
 
     # -- panels -------------------------------------------------------------------------
-    def plots(self) -> None:
-        loop = self.loop
-        if loop.mode is Mode.AB and loop.ab is not None:
-            ab = loop.ab
-            self.h.plots.update_ab(ab.traces[AB_A], ab.traces[AB_B], ab.human_trace, ab.clouds)
+    def plots(self, snap: Snapshot) -> None:
+        if snap.ab is not None:
+            ab = snap.ab
+            self.h.plots.update_ab(ab.a, ab.b, ab.human, ab.clouds)
             return
-        o = loop.obs[0]
-        self.h.plots.update_live(
-            loop.window, loop.cloud, (o.ay_mps2, o.ax_mps2), self._targets_ahead(o)
-        )
+        live = snap.live
+        self.h.plots.update_live(live.window, live.cloud, live.now, live.ahead())
 
-    def _targets_ahead(self, o: Any) -> tuple[np.ndarray, np.ndarray] | None:
-        """A guided take's targets over the next plot_ahead_s, placed in time at the current
-        speed (5 m/s at least, so that a stop's launch still shows)."""
-        loop = self.loop
-        v = max(o.speed_mps, 5.0)
-        ahead = loop.target.ahead(o.progress_m, v * loop.cfg.plot_ahead_s)
-        if ahead is None:
-            return None
-        d, g = ahead
-        return o.t_s + d / v, g
-
-    def image(self) -> None:
-        loop = self.loop
-        if loop.mode is Mode.AB and len(loop.obs) == 2:
+    def image(self, snap: Snapshot) -> None:
+        if not self.panels.clients():
+            return  # a JPEG encode nobody would see
+        if snap.mode is Mode.AB and len(snap.cars) == 2:
             imgs = []
             for i in (AB_B, AB_A):
-                img = loop.image(i).copy()
+                img = snap.frame(i).copy()
                 cv2.putText(
                     img, LABELS[i], (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1
                 )
@@ -127,95 +137,66 @@ class Views:
             gap = np.full((3, imgs[0].shape[1], 3), 255, np.uint8)
             self.h.camera.image = np.vstack([imgs[0], gap, imgs[1]])
         else:
-            self.h.camera.image = loop.image(0)
+            self.h.camera.image = snap.frame(0)
 
-    def banner(self) -> texts.HudBanner:
-        loop = self.loop
-        note = ""
-        if loop.mode is Mode.AB:
-            mode = "A/B: finished" if loop.ab and loop.ab.done else "A/B drive"
-        elif loop.mode is Mode.AUTOPILOT and loop.autopilot is not None:
-            mode = f"Autopilot: {loop.autopilot.label}"
-            if loop.takeover:
-                mode += " (you took over)"
-        else:
-            mode = "Manual"
-            if loop.pending:
-                note = "loading the model..."
-        pb = None
-        if loop.mode is Mode.AUTOPILOT and loop.autopilot and loop.autopilot.driver.has_pb:
-            d = loop.autopilot.driver
-            pb = d.pb_weight
-            if not loop.takeover:
-                note = note or texts.guard_note(d.rule_counts, d.last.get("guard", 0.0))
-        human_driving = loop.mode is Mode.MANUAL or loop.takeover
-        if human_driving and loop.human_driver.silent:
-            if loop.hub.controller is None and loop.human.source == "browser":
-                note = note or "Nobody drives: press Take control."
-            else:
-                note = note or "Input silent (tab hidden, or no input yet): the car brakes."
-        rec = loop.recorder
+    @staticmethod
+    def banner(snap: Snapshot) -> texts.HudBanner:
         return texts.HudBanner(
-            mode=mode,
-            recording=rec.recording,
-            paused=rec.paused,
-            rec_s=(loop.obs[0].t_s - (rec.started_t_s or 0.0)) if rec.recording else 0.0,
-            rec_frames=rec.frames,
-            pb_weight=pb,
-            note=note,
+            mode=snap.mode_label,
+            recording=snap.recording,
+            paused=snap.paused,
+            rec_s=snap.rec_s,
+            rec_frames=snap.rec_frames,
+            pb_weight=snap.pb_weight,
+            note=snap.note,
         )
 
-    def hud(self) -> None:
-        loop = self.loop
-        ab = loop.mode is Mode.AB
-        labels = LABELS if ab else ("",)
-        guidance = None if ab else loop.target.upcoming(loop.obs[0].progress_m)
+    def hud(self, snap: Snapshot) -> None:
         cars = [
             texts.HudState(
-                o.speed_mps,
-                o.target_speed_mps,
-                u.steering,
-                u.throttle,
-                u.brake,
-                o.lap,
-                o.off_road,
-                label,
-                guidance,
+                c.obs.speed_mps,
+                c.obs.target_speed_mps,
+                c.control.steering,
+                c.control.throttle,
+                c.control.brake,
+                c.obs.lap,
+                c.obs.off_road,
+                c.label,
+                snap.guidance,
             )  # fmt: skip
-            for o, u, label in zip(loop.obs, loop.last_controls, labels, strict=False)
+            for c in snap.cars
         ]
-        self.h.hud.content = texts.hud_html(self.banner(), cars)
+        self.h.hud.content = texts.hud_html(self.banner(snap), cars)
 
-    def sessions(self) -> None:
-        data = self.loop.driver_data
+    def sessions(self, data: Any, driver: str) -> None:
+        """The driver's session list and the sessions *Clean a session* offers."""
         rows = data.rows if data else []
-        self.h.sessions.content = texts.sessions_markdown(rows, self.loop.driver)
+        self.h.sessions.content = texts.sessions_markdown(rows, driver)
         ids = [r["id"] for r in rows]
         # A new take is what one most likely wants to clean; otherwise the choice stays.
         newest = ids[0] if ids else None
         keep = newest if newest != self._newest_session else None
         self._newest_session = newest
-        self.loop.panels.set_choices(self.h.clean_session, ids, keep=keep, empty=NO_SESSION)
+        self.panels.set_choices(self.h.clean_session, ids, keep=keep, empty=NO_SESSION)
 
-    def models(self, select: str | None = None) -> None:
-        loop = self.loop
-        models = loop.driver_data.models if loop.driver_data else []
-        auto = (["baseline"] if loop.baseline_ok else []) + models
+    def models(
+        self, data: Any, baseline_ok: bool, baseline_note: str, select: str | None = None
+    ) -> None:
+        models = data.models if data else []
+        auto = (["baseline"] if baseline_ok else []) + models
         keep = select if select in models else None
-        loop.panels.set_choices(self.h.model, auto, keep=keep)
-        loop.panels.set_choices(self.h.ab_model, models, keep=keep)
-        self.h.models.content = texts.models_markdown(loop.baseline_ok, loop.baseline_note, models)
+        self.panels.set_choices(self.h.model, auto, keep=keep)
+        self.panels.set_choices(self.h.ab_model, models, keep=keep)
+        self.h.models.content = texts.models_markdown(baseline_ok, baseline_note, models)
 
-    def coverage(self) -> None:
-        loop = self.loop
-        view = loop.recorder.coverage.view(loop.track) if loop.driver else None
+    def coverage(self, live: Any, track: Any, driver: str) -> None:
+        view = live.view(track) if driver else None
         self.h.coverage.content = texts.coverage_html(view)
 
-    def guided_note(self) -> None:
+    def guided_note(self, target: Any) -> None:
         """Under the target choice: what a guided take asks for, and what the track cannot
         give (a gentle driver's top speed on short straights)."""
-        loop = self.loop
-        if not loop.target.guided:
+        if not target.guided:
             self.h.guided_note.content = (
                 "Free driving: the set speed (or the track's zones) is the target."
             )
@@ -225,55 +206,32 @@ class Views:
             "far ahead it is; the speed plot shows the targets to come). It restarts with "
             "each take and asks for launches, stops, fast stretches and varied speeds."
         ]
-        lines += [f"- {n}" for n in loop.target.notes()]
+        lines += [f"- {n}" for n in target.notes()]
         self.h.guided_note.content = "\n".join(lines)
 
-    def buttons(self) -> None:
-        loop, h = self.loop, self.h
-        recording = loop.recorder.recording
-        manual = loop.mode is Mode.MANUAL
-        busy = loop.pending is not None
-        no_model = not loop.baseline_ok
+    def buttons(self, b: ButtonState) -> None:
+        h = self.h
+        recording = b.recording
+        manual = b.mode is Mode.MANUAL
+        busy = b.loading
+        no_model = not b.baseline_ok
         h.record.disabled = recording or not manual or busy
         # A take belongs to one driver on one track: neither changes while it records.
         h.driver.disabled = recording
         h.track.disabled = recording
         # The programme is the take's: switching it mid-take would mix two programmes.
         h.target_mode.disabled = recording
-        h.guided_seed.disabled = recording or not loop.target.guided
-        h.zones.disabled = h.set_speed.disabled = loop.target.guided
+        h.guided_seed.disabled = recording or not b.guided
+        h.zones.disabled = h.set_speed.disabled = b.guided
         h.stop_recording.disabled = not recording
-        h.discard.disabled = not (recording or loop.recorder.last_take is not None)
-        h.start_auto.disabled = no_model or busy or loop.mode is Mode.AUTOPILOT
-        h.stop_auto.disabled = loop.mode is not Mode.AUTOPILOT
-        h.start_ab.disabled = no_model or busy or loop.mode is Mode.AB
-        h.stop_ab.disabled = loop.mode is not Mode.AB
-        h.personalize.disabled = loop.training.busy or no_model
-        h.cancel.disabled = not loop.training.busy
-        if loop.mode is Mode.AUTOPILOT and loop.autopilot is not None:
-            h.pb_on.disabled = not loop.autopilot.driver.has_pb
-        else:
-            h.pb_on.disabled = False
+        h.discard.disabled = not b.can_discard
+        h.start_auto.disabled = no_model or busy or b.mode is Mode.AUTOPILOT
+        h.stop_auto.disabled = b.mode is not Mode.AUTOPILOT
+        h.start_ab.disabled = no_model or busy or b.mode is Mode.AB
+        h.stop_ab.disabled = b.mode is not Mode.AB
+        h.personalize.disabled = b.training or no_model
+        h.cancel.disabled = not b.training
+        h.pb_on.disabled = not b.pb_switchable
 
-    def stats(self) -> None:
-        s = self.loop.stats_dict()
-
-        def f(v: float | None) -> str:
-            return "-" if v is None else f"{v:.1f}"
-
-        training = " *while training*" if self.loop.training.busy else ""
-        self.h.stats.content = "\n".join(
-            [
-                f"**Control loop** (last {len(self.loop.stats.periods_ms)} steps, "
-                f"target 50 ms){training}",
-                "",
-                f"- period p50 {f(s['period_ms_p50'])} ms, p95 {f(s['period_ms_p95'])} ms, "
-                f"max {f(s['period_ms_max'])} ms",
-                f"- work per step p50 {f(s['work_ms_p50'])} ms, p95 {f(s['work_ms_p95'])} ms",
-                f"- steps behind schedule: {s['overruns']}",
-                f"- key event to applied command: p50 {f(s['key_to_command_ms_p50'])} ms, "
-                f"p95 {f(s['key_to_command_ms_p95'])} ms ({s['key_samples']} key events)",
-                f"- of which key event to server: p50 {f(s['key_transit_ms_p50'])} ms",
-                f"- plot updates sent: {s['plot_updates']}",
-            ]
-        )
+    def stats(self, s: dict[str, Any]) -> None:
+        self.h.stats.content = texts.stats_markdown(s)

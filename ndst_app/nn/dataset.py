@@ -17,6 +17,9 @@ import numpy as np
 
 from ndst_app.data.session import Session, SessionError
 from ndst_app.nn.preprocess import InputConfig, crop_resize
+from ndst_app.nn.stopping import StopEvent, check_stop
+
+PROGRESS_EVERY = 128  # decoded frames between two progress reports and stop polls
 
 
 @dataclass
@@ -49,8 +52,12 @@ def load_drive_arrays(
     chunk_s: float = 10.0,
     threads: int = 2,
     progress: Callable[[int, int], None] | None = None,
+    stop: StopEvent | None = None,
 ) -> DriveArrays:
-    """Decode every usable frame of the sessions into network-size arrays."""
+    """Decode every usable frame of the sessions into network-size arrays.
+
+    `progress(done, total)` is called every PROGRESS_EVERY frames; `stop` is polled as often
+    and raises Stopped (the frames not yet decoded are never started)."""
     sessions = [Session.open(p) for p in paths]
     rows = [usable_rows(s) for s in sessions]
     total = int(sum(len(r) for r in rows))
@@ -71,11 +78,17 @@ def load_drive_arrays(
         images[k] = crop_resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), input_cfg)
 
     done = 0
-    with ThreadPoolExecutor(max(1, threads)) as pool:
-        for _ in pool.map(decode, jobs, chunksize=256):
+    pool = ThreadPoolExecutor(max(1, threads))
+    try:
+        for _ in pool.map(decode, jobs):
             done += 1
-            if progress is not None and (done % 2000 == 0 or done == total):
-                progress(done, total)
+            if done % PROGRESS_EVERY == 0 or done == total:
+                check_stop(stop, "reading frames")
+                if progress is not None:
+                    progress(done, total)
+    finally:
+        # A stop or a bad frame drops the queued decodes instead of waiting for all of them.
+        pool.shutdown(wait=True, cancel_futures=True)
 
     def col(name: str) -> np.ndarray:
         return np.concatenate([s.column(name)[r] for s, r in zip(sessions, rows, strict=True)])

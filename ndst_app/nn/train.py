@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,14 +26,9 @@ from ndst_app.nn.bdm import BDM
 from ndst_app.nn.checkpoint import WEIGHTS_NAME, ModelError, load_pb, save_model
 from ndst_app.nn.pb import PB
 from ndst_app.nn.preprocess import ActionScale, InputConfig, adjust_brightness, to_tensor
+from ndst_app.nn.stopping import StopEvent, check_stop
 
 LAST_NAME = "last.pt"  # resumable state (weights, optimiser, history) beside model.pt
-
-
-class StopEvent(Protocol):
-    """Anything with is_set(): threading.Event, multiprocessing.Event."""
-
-    def is_set(self) -> bool: ...
 
 
 @dataclass(frozen=True)
@@ -526,8 +521,9 @@ def compute_features(
     speeds: np.ndarray,
     batch_size: int = 256,
     progress: ProgressFn | None = None,
+    stop: StopEvent | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Run the frozen BDM once over a driver's frames.
+    """Run the frozen BDM once over a driver's frames (`stop` polled per batch: Stopped).
 
     -> (BDM scaled actions (N, 3) float32, road features (N, F) float16). The features are
     all a PB needs from the images, so its training never touches the BDM again; float16
@@ -545,6 +541,7 @@ def compute_features(
     start = time.perf_counter()
     with torch.inference_mode():
         for b in range(batches):
+            check_stop(stop, "caching the baseline's features")
             sl = slice(b * batch_size, (b + 1) * batch_size)
             x = to_tensor(np.asarray(images_uint8[sl]))
             act, road = bdm.forward_with_features(x, torch.from_numpy(speeds_arr[sl]))
