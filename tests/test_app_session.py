@@ -498,3 +498,53 @@ def test_the_session_list_excludes_without_deleting(make_app, tmp_path):
     assert "no exclusions" in h.clean_status.content and "| used |" in h.sessions.content
     (s,) = sessions_of(app, "jill")
     assert len(s) == 120  # nothing was ever deleted
+
+
+def test_a_driver_change_clears_the_previous_driver_s_results(make_app):
+    from ndst_app.app.texts import AB_IDLE_TEXT, CLEAN_IDLE_TEXT, IDLE_TEXT
+
+    app = make_app(driver="carol")
+    settle(app)
+    h = app.loop.h
+    assert app.loop.driver_data.models  # carol's model is listed
+    h.job_status.content = "**Done**: model `x`, best validation loss 0.1"
+    h.progress.value = 100.0
+    h.ab_result.content = "**A/B finished.** carol's table"
+    h.clean_status.content = "carol/x: excluded 1.0-2.0 s"
+    h.driver.value = "mona"  # as typing would: the callback queues SetDriver
+    settle(app)
+    assert h.job_status.content == IDLE_TEXT and h.progress.value == 0.0
+    assert h.ab_result.content == AB_IDLE_TEXT and h.clean_status.content == CLEAN_IDLE_TEXT
+    assert app.loop.driver_data.models == [] and "carol" not in h.models.content
+    assert h.clean_session.value == "(no session)"
+
+
+def test_clean_a_session_picks_the_range_in_the_take_s_own_time(make_app, tmp_path):
+    app = make_app(driver="nora", sessions_dir=tmp_path / "sessions")
+    tab = Tab(app)
+    h = app.loop.h
+    drive(app, tab, 40, ["KeyW"])  # 2 s on the sim clock before the take starts
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 60, ["KeyW"])
+    app.commands.put(st.StopRecording(CID))
+    drive(app, tab, 1)
+    for _ in range(3):  # the session list, then the chosen session's timeline
+        settle(app)
+    (s,) = sessions_of(app, "nora")
+    t0 = float(s.column("t_s")[0])
+    assert t0 >= 1.9 and h.clean_session.value == s.meta.session_id
+    t, speed, chosen, excluded = h.clean_plot.data
+    assert t[0] == 0.0 and t[-1] == pytest.approx(59 * 0.05) and np.all(np.isfinite(speed))
+    h.clean_from.value, h.clean_to.value = 0.0, 1.0
+    drive(app, tab, 1)
+    t, speed, chosen, excluded = h.clean_plot.data
+    assert np.isfinite(chosen).sum() == 21  # the range is drawn on the take's own axis
+    app.commands.put(st.CleanSession(CID, s.meta.session_id, "range", 0.0, 1.0))
+    drive(app, tab, 1)
+    for _ in range(3):
+        settle(app)
+    (s,) = sessions_of(app, "nora")
+    ((a, b),) = s.meta.excluded
+    assert a == pytest.approx(t0) and b == pytest.approx(t0 + 1.0)  # written on the sim clock
+    assert "0.0-1.0 s (take time)" in h.clean_status.content
+    assert np.isfinite(h.clean_plot.data[3]).sum() == 21  # and shown as excluded
