@@ -266,3 +266,26 @@ def test_the_timeline_is_in_the_take_s_own_time():
     assert "excluded 2.0-4.0 s (take time); 41 of 200 rows left out" in describe(state, 100.0)
     t, v, chosen, gone = plot_data(None, 0.0, 1.0)
     assert len(t) == 1 and np.isnan(v).all()  # no session chosen: an empty chart
+
+
+@pytest.mark.slow
+def test_a_frame_rendered_ahead_is_the_frame_the_loop_would_render():
+    from ndst_app.app.render_worker import FramesAhead, start_worker
+    from ndst_app.config import CameraConfig
+    from ndst_app.sim.render import Renderer
+    from ndst_app.sim.track import load_track
+
+    track = load_track("circuit-train")
+    frames = FramesAhead(0, start_worker(track, CameraConfig()))
+    assert frames.worker is not None
+    try:
+        with Renderer(track, CameraConfig()) as here:
+            for pose in ((0.0, 0.0, 0.0), (30.0, 2.0, 0.3)):
+                frames.ask(*pose)
+                assert np.array_equal(frames.take(0, pose), here.render(*pose))
+            frames.ask(1.0, 0.0, 0.0)
+            assert frames.take(0, (2.0, 0.0, 0.0)) is None  # another pose: the loop renders
+            assert frames.take(1, (1.0, 0.0, 0.0)) is None  # another car's frame: not this one
+    finally:
+        frames.close()
+    assert frames.worker is None

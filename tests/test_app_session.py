@@ -51,6 +51,8 @@ def make_app(dirs, tmp_path):
             open_browser=False,
             warm_up_models=False,
             budget=kw.pop("budget", TrainBudget(epochs=1, patience_epochs=1, chunk_s=1.0)),
+            # A render process is a spawned process: only the slow tests start one.
+            render_ahead=kw.pop("render_ahead", False),
             **kw,
         )
         app = App(cfg)
@@ -366,12 +368,13 @@ def test_a_drive_key_takes_over_and_a_button_hands_back(make_app):
 
 @pytest.mark.slow
 def test_ab_drives_two_cars_and_ends_with_a_style_table(make_app):
-    app = make_app(driver="carol", autopilot_off_road_s=1e9)
+    app = make_app(driver="carol", autopilot_off_road_s=1e9, render_ahead=True)
     tab = Tab(app)
     key = _personal_model(app)
     app.commands.put(st.StartAB(CID, key, 40.0, 10.0))
     wait_for(app, lambda: app.loop.mode is Mode.AB)
     assert app.loop.world.n_cars == 2
+    assert app.loop.drive.frames.worker is not None  # car A renders in its own process
     start = [o.x_m for o in app.loop.obs]
     drive(app, tab, 20)
     assert all(abs(o.x_m - x) > 5.0 for o, x in zip(app.loop.obs, start, strict=True))

@@ -14,14 +14,15 @@ class AutopilotLoad:
 
     policy: LoadedPolicy
     record: bool  # record the drive as a policy session
+    worker: RenderWorker | None  # renders car 0's next frame (None: in-process)
 
 
 @dataclass(frozen=True)
 class ABLoad:
-    """Both A/B policies, and car A's render process (None if it did not start)."""
+    """Both A/B policies, and car A's render process."""
 
     a: LoadedPolicy  # the baseline
     b: LoadedPolicy  # the personal model
     distance_m: float  # 0 = one lap (or the whole open track)
     start_speed_mps: float  # both cars start at this speed
-    worker: RenderWorker | None
+    worker: RenderWorker | None  # renders car A's next frame (None: in-process)

@@ -5,7 +5,8 @@ autopilot, or both A/B policies), which records the row, steps the world and ren
 someone needs (a neural driver's next frame, the recorder's, the panel's a few times a
 second); then the GUI is refreshed at its own slower rates from a snapshot (views.py).
 Rendering is the dominant cost, so the world is built without a renderer and the loop renders
-per car on demand through its own (A/B's car A in a process of its own, render_worker.py).
+per car on demand through its own; a driving policy's car has its next frame rendered in a
+process of its own while the loop waits for the next step (render_worker.py).
 
 Nothing raises out of a step: a failure is shown in the GUI and the loop goes on. Disk reads
 and model loading run on a background I/O thread and come back as `Loaded` commands with a
@@ -32,7 +33,7 @@ from ndst_app.app.ab import ABRun
 from ndst_app.app.drive_tab import DriveTab
 from ndst_app.app.input import HumanInput, InputHub
 from ndst_app.app.library import DriverData, baseline_status, warm_up
-from ndst_app.app.loaded import ABLoad, AutopilotLoad
+from ndst_app.app.loaded import AutopilotLoad
 from ndst_app.app.modes import ABMode, AutopilotMode, ManualMode
 from ndst_app.app.panels import TARGET_GUIDED, Panels
 from ndst_app.app.plots import GGCloud, TimeWindow
@@ -174,8 +175,8 @@ class SimLoop:
         self.rerun.close()
         if self.joystick is not None:
             self.joystick.stop()
-        if isinstance(self.drive, ABMode) and self.drive.worker is not None:
-            self.drive.worker.close()
+        if isinstance(self.drive, AutopilotMode | ABMode):
+            self.drive.frames.close()
         self.io.shutdown(wait=False, cancel_futures=True)
         self.world.close()
         self.renderer.close()
@@ -350,8 +351,8 @@ class SimLoop:
                     modes.begin_autopilot(self, cmd.payload)
                 else:
                     modes.begin_ab(self, cmd.payload)
-            elif isinstance(cmd.payload, ABLoad) and cmd.payload.worker is not None:
-                cmd.payload.worker.close()
+            elif cmd.payload is not None and cmd.payload.worker is not None:
+                cmd.payload.worker.close()  # a drive stopped or replaced while it loaded
             self.views.buttons(self.button_state())
         elif cmd.what == "rerun":
             if cmd.error:

@@ -9,7 +9,6 @@ has landed (`begin_*`), at a step boundary.
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,7 +19,7 @@ from ndst_app.app.ab import AB_A, AB_B, LABELS, ABRun
 from ndst_app.app.library import LoadedPolicy, load_policy
 from ndst_app.app.loaded import ABLoad, AutopilotLoad
 from ndst_app.app.panels import NO_MODEL
-from ndst_app.app.render_worker import RenderWorker, RenderWorkerError
+from ndst_app.app.render_worker import FramesAhead, start_worker
 from ndst_app.app.state import Mode
 from ndst_app.data.names import InvalidNameError, validate_driver_name
 from ndst_app.sim.world import World
@@ -28,8 +27,6 @@ from ndst_app.types import Control, Observation
 
 if TYPE_CHECKING:
     from ndst_app.app.loop import SimLoop
-
-log = logging.getLogger(__name__)
 
 BRAKE = Control(0.0, 0.0, 1.0)
 
@@ -82,8 +79,9 @@ class AutopilotMode:
 
     kind = Mode.AUTOPILOT
 
-    def __init__(self, policy: LoadedPolicy) -> None:
+    def __init__(self, policy: LoadedPolicy, frames: FramesAhead) -> None:
         self.policy = policy
+        self.frames = frames  # car 0's next frame, rendered while the loop waits
         self.takeover = False  # the person drives during the autopilot drive
         self.off_road_since_s: float | None = None
 
@@ -105,6 +103,7 @@ class AutopilotMode:
             loop.end_drive()
             return
         new = drive_one_car(loop, u, driver.last, True)
+        self.frames.ask(new.x_m, new.y_m, new.yaw_rad)
         self._watch_off_road(loop, new)
 
     def _watch_off_road(self, loop: SimLoop, o: Observation) -> None:
@@ -122,13 +121,14 @@ class AutopilotMode:
             loop.end_drive()
 
     def frame(self, i: int, o: Observation) -> np.ndarray | None:
-        return None
+        return self.frames.take(i, (o.x_m, o.y_m, o.yaw_rad))
 
     def label(self) -> str:
         text = f"Autopilot: {self.policy.label}"
         return text + " (you took over)" if self.takeover else text
 
     def end(self, loop: SimLoop) -> None:
+        self.frames.close()
         if loop.recorder.source == "policy":
             loop.stop_recording()
         loop.human.reset(loop.last_controls[0], loop.obs[0].speed_mps)
@@ -144,9 +144,9 @@ class ABMode:
 
     kind = Mode.AB
 
-    def __init__(self, run: ABRun, worker: RenderWorker | None) -> None:
+    def __init__(self, run: ABRun, frames: FramesAhead) -> None:
         self.run = run
-        self.worker = worker  # None: car A renders in-process (the process did not start)
+        self.frames = frames  # car A's next frame, rendered while the loop drives B
 
     def step(self, loop: SimLoop) -> None:
         ab = self.run
@@ -166,7 +166,8 @@ class ABMode:
             controls.append(u)
         loop.last_controls = controls
         loop.obs = loop.world.step(controls)
-        self._ask_frame(loop.obs[AB_A])
+        a = loop.obs[AB_A]
+        self.frames.ask(a.x_m, a.y_m, a.yaw_rad)
         for i in (AB_B, AB_A):
             ab.after_step(
                 i,
@@ -181,39 +182,14 @@ class ABMode:
             loop.panels.notify(None, "A/B finished", "The style table is in the A/B tab.", "green")
             loop.views.buttons(loop.button_state())
 
-    def _ask_frame(self, o: Observation) -> None:
-        if self.worker is None:
-            return
-        try:
-            self.worker.request(o.x_m, o.y_m, o.yaw_rad)
-        except RenderWorkerError as e:
-            self._lose_worker(e)
-
     def frame(self, i: int, o: Observation) -> np.ndarray | None:
-        """Car A's frame from the render process when it was asked for this pose."""
-        w = self.worker
-        if i != AB_A or w is None or w.pose is None:
-            return None
-        asked = w.pose
-        try:
-            image = w.result()
-        except RenderWorkerError as e:
-            self._lose_worker(e)
-            return None
-        return image if asked == (o.x_m, o.y_m, o.yaw_rad) else None
-
-    def _lose_worker(self, e: Exception) -> None:
-        log.warning("car A renders in-process from now on: %s", e)
-        self.worker.close()
-        self.worker = None
+        return self.frames.take(i, (o.x_m, o.y_m, o.yaw_rad))
 
     def label(self) -> str:
         return "A/B: finished" if self.run.done else "A/B drive"
 
     def end(self, loop: SimLoop) -> None:
-        if self.worker is not None:
-            self.worker.close()
-            self.worker = None
+        self.frames.close()
         leave_ab(loop, self.run)
 
 
@@ -238,17 +214,19 @@ def start_autopilot(loop: SimLoop, cmd: st.StartAutopilot) -> None:
     loop.pending = "autopilot"
     loop.h.auto_status.content = f"Loading `{cmd.model}`..."
     models, vehicle, dt = loop.cfg.models_dir, loop.vehicle, loop.dt_s
-    loop.io.submit(
-        loop.background,
-        "autopilot",
-        lambda: AutopilotLoad(load_policy(models, cmd.model, vehicle, dt, cmd.pb_on), cmd.record),
-    )
+    ahead, track, camera = loop.cfg.render_ahead, loop.track, loop.world_cfg.camera
+
+    def load() -> AutopilotLoad:
+        pol = load_policy(models, cmd.model, vehicle, dt, cmd.pb_on)
+        return AutopilotLoad(pol, cmd.record, start_worker(track, camera) if ahead else None)
+
+    loop.io.submit(loop.background, "autopilot", load)
     loop.views.buttons(loop.button_state())
 
 
 def begin_autopilot(loop: SimLoop, load: AutopilotLoad) -> None:
     pol = load.policy
-    loop.drive = AutopilotMode(pol)
+    loop.drive = AutopilotMode(pol, FramesAhead(0, load.worker))
     pol.driver.reset()
     if loop.obs[0].off_road:
         loop.obs = [loop.world.reset_to_road(0)]
@@ -291,16 +269,12 @@ def start_ab(loop: SimLoop, cmd: st.StartAB) -> None:
     loop.pending = "ab"
     loop.h.ab_result.content = "Loading the models..."
     models, vehicle, dt = loop.cfg.models_dir, loop.vehicle, loop.dt_s
-    track, camera = loop.track, loop.world_cfg.camera
+    ahead, track, camera = loop.cfg.render_ahead, loop.track, loop.world_cfg.camera
 
     def load() -> ABLoad:
         a = load_policy(models, "baseline", vehicle, dt, pb_on=False)
         b = load_policy(models, cmd.model, vehicle, dt, pb_on=True)
-        try:
-            worker = RenderWorker(track, camera)
-        except (RenderWorkerError, OSError) as e:
-            log.warning("car A renders in-process: %s", e)
-            worker = None
+        worker = start_worker(track, camera) if ahead else None
         return ABLoad(a, b, cmd.distance_m, cmd.start_speed_mps, worker)
 
     loop.io.submit(loop.background, "ab", load)
@@ -331,7 +305,7 @@ def begin_ab(loop: SimLoop, load: ABLoad) -> None:
     load.a.driver.reset()
     load.b.driver.reset()
     run = ABRun(load.a, load.b, distance_m, human, loop.cfg.gg_quantum_mps2)
-    loop.drive = ABMode(run, load.worker)
+    loop.drive = ABMode(run, FramesAhead(AB_A, load.worker))
     loop.scene.set_cars(list(LABELS), ghost_index=AB_A)
     loop.h.plots.show_ab(True)
     ref = f"your drive `{human.meta.session_id}`" if human is not None else "no drive of yours"

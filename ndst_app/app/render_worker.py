@@ -1,15 +1,16 @@
-"""One car's camera rendered in a process of its own, so that A/B's two frames render at once.
+"""A car's camera rendered in a process of its own, ahead of the step that needs it.
 
 pybullet's tiny renderer holds the GIL, so a second thread gains nothing; a second process
-renders car A's next frame on the other core while the loop renders car B's, runs the
-networks and refreshes the GUI. A frame is a pure function of the pose (sim/render.py), so it
-is the same image the loop would have rendered. Any failure of the process is reported once and
-the loop renders in-process again.
+renders the car's next frame on the other core right after a step, while the loop refreshes
+the GUI and waits for the next step (and in A/B renders the other car and runs the networks).
+A frame is a pure function of the pose (sim/render.py), so it is the same image the loop would
+have rendered. Any failure of the process is logged once and the loop renders in-process again.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import multiprocessing as mp
 from typing import Any
 
@@ -17,6 +18,8 @@ import numpy as np
 
 from ndst_app.config import CameraConfig
 from ndst_app.sim.track import Track
+
+log = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 60.0  # spawn, imports and the track's meshes, on a loaded machine
 FRAME_TIMEOUT_S = 5.0  # one frame: far beyond a render; past it the process is taken as hung
@@ -90,3 +93,50 @@ class RenderWorker:
             self._proc.join(2.0)
         with contextlib.suppress(Exception):
             self._conn.close()
+
+
+class FramesAhead:
+    """One car's next frame, asked of a RenderWorker right after each step and collected
+    when the loop needs it (the pose must match, or the loop renders it itself)."""
+
+    def __init__(self, car: int, worker: RenderWorker | None) -> None:
+        self.car = car
+        self.worker = worker  # None: the loop renders in-process (the process did not start)
+
+    def ask(self, x_m: float, y_m: float, yaw_rad: float) -> None:
+        if self.worker is None:
+            return
+        try:
+            self.worker.request(x_m, y_m, yaw_rad)
+        except RenderWorkerError as e:
+            self._lose(e)
+
+    def take(self, car: int, pose: tuple[float, float, float]) -> np.ndarray | None:
+        w = self.worker
+        if car != self.car or w is None or w.pose is None:
+            return None
+        asked = w.pose
+        try:
+            image = w.result()
+        except RenderWorkerError as e:
+            self._lose(e)
+            return None
+        return image if asked == pose else None
+
+    def _lose(self, e: Exception) -> None:
+        log.warning("car %d renders in-process from now on: %s", self.car, e)
+        self.close()
+
+    def close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+            self.worker = None
+
+
+def start_worker(track: Track, camera: CameraConfig) -> RenderWorker | None:
+    """A render process, or None (logged) when it cannot start: the loop renders itself."""
+    try:
+        return RenderWorker(track, camera)
+    except (RenderWorkerError, OSError) as e:
+        log.warning("rendering in-process: %s", e)
+        return None
