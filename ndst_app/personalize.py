@@ -32,6 +32,10 @@ from ndst_app.policies import baseline_dir
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.version import code_version
 
+# Frames per BDM forward while caching features: a stop waits for at most one such batch, and
+# a small batch costs no throughput on one thread.
+FEATURE_BATCH = 64
+
 
 @dataclass(frozen=True)
 class PersonalizeConfig:
@@ -311,7 +315,7 @@ def _personalize(
     torch.set_num_threads(cfg.threads)
     try:
         bdm_actions, features = compute_features(
-            bdm, arrays.images, arrays.speeds_mps, progress=progress, stop=stop
+            bdm, arrays.images, arrays.speeds_mps, FEATURE_BATCH, progress=progress, stop=stop
         )
     finally:
         torch.set_num_threads(previous_threads)

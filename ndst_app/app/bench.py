@@ -4,11 +4,13 @@
 
 Runs the real app in this process on a free port, with a throwaway sessions folder (and a
 small untrained baseline when the models folder has none). Each scenario runs the paced 20 Hz
-loop for S seconds and reports the step period (start to start) and the work per step:
-idle, recording a human take, autopilot (baseline), A/B, and autopilot while Personalize
-trains in the background. With --browser a headless Chromium is connected (the GUI's costs
-included), the recording is driven by real key presses, and the key-event-to-applied-command
-latency and the plot refreshes that reach the browser are measured as well.
+loop for S seconds and reports the step period (start to start, p50/p95/p99) and the work per
+step: manual (a take recorded with keys held), autopilot (baseline), A/B (baseline against a
+one-epoch PB), then the three again while Personalize trains in the background; and how long
+Cancel takes to end the job, in training and while the features are cached. With --browser a
+headless Chromium is connected (the GUI's costs included), the manual drive is driven by real
+key presses, and the key-event-to-applied-command latency and the plot refreshes that reach the
+browser are measured as well.
 Figures, not pass/fail: nothing here asserts a speed.
 """
 
@@ -187,6 +189,8 @@ def bench_app(
     viewport: tuple[int, int] = (1280, 800),
 ) -> dict[str, Any]:
     """All scenarios in one app; returns {scenario: figures}."""
+    from ndst_app.personalize import PersonalizeConfig, personalize
+
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -194,6 +198,9 @@ def bench_app(
         models = Path(models_dir) if models_dir else root / "models"
         ensure_baseline(models)
         record_scripted(sessions, "bench", train_seconds_of_data, seed=1)
+        # B of the A/B drive: a one-epoch PB, trained before the app starts (not measured).
+        quick = PersonalizeConfig(epochs=1, patience_epochs=1, retrain_all_rows=False)
+        personalize("bench", sessions, models, quick, log=lambda m: None)
         cfg = AppConfig(
             sessions_dir=sessions,
             models_dir=models,
@@ -218,43 +225,19 @@ def bench_app(
                 page.evaluate(_COUNT_PLOTS_JS)
                 time.sleep(2.0)
             out["load_average_1min_at_start"] = os.getloadavg()[0]
-            out["idle"] = _measure(app, seconds)
-
-            app.commands.put(st.Record(None))
-            if page is not None:
-                out["recording"] = _drive_with_keys(app, page, seconds)
-            else:
-                with FakeKeys(app):
-                    out["recording"] = _measure(app, seconds)
-            app.commands.put(st.StopRecording(None))
-
-            app.commands.put(st.StartAutopilot(None, "baseline", False, False))
-            _wait(lambda: app.loop.mode is Mode.AUTOPILOT, 60.0)
-            out["autopilot"] = _measure(app, seconds)
-
+            _wait(lambda: bool(_models(app)), 60.0)
+            _modes(app, page, seconds, out, "")
             app.commands.put(st.StartPersonalize(None, cfg.budget.epochs))
             training = app.loop.training
-            _wait(lambda: training.job is not None and training.job.state.stage == "train", 120.0)
-            out["autopilot_while_training"] = _measure(app, seconds)
-            job = training.job
-            out["training_stage_seen"] = job.state.stage if job else None
-            _wait(lambda: job is not None and job.state.finished, 600.0)
-            out["training"] = {
-                "finished": bool(job and job.state.finished),
-                "error": job.state.error if job else None,
-                "wall_s": round(time.monotonic() - job.started_s, 1) if job else None,
-            }
-            app.commands.put(st.StopDrive(None))
-
-            def listed() -> list[str]:
-                data = app.loop.driver_data
-                return data.models if data is not None else []
-
-            _wait(lambda: bool(listed()), 60.0)
-            if listed():
-                app.commands.put(st.StartAB(None, listed()[0], 0.0, 0.0))
-                _wait(lambda: app.loop.mode is Mode.AB, 60.0)
-                out["ab"] = _measure(app, seconds)
+            _wait(lambda: training.job is not None and training.job.state.stage == "train", 300.0)
+            _modes(app, page, seconds, out, "_while_training")
+            out["cancel_while_training_s"] = _cancel(app)
+            # Cancel while the frames are read or the features cached (the stage of issue 18).
+            app.commands.put(st.StartPersonalize(None, cfg.budget.epochs))
+            _wait(
+                lambda: training.job is not None and training.job.state.stage == "features", 300.0
+            )
+            out["cancel_while_caching_features_s"] = _cancel(app)
             if page is not None:
                 # Counted over the charts on screen (two: speed and G-G).
                 out["browser_plot_updates_per_s"] = _browser_plot_rate(page, 5.0)
@@ -271,6 +254,47 @@ def bench_app(
                 pw.stop()
             app.stop()
     return out
+
+
+def _models(app: App) -> list[str]:
+    data = app.loop.driver_data
+    return data.models if data is not None else []
+
+
+def _modes(app: App, page: Any, seconds: float, out: dict[str, Any], suffix: str) -> None:
+    """Manual (a take recorded with keys held), autopilot, A/B: `seconds` each."""
+    training = app.loop.training
+
+    def measure(name: str) -> None:
+        out[name + suffix] = _measure(app, seconds) | {"training": training.busy}
+
+    app.commands.put(st.Record(None))
+    if page is not None:
+        out["manual" + suffix] = _drive_with_keys(app, page, seconds)
+    else:
+        with FakeKeys(app):
+            measure("manual")
+    app.commands.put(st.StopRecording(None))
+    app.commands.put(st.StartAutopilot(None, "baseline", False, False))
+    _wait(lambda: app.loop.mode is Mode.AUTOPILOT, 60.0)
+    measure("autopilot")
+    app.commands.put(st.StopDrive(None))
+    app.commands.put(st.StartAB(None, _models(app)[0], 0.0, 0.0))
+    _wait(lambda: app.loop.mode is Mode.AB, 60.0)
+    measure("ab")
+    app.commands.put(st.StopDrive(None))
+    _wait(lambda: app.loop.mode is Mode.MANUAL, 10.0)
+
+
+def _cancel(app: App) -> float | None:
+    """Seconds from Cancel to the job's end (its last word read by the loop)."""
+    job = app.loop.training.job
+    if job is None or job.state.finished:
+        return None
+    t0 = time.monotonic()
+    app.commands.put(st.CancelPersonalize(None))
+    _wait(lambda: job.state.finished, 60.0)
+    return round(time.monotonic() - t0, 3) if job.state.finished else None
 
 
 def _drive_with_keys(app: App, page: Any, seconds: float) -> dict[str, Any]:

@@ -37,6 +37,8 @@ class AppConfig:
     panel_image_hz: float = 6.0  # camera image sent to the GUI (JPEG)
     hud_hz: float = 10.0  # HUD (speed, bars, lap) refresh
     plot_hz: float = 10.0  # uPlot refresh of the speed and G-G plots
+    # A/B's plots resend both cars' whole traces (a lap on a 5 m grid) each time: less often.
+    ab_plot_hz: float = 4.0
     scene_hz: float = 20.0  # car poses and the chase camera
     coverage_hz: float = 1.0  # live coverage table while recording
     plot_window_s: float = 60.0  # time span of the speed plot

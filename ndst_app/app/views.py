@@ -30,6 +30,8 @@ log = logging.getLogger(__name__)
 class ViewSource(Protocol):
     """What the periodic refreshes read (the loop)."""
 
+    mode: Mode  # the mode in force (sets the plots' rate)
+
     def snapshot(self) -> Snapshot: ...
 
     def stats_dict(self) -> dict[str, Any]: ...
@@ -66,11 +68,12 @@ class Views:
 
     def _refresh(self, now: float, source: ViewSource) -> None:
         cfg = self.cfg
+        ab = source.mode is Mode.AB
         due = [
             name
             for name, hz in (
                 ("scene", cfg.scene_hz),
-                ("plot", cfg.plot_hz),
+                ("plot", cfg.ab_plot_hz if ab else cfg.plot_hz),
                 ("hud", cfg.hud_hz),
                 ("image", cfg.panel_image_hz),
             )
