@@ -92,7 +92,7 @@ def test_discard_asks_and_names_the_take(env):
     assert path.is_dir()  # ...and the first click deleted nothing
     confirm.click()
     wait_until(lambda: not path.exists(), what="the take deleted")
-    page.get_by_text(f"Discarded {path.name}").first.wait_for()
+    page.get_by_text(f"Discarded {name}").first.wait_for()
     assert not confirm.is_visible()
     assert len(list_sessions(env["sessions"], DRIVER)) == COPIES + 1  # the others are kept
 
