@@ -289,3 +289,30 @@ def test_a_frame_rendered_ahead_is_the_frame_the_loop_would_render():
     finally:
         frames.close()
     assert frames.worker is None
+
+
+class _Process:
+    """Stands in for the training process: alive until terminated."""
+
+    def __init__(self):
+        self.alive = True
+
+    def is_alive(self):
+        return self.alive
+
+    def terminate(self):
+        self.alive = False
+
+    def join(self, timeout=None):
+        pass
+
+
+def test_a_process_that_does_not_stop_is_ended_after_the_grace(tmp_path):
+    job = PersonalizeJob("olga", tmp_path / "sessions", tmp_path / "models", TrainBudget())
+    job._proc = _Process()
+    job.cancel_grace_s = 0.0  # the process never answers the stop
+    job.cancel()
+    events = job.poll()
+    assert [e.kind for e in events] == ["cancelled"] and not job._proc.alive
+    assert job.state.finished and job.state.cancelled
+    assert not (tmp_path / "models" / "personal" / "olga").exists()

@@ -375,6 +375,7 @@ def test_ab_drives_two_cars_and_ends_with_a_style_table(make_app):
     wait_for(app, lambda: app.loop.mode is Mode.AB)
     assert app.loop.world.n_cars == 2
     assert app.loop.drive.frames.worker is not None  # car A renders in its own process
+    assert app.loop.drive.shared_bdm  # B was trained on this baseline: one forward pass
     start = [o.x_m for o in app.loop.obs]
     drive(app, tab, 20)
     assert all(abs(o.x_m - x) > 5.0 for o, x in zip(app.loop.obs, start, strict=True))

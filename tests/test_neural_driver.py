@@ -163,3 +163,37 @@ def test_a_network_that_outputs_nan_stops_the_drive_with_a_clear_error():
         d = NeuralDriver(FakePolicy(bdm, pb))
         with pytest.raises(PolicyError, match="not a number"):
             d.act(OBS)
+
+
+def test_a_b_in_one_forward_pass_gives_each_car_its_own_command():
+    import torch
+
+    from ndst_app.drivers.neural import act_pair, shares_bdm
+    from ndst_app.nn.bdm import BDM
+    from ndst_app.nn.pb import NDST, PB
+    from ndst_app.nn.preprocess import ActionScale
+
+    torch.manual_seed(0)
+    bdm = BDM()
+    bdm_b = BDM()
+    bdm_b.load_state_dict(bdm.state_dict())  # B's own copy of the same baseline
+    pb = PB(bdm.road_features_size).eval()
+    a = NeuralDriver(NDST(bdm, None, ActionScale()), pb_enabled=False)
+    b = NeuralDriver(NDST(bdm_b, pb, ActionScale()))
+    assert shares_bdm(b, a)
+    rng = np.random.default_rng(1)
+    obs_b = replace(OBS, image=rng.integers(0, 255, (160, 320, 3), dtype=np.uint8))
+    obs_a = replace(OBS, image=rng.integers(0, 255, (160, 320, 3), dtype=np.uint8), speed_mps=9.0)
+    u_b, u_a = act_pair(b, a, obs_b, obs_a)
+    last_b, last_a = dict(b.last), dict(a.last)
+    a.reset(), b.reset()
+    alone_b, alone_a = b.act(obs_b), a.act(obs_a)
+    for pair, alone in ((u_b, alone_b), (u_a, alone_a)):
+        assert (pair.steering, pair.throttle, pair.brake) == pytest.approx(
+            (alone.steering, alone.throttle, alone.brake), abs=1e-6
+        )
+    assert last_b["pb_throttle"] == pytest.approx(b.last["pb_throttle"], abs=1e-6)
+    assert np.isnan(last_a["pb_throttle"])  # A drove on the BDM alone
+    # Another baseline's weights cannot share B's pass.
+    other = BDM()
+    assert not shares_bdm(b, NeuralDriver(NDST(other, None, ActionScale())))

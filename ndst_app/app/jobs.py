@@ -185,6 +185,7 @@ class PersonalizeJob:
             daemon=True,
         )
         self.started_s = time.monotonic()
+        self._cancelled_s = 0.0  # when Cancel was first pressed
         self.reported = False  # its end has been shown; only reaping is left
 
     @property
@@ -194,7 +195,13 @@ class PersonalizeJob:
     def start(self) -> None:
         self._proc.start()
 
+    # Past this after Cancel, a process that has not stopped (still starting, or in a stage
+    # that polls no stop: the head refit) is ended; it publishes nothing it has not finished.
+    cancel_grace_s = 1.0
+
     def cancel(self) -> None:
+        if not self._stop.is_set():
+            self._cancelled_s = time.monotonic()
         self._stop.set()
 
     @property
@@ -213,6 +220,16 @@ class PersonalizeJob:
                 break
             out.append(JobEvent(kind, data))
             self._apply(kind, data)
+        if (
+            self.cancelling
+            and not self.state.finished
+            and time.monotonic() - self._cancelled_s > self.cancel_grace_s
+        ):
+            self._proc.terminate()
+            self._proc.join(1.0)  # before its claimed folder is removed
+            self._apply("cancelled", {"stopped": True, "terminated": True})
+            out.append(JobEvent("cancelled", self.state.result))
+            return out
         if not self.state.finished and not self._proc.is_alive() and not out:
             # Exited without a last word (killed, out of memory): drain once more, then say so.
             code = self._proc.exitcode

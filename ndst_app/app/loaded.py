@@ -26,3 +26,4 @@ class ABLoad:
     distance_m: float  # 0 = one lap (or the whole open track)
     start_speed_mps: float  # both cars start at this speed
     worker: RenderWorker | None  # renders car A's next frame (None: in-process)
+    shared_bdm: bool = False  # A's BDM is B's: one forward pass drives both cars

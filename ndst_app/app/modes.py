@@ -22,6 +22,7 @@ from ndst_app.app.panels import NO_MODEL
 from ndst_app.app.render_worker import FramesAhead, start_worker
 from ndst_app.app.state import Mode
 from ndst_app.data.names import InvalidNameError, validate_driver_name
+from ndst_app.drivers.neural import act_pair, shares_bdm
 from ndst_app.sim.world import World
 from ndst_app.types import Control, Observation
 
@@ -140,30 +141,34 @@ class ABMode:
     """A (baseline) and B (personal) drive the same road at once, in a world of two cars.
 
     Car A's next frame is asked of a render process right after each step, so it renders
-    while the loop refreshes the GUI, waits for the next step and drives B."""
+    while the loop refreshes the GUI, waits for the next step and drives B; both frames then
+    go through the shared BDM as one batch when A's BDM is B's."""
 
     kind = Mode.AB
 
-    def __init__(self, run: ABRun, frames: FramesAhead) -> None:
+    def __init__(self, run: ABRun, frames: FramesAhead, shared_bdm: bool = False) -> None:
         self.run = run
         self.frames = frames  # car A's next frame, rendered while the loop drives B
+        self.shared_bdm = shared_bdm  # both cars' frames go through the BDM as one batch
 
     def step(self, loop: SimLoop) -> None:
         ab = self.run
-        controls = []
-        for i in (AB_B, AB_A):
-            if ab.finished[i] or ab.done:
-                controls.append(BRAKE)
-                continue
-            driver = ab.policy(i).driver
-            driver.track = loop.track
-            obs = loop.seen(i)
-            u = driver.act(obs)
-            ab.logs[i].add(obs, u, float(driver.last.get("guard", 0.0)))
-            if i == AB_B and loop.rerun.logging:
-                image = obs.image if loop.rerun.wants_image() else None
-                loop.rerun.log(obs, u, driver.last, image)
-            controls.append(u)
+        active = [i for i in (AB_B, AB_A) if not (ab.finished[i] or ab.done)]
+        drivers = {i: ab.policy(i).driver for i in active}
+        seen = {i: loop.seen(i) for i in active}
+        for d in drivers.values():
+            d.track = loop.track
+        if len(active) == 2 and self.shared_bdm:
+            pair = act_pair(drivers[AB_B], drivers[AB_A], seen[AB_B], seen[AB_A])
+            u = {AB_B: pair[0], AB_A: pair[1]}
+        else:
+            u = {i: drivers[i].act(seen[i]) for i in active}
+        for i in active:
+            ab.logs[i].add(seen[i], u[i], float(drivers[i].last.get("guard", 0.0)))
+        if AB_B in u and loop.rerun.logging:
+            image = seen[AB_B].image if loop.rerun.wants_image() else None
+            loop.rerun.log(seen[AB_B], u[AB_B], drivers[AB_B].last, image)
+        controls = [u.get(i, BRAKE) for i in (AB_B, AB_A)]
         loop.last_controls = controls
         loop.obs = loop.world.step(controls)
         a = loop.obs[AB_A]
@@ -275,7 +280,8 @@ def start_ab(loop: SimLoop, cmd: st.StartAB) -> None:
         a = load_policy(models, "baseline", vehicle, dt, pb_on=False)
         b = load_policy(models, cmd.model, vehicle, dt, pb_on=True)
         worker = start_worker(track, camera) if ahead else None
-        return ABLoad(a, b, cmd.distance_m, cmd.start_speed_mps, worker)
+        shared = shares_bdm(b.driver, a.driver)
+        return ABLoad(a, b, cmd.distance_m, cmd.start_speed_mps, worker, shared)
 
     loop.io.submit(loop.background, "ab", load)
     loop.views.buttons(loop.button_state())
@@ -305,7 +311,7 @@ def begin_ab(loop: SimLoop, load: ABLoad) -> None:
     load.a.driver.reset()
     load.b.driver.reset()
     run = ABRun(load.a, load.b, distance_m, human, loop.cfg.gg_quantum_mps2)
-    loop.drive = ABMode(run, FramesAhead(AB_A, load.worker))
+    loop.drive = ABMode(run, FramesAhead(AB_A, load.worker), load.shared_bdm)
     loop.scene.set_cars(list(LABELS), ghost_index=AB_A)
     loop.h.plots.show_ab(True)
     ref = f"your drive `{human.meta.session_id}`" if human is not None else "no drive of yours"

@@ -37,6 +37,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from ndst_app.config import VehicleConfig
 from ndst_app.data.session import as_stored
@@ -222,7 +223,9 @@ class NeuralDriver:
             note("launch", before)
         return out, mask
 
-    def act(self, obs: Observation) -> Control:
+    def network_inputs(self, obs: Observation) -> tuple[np.ndarray, np.ndarray | None]:
+        """The frame as the networks read it (stored: the JPEG round trip) and the look-ahead
+        input (None without one)."""
         if obs.image is None:
             raise ValueError("the neural driver needs camera images (world rendering is off)")
         ahead = None
@@ -230,8 +233,15 @@ class NeuralDriver:
             if self.track is None:
                 raise ValueError("this PB reads the road ahead: the driver needs the track")
             ahead = curvature_lookahead(self.track, obs.station_m, self.lookahead)[0]
-        image = as_stored(obs.image)
+        return as_stored(obs.image), ahead
+
+    def act(self, obs: Observation) -> Control:
+        image, ahead = self.network_inputs(obs)
         bdm, pb = self.policy.predict_frame(image, obs.speed_mps, obs.target_speed_mps, ahead)
+        return self.decide(obs, bdm, pb)
+
+    def decide(self, obs: Observation, bdm: np.ndarray, pb: np.ndarray | None) -> Control:
+        """The command from the networks' raw outputs for obs: guard, PB blend, post-process."""
         if not np.all(np.isfinite(bdm)) or (pb is not None and not np.all(np.isfinite(pb))):
             # NaN weights (a damaged model file) would otherwise drive as "no command".
             which = "BDM" if not np.all(np.isfinite(bdm)) else "PB"
@@ -267,3 +277,30 @@ class NeuralDriver:
             "guard": float(mask),
         }
         return self.post.apply(float(action[0]), float(action[1]), float(action[2]))
+
+
+def shares_bdm(b: NeuralDriver, a: NeuralDriver) -> bool:
+    """Whether A, the BDM alone, can ride on B's forward pass: the same BDM weights and scale
+    (A/B's baseline against a PB trained on it)."""
+    if a.has_pb or a.policy.bdm_scale != b.policy.bdm_scale:
+        return False
+    wa, wb = a.policy.bdm.state_dict(), b.policy.bdm.state_dict()
+    return wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def act_pair(
+    b: NeuralDriver, a: NeuralDriver, obs_b: Observation, obs_a: Observation
+) -> tuple[Control, Control]:
+    """B's and A's commands from one forward pass of their shared BDM (`shares_bdm`): both
+    frames go through it as a batch of two, then each driver applies its own rules."""
+    image_b, ahead_b = b.network_inputs(obs_b)
+    image_a, _ = a.network_inputs(obs_a)
+    # B's PB runs on both rows; A's row of it is never used, so its look-ahead is zeros.
+    ahead = None if ahead_b is None else np.stack([ahead_b, np.zeros_like(ahead_b)])
+    bdm, pb = b.policy.predict_frames(
+        np.stack([image_b, image_a]),
+        [obs_b.speed_mps, obs_a.speed_mps],
+        [obs_b.target_speed_mps, obs_a.target_speed_mps],
+        ahead,
+    )
+    return b.decide(obs_b, bdm[0], None if pb is None else pb[0]), a.decide(obs_a, bdm[1], None)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from torch import nn
@@ -137,12 +139,25 @@ class NDST(nn.Module):
         """One camera frame (source-size uint8 RGB) -> raw (steering, throttle, brake) arrays
         from the BDM and the PB (None without a PB), unscaled but not clipped. `lookahead`:
         the PB's (size,) road-ahead input, for a PB trained with it."""
-        x = to_tensor(crop_resize(image_rgb, self.bdm.input_cfg))
-        speed = torch.tensor([speed_mps], dtype=torch.float32)
-        target = torch.tensor([target_speed_mps], dtype=torch.float32)
+        ahead = None if lookahead is None else np.asarray(lookahead)[None]
+        bdm, pb = self.predict_frames(image_rgb[None], [speed_mps], [target_speed_mps], ahead)
+        return bdm[0], None if pb is None else pb[0]
+
+    def predict_frames(
+        self,
+        images_rgb: np.ndarray,
+        speeds_mps: Sequence[float],
+        targets_mps: Sequence[float],
+        lookahead: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(N, H, W, 3) frames in one forward pass -> raw (N, 3) BDM and PB actions (PB None
+        without a PB); `lookahead` (N, size) for a PB trained with it."""
+        x = to_tensor(crop_resize(np.asarray(images_rgb), self.bdm.input_cfg))
+        speed = torch.tensor(list(speeds_mps), dtype=torch.float32)
+        target = torch.tensor(list(targets_mps), dtype=torch.float32)
         ahead = None if lookahead is None else torch.as_tensor(lookahead, dtype=torch.float32)
         with torch.inference_mode():
             bdm_action, pb_action = self(x, speed, target, ahead)
-        bdm_raw = self.bdm_scale.unscale(bdm_action[0].numpy())
-        pb_raw = None if pb_action is None else self.pb_scale.unscale(pb_action[0].numpy())
+        bdm_raw = self.bdm_scale.unscale(bdm_action.numpy())
+        pb_raw = None if pb_action is None else self.pb_scale.unscale(pb_action.numpy())
         return bdm_raw, pb_raw
