@@ -15,7 +15,7 @@ from ndst_app.app.panels import NO_SESSION
 from ndst_app.app.recorder import take_name
 from ndst_app.app.state import Mode
 from ndst_app.app.texts import AB_IDLE_TEXT, CLEAN_IDLE_TEXT, KEYS_HELP
-from ndst_app.app.timeline import TakeTimeline, clean, load_timeline, plot_data
+from ndst_app.app.timeline import PLOT_OPTIONS, TakeTimeline, clean, load_timeline, plot_data
 from ndst_app.data.names import InvalidNameError, validate_driver_name
 from ndst_app.recording import describe_world
 from ndst_app.sim.render import Renderer
@@ -98,6 +98,7 @@ class DriveTab:
         loop.target.set_track(track)
         loop.world = World(track, loop.world_cfg, 1, [loop.target])
         loop.obs = [loop.world.observe(0)]
+        loop.start_ahead()
         loop.scene.show_track(track)
         loop.scene.set_cars(None)
         loop.reset_plots()
@@ -226,9 +227,11 @@ class DriveTab:
         if tl is not None and tl.session_id != h.clean_session.value:
             return  # another session was chosen meanwhile
         h.clean_plot.data = plot_data(tl, float(h.clean_from.value), float(h.clean_to.value))
-        if tl is not None:
-            h.clean_plot.title = f"{tl.session_id}: speed over the take's time (s)"
-            h.clean_to.max = h.clean_from.max = round(tl.duration_s + 1.0, 1)
+        if tl is None:
+            h.clean_plot.title = PLOT_OPTIONS["title"]
+            return
+        h.clean_plot.title = f"{tl.session_id}: speed over the take's time (s)"
+        h.clean_to.max = h.clean_from.max = round(tl.duration_s + 1.0, 1)
 
     def range_changed(self) -> None:
         h = self.h

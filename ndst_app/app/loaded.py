@@ -14,7 +14,6 @@ class AutopilotLoad:
 
     policy: LoadedPolicy
     record: bool  # record the drive as a policy session
-    worker: RenderWorker | None  # renders car 0's next frame (None: in-process)
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ from ndst_app.app.modes import ABMode, AutopilotMode, ManualMode
 from ndst_app.app.panels import TARGET_GUIDED, Panels
 from ndst_app.app.plots import GGCloud, TimeWindow
 from ndst_app.app.recorder import Recorder
+from ndst_app.app.render_worker import FramesAhead, start_worker
 from ndst_app.app.rerun_switch import RerunSwitch, open_live
 from ndst_app.app.scene import SceneView
 from ndst_app.app.settings import AppConfig
@@ -120,6 +121,10 @@ class SimLoop:
         )
         self.world = World(self.track, self.world_cfg, 1, [self.target])
         self.obs: list[Observation] = [self.world.observe(0)]
+        # Car 0's next frame, rendered ahead while recording and for a policy (its process
+        # starts in the background; until then, and without it, the loop renders itself).
+        self.ahead = FramesAhead(0, None)
+        self.start_ahead()
         self.views = Views(panels, scene, cfg)
         self.tab = DriveTab(self)
         self.scene.show_track(self.track)
@@ -132,6 +137,15 @@ class SimLoop:
         self.show_no_baseline()
         if cfg.warm_up_models and self.baseline_ok:
             self.io.submit(self.background, "warm", lambda: warm_up(cfg.models_dir))
+
+    def start_ahead(self) -> None:
+        """(Re)start car 0's render process for the track now driven."""
+        self.ahead.close()
+        if self.cfg.render_ahead:
+            track, camera = self.track, self.world_cfg.camera
+            self.io.submit(
+                self.background, "ahead", lambda: (track.name, start_worker(track, camera))
+            )
 
     def show_no_baseline(self) -> None:
         """The app still drives and records; what needs the baseline says why it cannot."""
@@ -175,7 +189,8 @@ class SimLoop:
         self.rerun.close()
         if self.joystick is not None:
             self.joystick.stop()
-        if isinstance(self.drive, AutopilotMode | ABMode):
+        self.ahead.close()
+        if isinstance(self.drive, ABMode):
             self.drive.frames.close()
         self.io.shutdown(wait=False, cancel_futures=True)
         self.world.close()
@@ -241,7 +256,9 @@ class SimLoop:
         """Car i's camera image now, rendered at most once per step."""
         o = self.obs[i]
         if o.image is None:
-            img = self.drive.frame(i, o)
+            img = self.ahead.take(i, (o.x_m, o.y_m, o.yaw_rad))
+            if img is None:
+                img = self.drive.frame(i, o)
             if img is None:
                 img = self.renderer.render(o.x_m, o.y_m, o.yaw_rad)
             self.obs[i] = o = dataclasses.replace(o, image=img)
@@ -366,6 +383,15 @@ class SimLoop:
             self.h.rerun_status.content = self.rerun.status()
         elif cmd.what == "clean":
             self.tab.cleaned(cmd.payload, cmd.error)
+        elif cmd.what == "ahead" and not cmd.error:
+            track, worker = cmd.payload
+            if worker is None:
+                return
+            if track != self.track.name:  # the track changed while it started
+                worker.close()
+                return
+            self.ahead.close()
+            self.ahead = FramesAhead(0, worker)
         elif cmd.what == "timeline":
             self.tab.show_timeline(None if cmd.error else cmd.payload)
 

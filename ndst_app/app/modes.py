@@ -63,7 +63,9 @@ class ManualMode:
         u = loop.human_driver.act(loop.obs[0])
         # Rows of a car nobody drives (silence) are not the take's.
         writing = not loop.human_driver.silent and loop.recorder.source == "human"
-        drive_one_car(loop, u, None, writing)
+        new = drive_one_car(loop, u, None, writing)
+        if loop.recorder.recording:
+            loop.ahead.ask(new.x_m, new.y_m, new.yaw_rad)  # the take's next frame
 
     def frame(self, i: int, o: Observation) -> np.ndarray | None:
         return None
@@ -80,9 +82,8 @@ class AutopilotMode:
 
     kind = Mode.AUTOPILOT
 
-    def __init__(self, policy: LoadedPolicy, frames: FramesAhead) -> None:
+    def __init__(self, policy: LoadedPolicy) -> None:
         self.policy = policy
-        self.frames = frames  # car 0's next frame, rendered while the loop waits
         self.takeover = False  # the person drives during the autopilot drive
         self.off_road_since_s: float | None = None
 
@@ -104,7 +105,7 @@ class AutopilotMode:
             loop.end_drive()
             return
         new = drive_one_car(loop, u, driver.last, True)
-        self.frames.ask(new.x_m, new.y_m, new.yaw_rad)
+        loop.ahead.ask(new.x_m, new.y_m, new.yaw_rad)  # the policy's next frame
         self._watch_off_road(loop, new)
 
     def _watch_off_road(self, loop: SimLoop, o: Observation) -> None:
@@ -122,14 +123,13 @@ class AutopilotMode:
             loop.end_drive()
 
     def frame(self, i: int, o: Observation) -> np.ndarray | None:
-        return self.frames.take(i, (o.x_m, o.y_m, o.yaw_rad))
+        return None
 
     def label(self) -> str:
         text = f"Autopilot: {self.policy.label}"
         return text + " (you took over)" if self.takeover else text
 
     def end(self, loop: SimLoop) -> None:
-        self.frames.close()
         if loop.recorder.source == "policy":
             loop.stop_recording()
         loop.human.reset(loop.last_controls[0], loop.obs[0].speed_mps)
@@ -140,15 +140,15 @@ class AutopilotMode:
 class ABMode:
     """A (baseline) and B (personal) drive the same road at once, in a world of two cars.
 
-    Car A's next frame is asked of a render process right after each step, so it renders
-    while the loop refreshes the GUI, waits for the next step and drives B; both frames then
-    go through the shared BDM as one batch when A's BDM is B's."""
+    Both cars' next frames are asked of render processes right after each step (car A's own,
+    car B's the loop's), so they render while the loop refreshes the GUI and waits for the
+    next step; both frames then go through the shared BDM as one batch when A's BDM is B's."""
 
     kind = Mode.AB
 
     def __init__(self, run: ABRun, frames: FramesAhead, shared_bdm: bool = False) -> None:
         self.run = run
-        self.frames = frames  # car A's next frame, rendered while the loop drives B
+        self.frames = frames  # car A's next frame
         self.shared_bdm = shared_bdm  # both cars' frames go through the BDM as one batch
 
     def step(self, loop: SimLoop) -> None:
@@ -171,8 +171,9 @@ class ABMode:
         controls = [u.get(i, BRAKE) for i in (AB_B, AB_A)]
         loop.last_controls = controls
         loop.obs = loop.world.step(controls)
-        a = loop.obs[AB_A]
+        a, b = loop.obs[AB_A], loop.obs[AB_B]
         self.frames.ask(a.x_m, a.y_m, a.yaw_rad)
+        loop.ahead.ask(b.x_m, b.y_m, b.yaw_rad)
         for i in (AB_B, AB_A):
             ab.after_step(
                 i,
@@ -219,11 +220,9 @@ def start_autopilot(loop: SimLoop, cmd: st.StartAutopilot) -> None:
     loop.pending = "autopilot"
     loop.h.auto_status.content = f"Loading `{cmd.model}`..."
     models, vehicle, dt = loop.cfg.models_dir, loop.vehicle, loop.dt_s
-    ahead, track, camera = loop.cfg.render_ahead, loop.track, loop.world_cfg.camera
 
     def load() -> AutopilotLoad:
-        pol = load_policy(models, cmd.model, vehicle, dt, cmd.pb_on)
-        return AutopilotLoad(pol, cmd.record, start_worker(track, camera) if ahead else None)
+        return AutopilotLoad(load_policy(models, cmd.model, vehicle, dt, cmd.pb_on), cmd.record)
 
     loop.io.submit(loop.background, "autopilot", load)
     loop.views.buttons(loop.button_state())
@@ -231,7 +230,7 @@ def start_autopilot(loop: SimLoop, cmd: st.StartAutopilot) -> None:
 
 def begin_autopilot(loop: SimLoop, load: AutopilotLoad) -> None:
     pol = load.policy
-    loop.drive = AutopilotMode(pol, FramesAhead(0, load.worker))
+    loop.drive = AutopilotMode(pol)
     pol.driver.reset()
     if loop.obs[0].off_road:
         loop.obs = [loop.world.reset_to_road(0)]

@@ -50,8 +50,9 @@ class AppConfig:
     ab_distance_m: float = 0.0  # A/B drive length; 0 means one lap (or the whole open track)
     ab_timeout_s: float = 600.0  # an A/B drive that has not finished by then ends anyway
     autopilot_off_road_s: float = 3.0  # off the road this long ends the autopilot
-    # Render the autopilot's (A/B: car A's) next frame in a process of its own while the loop
-    # waits for the next step; off, the loop renders every frame itself (one core).
+    # Render the next frame of car 0 (while recording or a policy drives) and of A/B's car A in
+    # processes of their own while the loop waits for the next step; off, the loop renders
+    # every frame itself (one core).
     render_ahead: bool = True
     ramps: RampConfig = field(default_factory=RampConfig)  # keyboard ramps
     budget: TrainBudget = field(default_factory=TrainBudget)  # Personalize budget
