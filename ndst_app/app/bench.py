@@ -17,8 +17,10 @@ Figures, not pass/fail: nothing here asserts a speed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import sys
 import tempfile
 import threading
 import time
@@ -340,7 +342,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print JSON only")
     args = p.parse_args(argv)
     w, _, h = args.viewport.partition("x")
-    figures = bench_app(args.seconds, args.browser, args.models_dir, viewport=(int(w), int(h)))
+    # viser prints a banner on stdout: keep stdout for the figures (--json must parse).
+    with contextlib.redirect_stdout(sys.stderr):
+        figures = bench_app(args.seconds, args.browser, args.models_dir, viewport=(int(w), int(h)))
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
