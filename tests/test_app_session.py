@@ -46,6 +46,8 @@ def make_app(dirs, tmp_path):
 
         def make(**kw):
             sessions = kw.pop("sessions_dir", dirs / "sessions")
+            # A render process is a spawned process: only the slow tests start one.
+            kw.setdefault("render_ahead", False)
             kw.setdefault("budget", TrainBudget(epochs=1, patience_epochs=1, chunk_s=1.0))
             return apps.enter_context(headless_app(sessions, dirs / "models", CID, **kw))
 
@@ -130,7 +132,9 @@ def test_silent_input_brakes_and_pauses_without_frozen_rows(make_app):
     drive(app, tab, 30, ["KeyW"], hidden=True)  # the tab was hidden: silence
     assert app.loop.recorder.paused and app.loop.human_driver.silent
     assert app.loop.obs[0].speed_mps < moving - 2.0  # it brakes
-    app.loop.views.hud()  # refreshed at its own rate in the loop; now, for the check
+    app.loop.views.hud(
+        app.loop.snapshot()
+    )  # refreshed at its own rate in the loop; now, for the check
     assert "PAUSED" in app.loop.h.hud.content
     app.hub.forget(CID)  # ...and then closed
     app.loop.tick()
@@ -146,6 +150,16 @@ def test_silent_input_brakes_and_pauses_without_frozen_rows(make_app):
     assert np.all(s.column("brake")[:40] == 0.0)
 
 
+def discard(app, tab):
+    """Discard take, then the confirmation it shows (the take it names)."""
+    app.commands.put(st.AskDiscard(CID))
+    drive(app, tab, 1)
+    assert app.loop.h.discard_confirm.visible
+    app.commands.put(st.DiscardTake(CID, app.loop.panels.discard_offer))
+    drive(app, tab, 1)
+    assert not app.loop.h.discard_confirm.visible
+
+
 def test_discard_deletes_the_take_during_and_after(make_app):
     app = make_app(driver="finn")
     tab = Tab(app)
@@ -153,17 +167,48 @@ def test_discard_deletes_the_take_during_and_after(make_app):
     drive(app, tab, 25, ["KeyW"])
     path = app.loop.recorder.writer.path
     assert path.is_dir()
-    app.commands.put(st.DiscardTake(CID))
-    drive(app, tab, 1)
+    discard(app, tab)
     assert not path.exists() and app.loop.recorder.writer is None
     app.commands.put(st.Record(CID))
     drive(app, tab, 25, ["KeyW"])
     app.commands.put(st.StopRecording(CID))
     drive(app, tab, 1)
     (s,) = sessions_of(app, "finn")
-    app.commands.put(st.DiscardTake(CID))
-    drive(app, tab, 1)
+    discard(app, tab)
     assert not s.path.exists() and sessions_of(app, "finn") == []
+
+
+def test_discard_asks_naming_the_take_and_refuses_another_driver_s(make_app):
+    app = make_app(driver="kurt")
+    tab = Tab(app)
+    h = app.loop.h
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 10, ["KeyW"])
+    app.commands.put(st.StopRecording(CID))
+    drive(app, tab, 1)
+    (s,) = sessions_of(app, "kurt")
+    name = f"kurt/{s.meta.session_id}"
+    app.commands.put(st.AskDiscard(CID))
+    drive(app, tab, 1)
+    # The confirmation names the take; nothing is deleted by the first click.
+    assert h.discard_confirm.visible and h.discard_confirm.label == f"Confirm discard {name}"
+    assert name in h.drive_status.content and s.path.exists()
+    # Another driver is shown: the offer is withdrawn, and kurt's take is not theirs to delete.
+    h.driver.value = "lena"  # as typing would: the callback queues SetDriver
+    drive(app, tab, 1)
+    assert not h.discard_confirm.visible and h.discard.disabled
+    app.commands.put(st.DiscardTake(CID, name))
+    app.commands.put(st.AskDiscard(CID))
+    drive(app, tab, 1)
+    assert s.path.exists() and not h.discard_confirm.visible
+    assert "No take of **lena**" in h.drive_status.content
+    # Back to kurt: a confirmation naming another take than the one offered deletes nothing.
+    h.driver.value = "kurt"
+    app.commands.put(st.AskDiscard(CID))
+    drive(app, tab, 1)
+    app.commands.put(st.DiscardTake(CID, "kurt/20000101-000000"))
+    drive(app, tab, 1)
+    assert s.path.exists() and "Not discarded" in h.drive_status.content
 
 
 def test_an_unsafe_driver_name_writes_nothing(make_app, tmp_path):
@@ -311,12 +356,14 @@ def test_a_drive_key_takes_over_and_a_button_hands_back(make_app):
 
 @pytest.mark.slow
 def test_ab_drives_two_cars_and_ends_with_a_style_table(make_app):
-    app = make_app(driver="carol", autopilot_off_road_s=1e9)
+    app = make_app(driver="carol", autopilot_off_road_s=1e9, render_ahead=True)
     tab = Tab(app)
     key = _personal_model(app)
     app.commands.put(st.StartAB(CID, key, 40.0, 10.0))
     wait_for(app, lambda: app.loop.mode is Mode.AB)
     assert app.loop.world.n_cars == 2
+    assert app.loop.drive.frames.worker is not None  # car A renders in its own process
+    assert app.loop.drive.shared_bdm  # B was trained on this baseline: one forward pass
     start = [o.x_m for o in app.loop.obs]
     drive(app, tab, 20)
     assert all(abs(o.x_m - x) > 5.0 for o, x in zip(app.loop.obs, start, strict=True))
@@ -443,3 +490,53 @@ def test_the_session_list_excludes_without_deleting(make_app, tmp_path):
     assert "no exclusions" in h.clean_status.content and "| used |" in h.sessions.content
     (s,) = sessions_of(app, "jill")
     assert len(s) == 120  # nothing was ever deleted
+
+
+def test_a_driver_change_clears_the_previous_driver_s_results(make_app):
+    from ndst_app.app.texts import AB_IDLE_TEXT, CLEAN_IDLE_TEXT, IDLE_TEXT
+
+    app = make_app(driver="carol")
+    settle(app)
+    h = app.loop.h
+    assert app.loop.driver_data.models  # carol's model is listed
+    h.job_status.content = "**Done**: model `x`, best validation loss 0.1"
+    h.progress.value = 100.0
+    h.ab_result.content = "**A/B finished.** carol's table"
+    h.clean_status.content = "carol/x: excluded 1.0-2.0 s"
+    h.driver.value = "mona"  # as typing would: the callback queues SetDriver
+    settle(app)
+    assert h.job_status.content == IDLE_TEXT and h.progress.value == 0.0
+    assert h.ab_result.content == AB_IDLE_TEXT and h.clean_status.content == CLEAN_IDLE_TEXT
+    assert app.loop.driver_data.models == [] and "carol" not in h.models.content
+    assert h.clean_session.value == "(no session)"
+
+
+def test_clean_a_session_picks_the_range_in_the_take_s_own_time(make_app, tmp_path):
+    app = make_app(driver="nora", sessions_dir=tmp_path / "sessions")
+    tab = Tab(app)
+    h = app.loop.h
+    drive(app, tab, 40, ["KeyW"])  # 2 s on the sim clock before the take starts
+    app.commands.put(st.Record(CID))
+    drive(app, tab, 60, ["KeyW"])
+    app.commands.put(st.StopRecording(CID))
+    drive(app, tab, 1)
+    for _ in range(3):  # the session list, then the chosen session's timeline
+        settle(app)
+    (s,) = sessions_of(app, "nora")
+    t0 = float(s.column("t_s")[0])
+    assert t0 >= 1.9 and h.clean_session.value == s.meta.session_id
+    t, speed, chosen, excluded = h.clean_plot.data
+    assert t[0] == 0.0 and t[-1] == pytest.approx(59 * 0.05) and np.all(np.isfinite(speed))
+    h.clean_from.value, h.clean_to.value = 0.0, 1.0
+    drive(app, tab, 1)
+    t, speed, chosen, excluded = h.clean_plot.data
+    assert np.isfinite(chosen).sum() == 21  # the range is drawn on the take's own axis
+    app.commands.put(st.CleanSession(CID, s.meta.session_id, "range", 0.0, 1.0))
+    drive(app, tab, 1)
+    for _ in range(3):
+        settle(app)
+    (s,) = sessions_of(app, "nora")
+    ((a, b),) = s.meta.excluded
+    assert a == pytest.approx(t0) and b == pytest.approx(t0 + 1.0)  # written on the sim clock
+    assert "0.0-1.0 s (take time)" in h.clean_status.content
+    assert np.isfinite(h.clean_plot.data[3]).sum() == 21  # and shown as excluded

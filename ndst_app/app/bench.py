@@ -4,19 +4,23 @@
 
 Runs the real app in this process on a free port, with a throwaway sessions folder (and a
 small untrained baseline when the models folder has none). Each scenario runs the paced 20 Hz
-loop for S seconds and reports the step period (start to start) and the work per step:
-idle, recording a human take, autopilot (baseline), A/B, and autopilot while Personalize
-trains in the background. With --browser a headless Chromium is connected (the GUI's costs
-included), the recording is driven by real key presses, and the key-event-to-applied-command
-latency and the plot refreshes that reach the browser are measured as well.
+loop for S seconds and reports the step period (start to start, p50/p95/p99) and the work per
+step: manual (a take recorded with keys held), autopilot (baseline), A/B (baseline against a
+one-epoch PB), then the three again while Personalize trains in the background; and how long
+Cancel takes to end the job, in training and while the features are cached. With --browser a
+headless Chromium is connected (the GUI's costs included), the manual drive is driven by real
+key presses, and the key-event-to-applied-command latency and the plot refreshes that reach the
+browser are measured as well.
 Figures, not pass/fail: nothing here asserts a speed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import sys
 import tempfile
 import threading
 import time
@@ -27,6 +31,7 @@ from ndst_app.app import state as st
 from ndst_app.app.server import App
 from ndst_app.app.settings import AppConfig, TrainBudget
 from ndst_app.app.state import Mode
+from ndst_app.app.stats import percentile
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -147,22 +152,34 @@ def _wait(pred: Any, timeout_s: float) -> bool:
 
 
 def _measure(app: App, seconds: float) -> dict[str, float | None]:
+    """The loop's figures over `seconds` (every step, not only the Stats tab's last 10 s)."""
     loop = app.loop
-    loop.stats = st.TickStats()
-    overruns0 = loop.stats.overruns
+    steps: list[tuple[float, float, float]] = []
+    behind0 = loop.stats.behind_total
     plots0 = loop.h.plots.updates
     t0 = time.monotonic()
-    time.sleep(seconds)
-    s = loop.stats_dict()
+    last = loop.clock()
+    while time.monotonic() - t0 < seconds:
+        time.sleep(min(1.0, max(0.0, seconds - (time.monotonic() - t0))))
+        new = loop.stats.steps_after(last)
+        if new:
+            steps += new
+            last = new[-1][0]
+    periods = [p for _, p, _ in steps]
+    work = [w for _, _, w in steps]
+    wall = time.monotonic() - t0
     return {
-        "period_ms_p50": s["period_ms_p50"],
-        "period_ms_p95": s["period_ms_p95"],
-        "period_ms_max": s["period_ms_max"],
-        "work_ms_p50": s["work_ms_p50"],
-        "work_ms_p95": s["work_ms_p95"],
-        "overruns": s["overruns"] - overruns0,
+        "steps": len(steps),
+        "period_ms_p50": percentile(periods, 50),
+        "period_ms_p95": percentile(periods, 95),
+        "period_ms_p99": percentile(periods, 99),
+        "period_ms_max": max(periods) if periods else None,
+        "work_ms_p50": percentile(work, 50),
+        "work_ms_p95": percentile(work, 95),
+        "behind_per_min": (loop.stats.behind_total - behind0) * 60.0 / wall,
         # Two charts are visible at a time (speed and G-G): per chart, half of this.
-        "plot_updates_per_s": (loop.h.plots.updates - plots0) / (time.monotonic() - t0),
+        "plot_updates_per_s": (loop.h.plots.updates - plots0) / wall,
+        "load_average_1min": os.getloadavg()[0],
     }
 
 
@@ -174,6 +191,8 @@ def bench_app(
     viewport: tuple[int, int] = (1280, 800),
 ) -> dict[str, Any]:
     """All scenarios in one app; returns {scenario: figures}."""
+    from ndst_app.personalize import PersonalizeConfig, personalize
+
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -181,6 +200,9 @@ def bench_app(
         models = Path(models_dir) if models_dir else root / "models"
         ensure_baseline(models)
         record_scripted(sessions, "bench", train_seconds_of_data, seed=1)
+        # B of the A/B drive: a one-epoch PB, trained before the app starts (not measured).
+        quick = PersonalizeConfig(epochs=1, patience_epochs=1, retrain_all_rows=False)
+        personalize("bench", sessions, models, quick, log=lambda m: None)
         cfg = AppConfig(
             sessions_dir=sessions,
             models_dir=models,
@@ -205,43 +227,19 @@ def bench_app(
                 page.evaluate(_COUNT_PLOTS_JS)
                 time.sleep(2.0)
             out["load_average_1min_at_start"] = os.getloadavg()[0]
-            out["idle"] = _measure(app, seconds)
-
-            app.commands.put(st.Record(None))
-            if page is not None:
-                out["recording"] = _drive_with_keys(app, page, seconds)
-            else:
-                with FakeKeys(app):
-                    out["recording"] = _measure(app, seconds)
-            app.commands.put(st.StopRecording(None))
-
-            app.commands.put(st.StartAutopilot(None, "baseline", False, False))
-            _wait(lambda: app.loop.mode is Mode.AUTOPILOT, 60.0)
-            out["autopilot"] = _measure(app, seconds)
-
+            _wait(lambda: bool(_models(app)), 60.0)
+            _modes(app, page, seconds, out, "")
             app.commands.put(st.StartPersonalize(None, cfg.budget.epochs))
             training = app.loop.training
-            _wait(lambda: training.job is not None and training.job.state.stage == "train", 120.0)
-            out["autopilot_while_training"] = _measure(app, seconds)
-            job = training.job
-            out["training_stage_seen"] = job.state.stage if job else None
-            _wait(lambda: job is not None and job.state.finished, 600.0)
-            out["training"] = {
-                "finished": bool(job and job.state.finished),
-                "error": job.state.error if job else None,
-                "wall_s": round(time.monotonic() - job.started_s, 1) if job else None,
-            }
-            app.commands.put(st.StopDrive(None))
-
-            def listed() -> list[str]:
-                data = app.loop.driver_data
-                return data.models if data is not None else []
-
-            _wait(lambda: bool(listed()), 60.0)
-            if listed():
-                app.commands.put(st.StartAB(None, listed()[0], 0.0, 0.0))
-                _wait(lambda: app.loop.mode is Mode.AB, 60.0)
-                out["ab"] = _measure(app, seconds)
+            _wait(lambda: training.job is not None and training.job.state.stage == "train", 300.0)
+            _modes(app, page, seconds, out, "_while_training")
+            out["cancel_while_training_s"] = _cancel(app)
+            # Cancel while the frames are read or the features cached (the stage of issue 18).
+            app.commands.put(st.StartPersonalize(None, cfg.budget.epochs))
+            _wait(
+                lambda: training.job is not None and training.job.state.stage == "features", 300.0
+            )
+            out["cancel_while_caching_features_s"] = _cancel(app)
             if page is not None:
                 # Counted over the charts on screen (two: speed and G-G).
                 out["browser_plot_updates_per_s"] = _browser_plot_rate(page, 5.0)
@@ -258,6 +256,47 @@ def bench_app(
                 pw.stop()
             app.stop()
     return out
+
+
+def _models(app: App) -> list[str]:
+    data = app.loop.driver_data
+    return data.models if data is not None else []
+
+
+def _modes(app: App, page: Any, seconds: float, out: dict[str, Any], suffix: str) -> None:
+    """Manual (a take recorded with keys held), autopilot, A/B: `seconds` each."""
+    training = app.loop.training
+
+    def measure(name: str) -> None:
+        out[name + suffix] = _measure(app, seconds) | {"training": training.busy}
+
+    app.commands.put(st.Record(None))
+    if page is not None:
+        out["manual" + suffix] = _drive_with_keys(app, page, seconds)
+    else:
+        with FakeKeys(app):
+            measure("manual")
+    app.commands.put(st.StopRecording(None))
+    app.commands.put(st.StartAutopilot(None, "baseline", False, False))
+    _wait(lambda: app.loop.mode is Mode.AUTOPILOT, 60.0)
+    measure("autopilot")
+    app.commands.put(st.StopDrive(None))
+    app.commands.put(st.StartAB(None, _models(app)[0], 0.0, 0.0))
+    _wait(lambda: app.loop.mode is Mode.AB, 60.0)
+    measure("ab")
+    app.commands.put(st.StopDrive(None))
+    _wait(lambda: app.loop.mode is Mode.MANUAL, 10.0)
+
+
+def _cancel(app: App) -> float | None:
+    """Seconds from Cancel to the job's end (its last word read by the loop)."""
+    job = app.loop.training.job
+    if job is None or job.state.finished:
+        return None
+    t0 = time.monotonic()
+    app.commands.put(st.CancelPersonalize(None))
+    _wait(lambda: job.state.finished, 60.0)
+    return round(time.monotonic() - t0, 3) if job.state.finished else None
 
 
 def _drive_with_keys(app: App, page: Any, seconds: float) -> dict[str, Any]:
@@ -303,7 +342,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print JSON only")
     args = p.parse_args(argv)
     w, _, h = args.viewport.partition("x")
-    figures = bench_app(args.seconds, args.browser, args.models_dir, viewport=(int(w), int(h)))
+    # viser prints a banner on stdout: keep stdout for the figures (--json must parse).
+    with contextlib.redirect_stdout(sys.stderr):
+        figures = bench_app(args.seconds, args.browser, args.models_dir, viewport=(int(w), int(h)))
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0

@@ -36,6 +36,8 @@ class AppConfig:
     panel_image_hz: float = 6.0  # camera image sent to the GUI (JPEG)
     hud_hz: float = 10.0  # HUD (speed, bars, lap) refresh
     plot_hz: float = 10.0  # uPlot refresh of the speed and G-G plots
+    # A/B's plots resend both cars' whole traces (a lap on a 5 m grid) each time: less often.
+    ab_plot_hz: float = 4.0
     scene_hz: float = 20.0  # car poses and the chase camera
     coverage_hz: float = 1.0  # live coverage table while recording
     plot_window_s: float = 60.0  # time span of the speed plot
@@ -47,6 +49,10 @@ class AppConfig:
     ab_distance_m: float = 0.0  # A/B drive length; 0 means one lap (or the whole open track)
     ab_timeout_s: float = 600.0  # an A/B drive that has not finished by then ends anyway
     autopilot_off_road_s: float = 3.0  # off the road this long ends the autopilot
+    # Render the next frame of car 0 (while recording or a policy drives) and of A/B's car A in
+    # processes of their own while the loop waits for the next step; off, the loop renders
+    # every frame itself (one core).
+    render_ahead: bool = True
     ramps: RampConfig = field(default_factory=RampConfig)  # keyboard ramps
     budget: TrainBudget = field(default_factory=TrainBudget)  # Personalize budget
     open_browser: bool = True  # open the URL in the default browser once serving

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,14 +23,9 @@ from torch.nn import functional as F
 
 from ndst_app.fileio import atomic_write
 from ndst_app.nn.checkpoint import WEIGHTS_NAME, ModelError, save_model
+from ndst_app.nn.stopping import StopEvent
 
 LAST_NAME = "last.pt"  # resumable state (weights, optimiser, history) beside model.pt
-
-
-class StopEvent(Protocol):
-    """Anything with is_set(): threading.Event, multiprocessing.Event."""
-
-    def is_set(self) -> bool: ...
 
 
 @dataclass(frozen=True)
