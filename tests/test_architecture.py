@@ -28,10 +28,9 @@ RULES = {
 }
 
 
-# Function-level imports count too (a lazy import only hides a cycle). The one known cycle:
-# views renders the loop's state and the loop builds its views; the app's restructuring (a
-# snapshot that views renders) removes it.
-LAZY_CYCLE_EDGES = {("ndst_app.app.views", "ndst_app.app.loop")}
+# Function-level imports count too (a lazy import only hides a cycle); imports for type
+# checking only do not. Known cycles allowed by name: none.
+LAZY_CYCLE_EDGES: set[tuple[str, str]] = set()
 
 
 def module_name(root: Path, path: Path) -> str:
@@ -59,6 +58,19 @@ def imports_of(source: str, module: str, is_package: bool) -> list[tuple[str, in
             out.append((name, node.lineno, bool(node.level)))
             out += [(f"{name}.{a.name}", node.lineno, bool(node.level)) for a in node.names]
     return out
+
+
+def type_only_lines(source: str) -> set[int]:
+    """Lines of the imports under `if TYPE_CHECKING:`: they never run, so they make no cycle
+    (the banned-import rules still apply to them)."""
+    lines: set[int] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            for sub in node.body:
+                for inner in ast.walk(sub):
+                    if isinstance(inner, ast.Import | ast.ImportFrom):
+                        lines.add(inner.lineno)
+    return lines
 
 
 def _banned(name: str, banned: set[str]) -> str | None:
@@ -116,7 +128,10 @@ def check_tree(root: Path) -> list[str]:
                 problems.append(f"{where}: only sim/render.py imports pybullet")
             if _is_cli(name) and not _is_cli(module):
                 problems.append(f"{where}: {module} imports the CLI ({name}); call a workflow")
-        for name, _, _ in imports_of(source, module, f.name == "__init__.py"):
+        type_only = type_only_lines(source)
+        for name, line, _ in imports_of(source, module, f.name == "__init__.py"):
+            if line in type_only:
+                continue
             if name in modules and name != module and (module, name) not in LAZY_CYCLE_EDGES:
                 graph.setdefault(module, set()).add(name)
     cycle = find_cycle(graph)
