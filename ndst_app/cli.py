@@ -451,6 +451,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=port_type(0), default=8080, help="port (8080; 0: any free)")
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
     p.add_argument(
+        "--input-timeout",
+        type=_positive(float),
+        default=0.35,
+        metavar="SECONDS",
+        help="dead-man stop: the car brakes when the driving tab sends nothing for this long "
+        "(0.35; it waits longer, up to 3 s, for a tab whose messages come late)",
+    )
+    p.add_argument(
         "--rerun",
         choices=("web", "spawn", "save"),
         default="web",

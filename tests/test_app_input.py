@@ -5,14 +5,24 @@ import json
 import pytest
 
 from ndst_app.app.input import (
+    CLOSED,
+    HIDDEN,
+    NOBODY,
+    OK,
+    STALE,
+    WAITING,
     HumanInput,
     InputHub,
+    InputStatus,
     KeyRamp,
     Keys,
     RampConfig,
+    TimeoutConfig,
+    adaptive_timeout,
     combine,
     gamepad_control,
     keys_from_codes,
+    p95,
     parse_browser_input,
     steer_limit,
 )
@@ -218,3 +228,100 @@ def test_joystick_axes():
     steer, throttle, brake = joystick_command(axes, cfg)
     assert steer == -0.5 and throttle == 1.0 and brake == 0.0
     assert joystick_command([0.02], cfg) == (0.0, 0.0, 0.0)  # missing axes read as released
+
+
+# ----------------------------------------------------------------------------- adaptive timeout
+
+
+def test_adaptive_timeout_floor_factor_and_ceiling():
+    cfg = TimeoutConfig(floor_s=0.35, interval_factor=4.0, longest_factor=1.5, ceiling_s=3.0)
+    assert adaptive_timeout([], cfg) == 0.35  # nothing measured yet: the floor
+    assert adaptive_timeout([0.05] * 100, cfg) == 0.35  # a 20 Hz page: 4 x 50 ms < the floor
+    assert adaptive_timeout([0.4] * 100, cfg) == pytest.approx(1.6)  # a page at 2.5 Hz
+    # Six slow messages in a hundred set the p95; a single one counts as the longest.
+    assert adaptive_timeout([0.05] * 94 + [0.5] * 6, cfg) == pytest.approx(2.0)
+    assert adaptive_timeout([0.05] * 99 + [1.0], cfg) == pytest.approx(1.5)
+    assert adaptive_timeout([0.4] * 99 + [1.8], cfg) == pytest.approx(2.7)
+    assert adaptive_timeout([5.0] * 100, cfg) == 3.0  # never more than the ceiling
+    # A floor asked for above the ceiling wins (`serve --input-timeout 5`).
+    assert adaptive_timeout([0.05] * 100, TimeoutConfig(floor_s=5.0)) == 5.0
+    assert p95([3.0, 1.0, 2.0]) == 3.0 and p95([1.0] * 19 + [9.0]) == 1.0
+
+
+def test_hub_timeout_adapts_to_a_tab_whose_heartbeat_comes_late():
+    clock = Clock()
+    hub = InputHub(0.35, clock)
+    hub.set_controller(1)
+    assert hub.timeout_for(1) == 0.35
+    # A page that can send only every 400 ms (its main thread held by software WebGL).
+    for i in range(20):
+        hub.update(1, message(i + 1, ["KeyW"]))
+        clock.t += 0.4
+    assert hub.timeout_for(1) == pytest.approx(1.6)
+    assert hub.reading() is not None and hub.reading().keys.throttle  # late, not silent
+    assert hub.status().kind == OK
+    clock.t += 1.3  # 1.7 s since its last message: more than 4x its interval
+    assert hub.reading() is None
+    st = hub.status()
+    assert (
+        st.kind == STALE and st.quiet_s == pytest.approx(1.7) and st.timeout_s == pytest.approx(1.6)
+    )
+
+
+def test_hub_timeout_stays_tight_for_a_prompt_tab_and_ignores_hidden_gaps():
+    clock = Clock()
+    hub = InputHub(0.35, clock)
+    hub.set_controller(1)
+    for i in range(20):
+        hub.update(1, message(i + 1, []))
+        clock.t += 0.05
+    assert hub.timeout_for(1) == 0.35
+    # Hidden: the browser throttles its timers to 1 s; those gaps are not measured.
+    for i in range(20, 30):
+        hub.update(1, message(i + 1, [], hidden=True))
+        clock.t += 1.0
+    hub.update(1, message(31, []))
+    assert hub.timeout_for(1) == 0.35
+    clock.t += 0.4
+    assert hub.reading() is None and hub.status().kind == STALE
+
+
+def test_hub_says_which_silence_it_is():
+    clock = Clock()
+    hub = InputHub(TimeoutConfig(floor_s=0.35), clock)
+    assert hub.status().kind == NOBODY
+    hub.set_controller(1)
+    assert hub.status().kind == WAITING  # no message from the page yet
+    hub.update(1, message(1, []))
+    st = hub.status()
+    assert st.kind == OK and not st.pressed and not st.typing and st.focused
+    hub.update(1, message(2, ["KeyW"], ev_seq=1, ev_ms=1.0))
+    assert hub.status().pressed
+    typing = json.loads(message(3, []))
+    typing.update(typing=True, focus=True, ev_seq=1)
+    hub.update(1, json.dumps(typing))
+    assert hub.status().typing and hub.reading() is not None  # typing is not silence
+    hub.update(1, message(4, [], hidden=True))
+    assert hub.status().kind == HIDDEN
+    hub.forget(1)  # its socket closed
+    assert hub.status().kind == CLOSED and hub.reading() is None
+    hub.set_controller(2)
+    assert hub.status().kind == WAITING
+    with pytest.raises(ValueError, match="positive"):
+        InputHub(0.0, clock)
+
+
+def test_the_hud_says_why_keys_do_not_reach_the_car():
+    from ndst_app.app.texts import DRIVE_HINT, input_note
+
+    # The first thing a new user reads is how to drive, not that the car brakes.
+    assert input_note(InputStatus(WAITING)) == DRIVE_HINT
+    assert input_note(InputStatus(OK)) == DRIVE_HINT
+    assert input_note(InputStatus(OK, pressed=True)) == ""
+    assert "Esc" in input_note(InputStatus(OK, typing=True, pressed=True))
+    assert "click the road view" in input_note(InputStatus(OK, focused=False, pressed=True))
+    assert "hidden" in input_note(InputStatus(HIDDEN))
+    stale = input_note(InputStatus(STALE, quiet_s=1.7, timeout_s=1.6))
+    assert "Dead-man stop" in stale and "1.7 s" in stale and "1.6 s" in stale
+    assert "lost its connection" in input_note(InputStatus(CLOSED))
+    assert "Take control" in input_note(InputStatus(NOBODY))

@@ -113,8 +113,10 @@ def test_options_map_to_the_config_and_only_loopback_is_the_default():
         models_dir=Path("m"),
         rerun="save",
         rerun_port=9999,
+        input_timeout=1.5,
     )
     cfg = config_from_args(args)
+    assert cfg.input_timeout_s == 1.5
     assert cfg.port == 9000 and not cfg.open_browser and cfg.sessions_dir == Path("s")
     assert cfg.rerun_target == "save" and cfg.rerun_web_port == 9999
     assert cfg.loopback and AppConfig().loopback and AppConfig().host == "127.0.0.1"

@@ -5,8 +5,11 @@ current speed: the ramps of drivers.keyboard, re-exported here, so that the scri
 persona goes through the same code. A gamepad's stick and triggers are analog already and
 pass through a dead zone.
 
-Silence is release: the browser sends a heartbeat, and input older than the timeout (a
-hidden tab, a lost connection) reads as None, which the human driver turns into braking.
+Silence is release: the browser sends a heartbeat on a timer, and a hidden tab, a closed
+socket or no message for longer than the timeout reads as None, which the human driver turns
+into braking. The timeout adapts to how often the tab's messages actually arrive: a page whose
+main thread is held by software WebGL sends its heartbeat late, and a slow page is not a
+silent one (`InputStatus` says which silence it was, for the HUD).
 
 Pure Python and numpy, no viser: the parts here are unit-tested without a browser.
 """
@@ -18,7 +21,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from ndst_app.config import VehicleConfig
@@ -97,6 +100,8 @@ class BrowserInput:
     ev_seq: int  # key-event counter (changes on every driving key down or up)
     ev_ms: float  # epoch ms when the last key event happened (the clock of time.time())
     sent_ms: float  # Date.now() when this message was sent, ms
+    typing: bool = False  # focus is in a text field: the drive keys go there
+    focused: bool = True  # document.hasFocus(): without it no key reaches the page
 
     @property
     def keys(self) -> Keys:
@@ -139,6 +144,8 @@ def parse_browser_input(text: str) -> BrowserInput:
         ev_seq=int(number("ev_seq")),
         ev_ms=number("ev_ms"),
         sent_ms=number("ms"),
+        typing=bool(d.get("typing", False)),
+        focused=bool(d.get("focus", True)),
     )
 
 
@@ -152,20 +159,97 @@ class Reading:
     ev_ms: float
 
 
+@dataclass(frozen=True)
+class TimeoutConfig:
+    """How long the controlling tab may stay quiet before its input reads as silence."""
+
+    floor_s: float = 0.35  # never less than this (`serve --input-timeout`)
+    interval_factor: float = 4.0  # and at least this many times the p95 message interval
+    longest_factor: float = 1.5  # and this many times the longest interval kept
+    ceiling_s: float = 3.0  # but the adaptive part never waits longer than this
+    intervals_kept: int = 100  # message intervals the p95 is taken over (5 s at 20 Hz)
+
+
+# Why the controlling tab's input reads as silence (or "ok"), for the HUD.
+OK = "ok"
+NOBODY = "nobody"  # no tab drives
+CLOSED = "closed"  # the driving tab closed or lost its connection
+WAITING = "waiting"  # the driving tab has not sent anything yet
+HIDDEN = "hidden"  # the driving tab is hidden (another tab or a minimised window)
+STALE = "stale"  # no message for longer than the timeout
+
+
+@dataclass(frozen=True)
+class InputStatus:
+    """The controlling tab's input as the HUD describes it."""
+
+    kind: str  # OK or one of the silences above
+    quiet_s: float = 0.0  # time since its last message
+    timeout_s: float = 0.0  # the timeout in force for it
+    typing: bool = False  # focus is in a text field
+    focused: bool = True  # the page has the keyboard focus
+    pressed: bool = False  # a drive key was pressed on this page since it loaded
+
+    @property
+    def silent(self) -> bool:
+        return self.kind != OK
+
+
+def p95(values: Sequence[float]) -> float:
+    """The 95th percentile (nearest rank) of a non-empty sequence."""
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, math.ceil(0.95 * len(ordered)) - 1)]
+
+
+def adaptive_timeout(intervals_s: Sequence[float], cfg: TimeoutConfig) -> float:
+    """The timeout for a tab whose last messages came `intervals_s` apart: the floor, or
+    interval_factor times their p95 or longest_factor times the longest, up to the ceiling
+    (a floor above it wins). A busy page's gaps have a long tail (p95 0.4 s with single gaps
+    of 2 s), so the longest counts as well as the p95."""
+    if not intervals_s:
+        return cfg.floor_s
+    wanted = max(cfg.interval_factor * p95(intervals_s), cfg.longest_factor * max(intervals_s))
+    adapted = min(cfg.ceiling_s, wanted)
+    return max(cfg.floor_s, adapted)
+
+
+class _Tab:
+    """One tab's newest message and its message intervals."""
+
+    def __init__(self, msg: BrowserInput, received: float, kept: int) -> None:
+        self.msg = msg
+        self.received = received
+        self.intervals: deque[float] = deque(maxlen=kept)
+        self.timeout_s = 0.0
+
+
 class InputHub:
     """Latest input of every tab and which tab drives; written by viser callbacks.
 
     Thread-safe: callbacks run on viser's event loop, the simulation loop reads.
     """
 
-    def __init__(self, timeout_s: float, clock: Callable[[], float]) -> None:
-        self.timeout_s = timeout_s
+    def __init__(
+        self,
+        timeout_s: float | TimeoutConfig,
+        clock: Callable[[], float],
+    ) -> None:
+        cfg = timeout_s if isinstance(timeout_s, TimeoutConfig) else TimeoutConfig(timeout_s)
+        if not (math.isfinite(cfg.floor_s) and cfg.floor_s > 0):
+            raise ValueError(f"input timeout must be a positive number of seconds: {cfg.floor_s}")
+        self.timeouts = cfg
         self._clock = clock
         self._lock = threading.Lock()
-        self._latest: dict[int, tuple[BrowserInput, float]] = {}
+        self._tabs: dict[int, _Tab] = {}
         self._controller: int | None = None
+        self._controller_closed = False  # the driving tab went away (until one takes over)
         self.rejected = 0  # malformed messages (counted, never raised into viser)
         self.transit_ms: deque[float] = deque(maxlen=500)  # key event -> message here
+
+    @property
+    def timeout_s(self) -> float:
+        """The configured (floor) timeout."""
+        return self.timeouts.floor_s
 
     def update(self, client_id: int, text: str) -> None:
         try:
@@ -175,20 +259,31 @@ class InputHub:
             return
         now = self._clock()
         with self._lock:
-            old = self._latest.get(client_id)
+            tab = self._tabs.get(client_id)
+            if tab is None:
+                tab = self._tabs[client_id] = _Tab(msg, now, self.timeouts.intervals_kept)
+                tab.timeout_s = adaptive_timeout((), self.timeouts)
+                return
+            old = tab.msg
             # A heartbeat can overtake nothing on one websocket, but a reloaded page restarts
             # its counter; only a lower seq from the same page generation is stale.
-            if old is not None and msg.seq < old[0].seq and msg.sent_ms <= old[0].sent_ms:
+            if msg.seq < old.seq and msg.sent_ms <= old.sent_ms:
                 return
-            self._latest[client_id] = (msg, now)
-            if old is not None and msg.ev_seq != old[0].ev_seq and msg.ev_ms > 0:
+            # A hidden page's timers are throttled to one a second by the browser: those gaps
+            # say nothing about how late a visible page's heartbeat comes.
+            if not (old.hidden or msg.hidden):
+                tab.intervals.append(now - tab.received)
+                tab.timeout_s = adaptive_timeout(tab.intervals, self.timeouts)
+            tab.msg, tab.received = msg, now
+            if msg.ev_seq != old.ev_seq and msg.ev_ms > 0:
                 self.transit_ms.append(time.time() * 1000.0 - msg.ev_ms)
 
     def forget(self, client_id: int) -> None:
         with self._lock:
-            self._latest.pop(client_id, None)
+            self._tabs.pop(client_id, None)
             if self._controller == client_id:
                 self._controller = None
+                self._controller_closed = True
 
     @property
     def controller(self) -> int | None:
@@ -198,17 +293,38 @@ class InputHub:
     def set_controller(self, client_id: int | None) -> None:
         with self._lock:
             self._controller = client_id
+            self._controller_closed = False
+
+    def status(self) -> InputStatus:
+        """The controller's input now: ok, or which silence it is."""
+        now = self._clock()
+        with self._lock:
+            cid = self._controller
+            if cid is None:
+                return InputStatus(CLOSED if self._controller_closed else NOBODY)
+            tab = self._tabs.get(cid)
+            if tab is None:
+                return InputStatus(WAITING)
+            msg, quiet, timeout = tab.msg, now - tab.received, tab.timeout_s
+        kind = HIDDEN if msg.hidden else STALE if quiet > timeout else OK
+        return InputStatus(kind, quiet, timeout, msg.typing, msg.focused, msg.ev_seq > 0)
+
+    def timeout_for(self, client_id: int) -> float:
+        """The timeout in force for a tab (the floor before it has sent twice)."""
+        with self._lock:
+            tab = self._tabs.get(client_id)
+            return tab.timeout_s if tab is not None else self.timeouts.floor_s
 
     def reading(self) -> Reading | None:
         """The controller's input now, or None when it is silent (hidden, stale, absent)."""
         now = self._clock()
         with self._lock:
             cid = self._controller
-            entry = self._latest.get(cid) if cid is not None else None
-        if entry is None:
-            return None
-        msg, received = entry
-        if msg.hidden or now - received > self.timeout_s:
+            tab = self._tabs.get(cid) if cid is not None else None
+            if tab is None:
+                return None
+            msg, quiet, timeout = tab.msg, now - tab.received, tab.timeout_s
+        if msg.hidden or quiet > timeout:
             return None
         return Reading(msg.keys, msg.gamepad, msg.ev_seq, msg.ev_ms)
 

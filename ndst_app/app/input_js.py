@@ -4,13 +4,20 @@ viser 1.1.1 has no key-up events and its camera moves with WASD and the arrow ke
 page needs its own listeners. They sit on `window` in the capture phase, which runs before
 viser's document listeners: `stopImmediatePropagation` keeps the camera still and
 `preventDefault` keeps Space and the arrows from scrolling or pressing a focused button.
-Text fields are left alone, so a driver name can still contain a "w" (a focused checkbox or
-button is not a text field: after a click, the keys drive again).
+Text fields are left alone, so a driver name can still contain a "w"; anything else that has
+the focus (a checkbox, a button, a dropdown, which is a read-only input) does not stop the
+keys from driving, and Escape in a text field hands the keys back to the car.
 
 The state travels as the value of a hidden per-client text input, through viser's own
 websocket (`window.__viserMutable.sendMessage`, a private hook: viser is pinned exactly and a
 browser test runs over this path). A heartbeat repeats it so the server can tell silence
-from "nothing changed". Re-injection after a reconnect reuses the listeners of the first run.
+from "nothing changed"; it runs on setInterval, so it does not wait for the 3D view to render
+(an animation frame that finds it overdue sends it too, for when frames starve the timer), and
+every change of the keys (or of the focus) is sent at once.
+Each message also says whether the page has the focus and whether a text field holds it, so
+the HUD can say why keys do not reach the car. When viser's socket is closed a banner in the
+page says so (the server cannot tell this tab anything then). Re-injection after a reconnect
+reuses the listeners of the first run.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ _TEMPLATE = r"""
   const cfg = __CONFIG__;
   const st = window.__ndstInput || (window.__ndstInput = {
     keys: new Set(), seq: 0, evSeq: 0, evMs: 0, timer: null, installed: false, sent: 0,
+    lastSent: 0, frameHook: false,
   });
   st.uuid = cfg.uuid;
   const DRIVE = new Set(cfg.codes);
@@ -32,8 +40,25 @@ _TEMPLATE = r"""
   function isForm(t) {
     if (!t || !t.tagName) return false;
     const n = t.tagName;
-    if (n === "INPUT") return TEXT_TYPES.has((t.type || "text").toLowerCase());
-    return n === "TEXTAREA" || n === "SELECT" || t.isContentEditable;
+    if (n === "INPUT") {
+      // A dropdown is a read-only input: it takes no typed text, so the keys drive.
+      return TEXT_TYPES.has((t.type || "text").toLowerCase()) && !t.readOnly && !t.disabled;
+    }
+    return n === "TEXTAREA" || t.isContentEditable;
+  }
+  function lostBanner(show) {
+    let el = document.getElementById("ndst-connection-lost");
+    if (!show) { if (el) el.remove(); return; }
+    if (el) return;
+    el = document.createElement("div");
+    el.id = "ndst-connection-lost";
+    el.setAttribute("data-testid", "connection-lost");
+    el.style.cssText = "position:fixed;top:8px;left:50%;transform:translateX(-50%);" +
+      "z-index:100000;background:#e03131;color:#fff;font:600 14px sans-serif;" +
+      "padding:6px 12px;border-radius:6px;pointer-events:none";
+    el.textContent = "Connection to the app lost: keys cannot reach the car (it brakes). " +
+      "Reload the page once the app runs again.";
+    document.body.appendChild(el);
   }
   function pad() {
     const pads = navigator.getGamepads ? navigator.getGamepads() : [];
@@ -49,16 +74,24 @@ _TEMPLATE = r"""
   st.send = function () {
     const m = window.__viserMutable;
     if (!m || !m.sendMessage) return;
+    // viser swaps in a stub that only logs while its socket is closed.
+    lostBanner(String(m.sendMessage).indexOf("not connected") >= 0);
     st.seq += 1;
     st.sent += 1;
+    st.lastSent = performance.now();
     const msg = {seq: st.seq, keys: Array.from(st.keys), gp: pad(), hidden: document.hidden,
-                 ev_seq: st.evSeq, ev_ms: st.evMs, ms: Date.now()};
+                 ev_seq: st.evSeq, ev_ms: st.evMs, ms: Date.now(),
+                 typing: isForm(document.activeElement), focus: document.hasFocus()};
     m.sendMessage({type: "GuiUpdateMessage", uuid: st.uuid,
                    updates: {value: JSON.stringify(msg)}});
   };
   if (!st.installed) {
     st.installed = true;
     const onKey = (down) => (e) => {
+      if (down && e.code === "Escape" && isForm(e.target)) {
+        e.target.blur();  // out of the text field: the keys drive again
+        return;
+      }
       if (!DRIVE.has(e.code) || isForm(e.target)) return;
       e.preventDefault();
       e.stopImmediatePropagation();
@@ -81,9 +114,29 @@ _TEMPLATE = r"""
       if (document.hidden) st.keys.clear();
       st.send();
     });
+    // Focus moving into or out of a text field changes where the keys go: tell the HUD now.
+    document.addEventListener("focusin", (e) => {
+      // A key released inside a text field never reaches us: release them all now.
+      if (isForm(e.target)) st.keys.clear();
+      st.send();
+    });
+    document.addEventListener("focusout", () => setTimeout(() => st.send(), 0));
+    window.addEventListener("focus", () => st.send());
   }
   if (st.timer) clearInterval(st.timer);
   st.timer = setInterval(() => st.send(), cfg.heartbeat_ms);
+  if (!st.frameHook) {
+    // A second path, not the clock: while every frame of a software-rendered 3D view takes
+    // most of a second, Chromium runs the frames and starves the timer (1.4 s between
+    // heartbeats at 1920x1080 on a loaded 2-core machine). A frame that finds the heartbeat
+    // overdue sends it, so the gaps stay one frame long.
+    st.frameHook = true;
+    const onFrame = () => {
+      if (performance.now() - st.lastSent > cfg.heartbeat_ms) st.send();
+      requestAnimationFrame(onFrame);
+    };
+    requestAnimationFrame(onFrame);
+  }
   st.send();
 })();
 """

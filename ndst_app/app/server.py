@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import logging
+import math
 import queue
 import signal
 import sys
@@ -86,6 +87,7 @@ def config_from_args(args: argparse.Namespace) -> AppConfig:
         host=args.host,
         port=int(args.port),
         open_browser=not args.no_browser,
+        input_timeout_s=float(args.input_timeout),
         rerun_target=args.rerun,
         rerun_web_port=int(args.rerun_port),
     )
@@ -98,6 +100,9 @@ def _interrupt(signum: int, frame: object) -> None:
 def serve(args: argparse.Namespace) -> int:
     """Run the GUI until interrupted; returns the exit code."""
     cfg = config_from_args(args)
+    if not math.isfinite(cfg.input_timeout_s):
+        print("ndst-app serve: error: --input-timeout must be a finite number", file=sys.stderr)
+        return 2
     problem = bind_problem(cfg.host, cfg.port)
     if problem is not None:
         print(f"ndst-app serve: error: {problem}", file=sys.stderr)

@@ -42,7 +42,9 @@ class AppConfig:
     plot_window_s: float = 60.0  # time span of the speed plot
     plot_ahead_s: float = 15.0  # a guided take's targets ahead, in seconds at the current speed
     gg_quantum_mps2: float = 0.15  # G-G points are kept once per cell of this size
-    input_timeout_s: float = 0.35  # silent input for this long = released (dead-man brake)
+    # Silent input for this long = released (dead-man brake); the input hub waits longer
+    # (4x the p95 or 1.5x the longest message interval, up to 3 s) for a late tab.
+    input_timeout_s: float = 0.35
     silent_brake: float = 0.6  # brake applied while the input is silent (about 6 m/s^2)
     heartbeat_ms: int = 50  # browser input heartbeat period
     ab_distance_m: float = 0.0  # A/B drive length; 0 means one lap (or the whole open track)

@@ -13,6 +13,7 @@ from typing import Any
 
 from ndst_app.analysis.coverage import PHASES
 from ndst_app.analysis.verdict import Verdict
+from ndst_app.app import input as inp
 from ndst_app.app.live_coverage import CoverageView
 from ndst_app.app.state import Guidance
 from ndst_app.drivers.guard_rules import rules_of
@@ -65,6 +66,38 @@ def guard_note(counts: Mapping[str, int], last_mask: float) -> str:
         return ""
     head = f"Guard now: {', '.join(now)}." if now else "Guard idle."
     return head + (f" Steps so far: {', '.join(seen)}." if seen else "")
+
+
+DRIVE_HINT = "Click the road view and press W to drive (S brakes, A/D steer)."
+
+
+def input_note(s: inp.InputStatus) -> str:
+    """What the HUD says about the driving tab's keys: why the car brakes by itself (the
+    dead-man stop), why keys cannot reach it, or how to start; "" when all is well."""
+    if s.kind == inp.NOBODY:
+        return "Nobody drives: press Take control."
+    if s.kind == inp.CLOSED:
+        return (
+            "Dead-man stop: the driving tab closed or lost its connection, so the car brakes. "
+            "Press Take control in a tab to drive."
+        )
+    if s.kind == inp.WAITING:
+        return DRIVE_HINT
+    if s.kind == inp.HIDDEN:
+        return "Dead-man stop: the driving tab is hidden, so the car brakes. Show it to drive."
+    if s.kind == inp.STALE:
+        return (
+            f"Dead-man stop: no input from the driving tab for {s.quiet_s:.1f} s (its timeout "
+            f"is {s.timeout_s:.1f} s; the page is busy or the connection stalls), so the car "
+            "brakes."
+        )
+    if s.typing:
+        return "Keys go to the text field: press Esc or click the road view to drive."
+    if not s.focused:
+        return "The page does not have the keyboard focus: click the road view to drive."
+    if not s.pressed:
+        return DRIVE_HINT
+    return ""
 
 
 def _bar(value: float, color: str, centred: bool = False) -> str:
@@ -126,7 +159,8 @@ def _car_html(c: HudState) -> str:
     return (
         f'<div style="flex:1;min-width:0">{title}'
         f'<div style="display:flex;align-items:baseline;gap:8px">'
-        f'<span style="font-size:1.9em;font-weight:700">{c.speed_mps * 3.6:.0f}</span>'
+        f'<span style="font-size:1.9em;font-weight:700" data-testid="hud-speed">'
+        f"{c.speed_mps * 3.6:.0f}</span>"
         f'<span>km/h</span><span style="color:#868e96">({c.speed_mps:.1f} m/s)</span></div>'
         f'<div style="font-size:0.85em">target {c.target_mps * 3.6:.0f} km/h '
         f"({c.target_mps:.1f} m/s) &middot; lap {c.lap}</div>"

@@ -149,11 +149,10 @@ class Views:
             if not loop.takeover:
                 note = note or texts.guard_note(d.rule_counts, d.last.get("guard", 0.0))
         human_driving = loop.mode is Mode.MANUAL or loop.takeover
-        if human_driving and loop.human_driver.silent:
-            if loop.hub.controller is None and loop.human.source == "browser":
-                note = note or "Nobody drives: press Take control."
-            else:
-                note = note or "Input silent (tab hidden, or no input yet): the car brakes."
+        if human_driving and loop.human.source == "browser":
+            note = note or texts.input_note(loop.hub.status())
+        elif human_driving and loop.human_driver.silent:
+            note = note or "Dead-man stop: no joystick reading on this machine, so the car brakes."
         rec = loop.recorder
         return texts.HudBanner(
             mode=mode,
