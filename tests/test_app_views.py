@@ -9,7 +9,16 @@ from ndst_app.analysis.coverage import CoverageConfig, coverage_of_arrays
 from ndst_app.analysis.metrics import style_fidelity
 from ndst_app.analysis.verdict import DriveOutcome, ab_verdict
 from ndst_app.app.live_coverage import LiveCoverage, merge
-from ndst_app.app.plots import DistanceTrace, GGCloud, TimeWindow, shared_x_data, speed_with_ahead
+from ndst_app.app.plots import (
+    DistanceTrace,
+    GGCloud,
+    SourceClouds,
+    TimeWindow,
+    friction_rings,
+    shared_x_data,
+    speed_plot_data,
+    speed_with_ahead,
+)
 from ndst_app.app.state import Guidance, SetSpeedTarget
 from ndst_app.app.texts import (
     HudBanner,
@@ -214,3 +223,38 @@ def test_guard_note_names_the_rules_acting_now_and_their_counts():
     assert note.startswith("Guard now: your speed over the target.")
     assert "launch from standstill 12" in note
     assert guard_note(dict.fromkeys(GUARD_RULES, 0), 0.0) == ""
+
+
+def test_gg_rings_and_one_cloud_per_driver():
+    ay, ax = friction_rings((0.5, 1.0), per_ring=8)
+    r = np.hypot(ay, ax)
+    assert len(r) == 16 and np.allclose(sorted(set(np.round(r, 6))), [0.5 * 9.81, 9.81])
+    clouds = SourceClouds(0.5)
+    clouds.add("you", 1.0, 2.0)
+    clouds.add("autopilot", -3.0, 1.0)
+    clouds.add("autopilot", -3.0, 1.0)  # the same cell
+    assert len(clouds.clouds["you"]) == 1 and len(clouds.clouds["autopilot"]) == 1
+    x, rings, you, auto = shared_x_data(
+        [(ay, ax)] + [clouds.clouds[k].points() for k in SourceClouds.SOURCES]
+    )
+    assert np.isfinite(rings).sum() == 16 and np.nanmax(you) == 2.0 and np.nanmax(auto) == 1.0
+    clouds.clear()
+    assert len(clouds) == 0
+
+
+def test_pb_switches_are_marked_on_the_speed_plot():
+    w = TimeWindow(60.0, 10.0)
+    for i in range(5):
+        w.append(i * 0.1, 10.0 + i, 20.0)
+        if i == 2:
+            w.mark_pb(False)
+        if i == 4:
+            w.mark_pb(True)
+    ahead = (np.array([1.0, 2.0]), np.array([25.0, 25.0]))
+    t, v, g, a, on, off = speed_plot_data(w, ahead)
+    assert len(t) == len(on) == len(off) == 7  # 5 samples, then 2 targets ahead
+    assert np.flatnonzero(np.isfinite(off)).tolist() == [2] and off[2] == 12.0
+    assert np.flatnonzero(np.isfinite(on)).tolist() == [4] and on[4] == 14.0
+    w.clear()
+    w.mark_pb(True)  # nothing to mark on an empty window
+    assert len(w) == 0

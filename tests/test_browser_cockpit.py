@@ -5,6 +5,7 @@ adaptive one; nothing here raises it). Waits poll the app's state; nothing asser
 anything happened, only that a held key keeps driving.
 """
 
+import contextlib
 import threading
 import time
 
@@ -103,5 +104,98 @@ def test_w_held_for_10_s_at_1920x1080_drives_without_a_dead_man_stop(env):
             page.keyboard.up("KeyW")
         assert watch.silences == [], f"dead-man stops while W was held: {watch.silences[:5]}"
         assert speed > 15.0, f"{v0:.1f} -> {speed:.1f} m/s after 10 s of W"
+    finally:
+        page.close()
+
+
+SCROLL_TABS_TO_END_JS = """() => {
+  // The scroll container of the tabs' controls: the nearest scrolling ancestor of the Driver
+  // field. It is scrolled to its end, and every other scrolling element too.
+  const label = Array.from(document.querySelectorAll('label'))
+    .find((l) => l.textContent.trim() === 'Driver');
+  let el = label;
+  while (el && !(el.scrollHeight > el.clientHeight + 1 &&
+                 ['auto', 'scroll'].includes(getComputedStyle(el).overflowY))) {
+    el = el.parentElement;
+  }
+  if (!el) return null;
+  el.scrollTop = el.scrollHeight;
+  return {scrolled: el.scrollTop, height: el.scrollHeight, client: el.clientHeight};
+}"""
+
+
+def in_viewport(page, selector, width, height):
+    box = page.locator(selector).first.bounding_box()
+    return (
+        box is not None
+        and box["x"] >= 0
+        and box["y"] >= 0
+        and box["x"] + box["width"] <= width
+        and box["y"] + box["height"] <= height
+    )
+
+
+def close_toasts(page):
+    """Close the toasts, as a person would (viser's 'Software WebGL rendering detected' in a
+    headless browser stays until closed, over the top of the road view)."""
+    for toast in page.get_by_role("alert").all():
+        with contextlib.suppress(Exception):  # a toast that closed by itself meanwhile
+            toast.get_by_role("button").first.click(timeout=3000)
+
+
+def test_the_hud_stays_in_view_at_1280x800_when_the_tabs_scroll_to_their_end(env):
+    page = open_page(env, 1280, 800)
+    try:
+        time.sleep(1.0)  # viser shows its WebGL toast a moment after the page loads
+        close_toasts(page)
+        page.get_by_text("Clean a session").first.click()  # the Drive tab at its longest
+        assert in_viewport(page, '[data-testid="hud-speed"]', 1280, 800)
+        scrolled = page.evaluate(SCROLL_TABS_TO_END_JS)
+        assert scrolled is not None and scrolled["scrolled"] > 0, scrolled  # it did scroll
+        page.get_by_role("button", name="Use all of it again").wait_for()
+        time.sleep(0.5)
+        assert page.get_by_role("button", name="Use all of it again").is_visible()
+        assert in_viewport(page, '[data-testid="hud-speed"]', 1280, 800)
+        # Not under anything either: the element at its centre is the speed itself.
+        on_top = page.evaluate(
+            """() => { const e = document.querySelector('[data-testid="hud-speed"]');
+                 const r = e.getBoundingClientRect();
+                 const hit = document.elementFromPoint(r.x + r.width / 2, r.y + r.height / 2);
+                 return hit === e || e.contains(hit); }"""
+        )
+        assert on_top
+    finally:
+        page.close()
+
+
+GG_TICKS_JS = """() => {
+  const reg = (window.__viserTestpoints || {}).uplots || {};
+  for (const k of Object.keys(reg)) {
+    const c = reg[k].chart;
+    if (!c.root.querySelector('.u-title').textContent.startsWith('G-G diagram of this')) continue;
+    return {labels: c.axes.map((a) => a.label), values: c.axes.map((a) => a._values || []),
+            series: c.series.map((s) => s.label)};
+  }
+  return null;
+}"""
+
+
+def test_the_gg_plot_has_axis_labels_with_numbers(env):
+    page = open_page(env, 1280, 800)
+    try:
+        page.wait_for_function(
+            f"() => {{ const g = ({GG_TICKS_JS})(); "
+            "return g && g.values.every((v) => v.length >= 3); }",
+            timeout=60000,
+        )
+        gg = page.evaluate(GG_TICKS_JS)
+        assert "m/s²" in gg["labels"][0] and "m/s²" in gg["labels"][1]
+        for values in gg["values"]:
+            numbers = [float(v) for v in values]
+            assert min(numbers) < 0 < max(numbers)  # ticks on both sides of zero
+        assert {"you", "autopilot", "friction rings"} <= set(gg["series"])
+        # The numbers are on the page, not only in the chart's state.
+        chart = page.locator(".uplot-container").filter(has_text="G-G diagram of this drive")
+        assert chart.is_visible()
     finally:
         page.close()

@@ -1,4 +1,4 @@
-"""A/B drives: the baseline (A, a translucent ghost) and a personal model (B) side by side.
+"""A/B drives: the baseline (A, blue) and a personal model (B, red) side by side.
 
 Both cars start together from the same spot and drive the same road; their traces feed the
 overlaid plots as they go, and at the end each drive's metrics are set beside the driver's own

@@ -38,7 +38,7 @@ from ndst_app.app.library import (
     warm_up,
 )
 from ndst_app.app.panels import NO_MODEL, NO_SESSION, TARGET_GUIDED, Panels
-from ndst_app.app.plots import GGCloud, TimeWindow
+from ndst_app.app.plots import SourceClouds, TimeWindow
 from ndst_app.app.recorder import Recorder
 from ndst_app.app.rerun_switch import RerunSwitch, open_live
 from ndst_app.app.scene import SceneView
@@ -110,7 +110,7 @@ class SimLoop:
         self.baseline_ok, self.baseline_note = baseline_status(cfg.models_dir)
         self.window = TimeWindow(cfg.plot_window_s, cfg.plot_hz)
         self._plot_every = max(1, round(self.world_cfg.control_hz / cfg.plot_hz))
-        self.cloud = GGCloud(cfg.gg_quantum_mps2)
+        self.cloud = SourceClouds(cfg.gg_quantum_mps2)  # the G-G points, per driver
         self.stats = st.TickStats()
         self.ticks = 0
         self.errors = 0
@@ -270,7 +270,8 @@ class SimLoop:
         new = self.obs[0]
         if self.mode is Mode.AUTOPILOT and not self.takeover:
             self._watch_off_road(new)
-        self.cloud.add(new.ay_mps2, new.ax_mps2)
+        who = "autopilot" if autopiloting and not self.takeover else "you"
+        self.cloud.add(who, new.ay_mps2, new.ax_mps2)
         # Sampled by simulated time: a late step must not draw the same speed twice.
         if new.frame % self._plot_every == 0:
             self.window.append(new.t_s, new.speed_mps, new.target_speed_mps)
@@ -718,7 +719,7 @@ class SimLoop:
         self.h.plots.show_ab(True)
         ref = f"your drive `{human.meta.session_id}`" if human is not None else "no drive of yours"
         self.h.ab_result.content = (
-            f"A/B on {self.track.name}: **A** baseline (translucent) against **B** {b.label}, "
+            f"A/B on {self.track.name}: **A** baseline (blue) against **B** {b.label} (red), "
             f"{distance_m:.0f} m; reference: {ref}."
         )
 

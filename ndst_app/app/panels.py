@@ -22,9 +22,9 @@ from viser import _messages
 from ndst_app.app import state as st
 from ndst_app.app.input import InputHub
 from ndst_app.app.input_js import input_script
-from ndst_app.app.plots import PlotsView
+from ndst_app.app.plots import AXES_FIX_JS, PlotsView
 from ndst_app.app.settings import AppConfig
-from ndst_app.sim.track import bundled_track_names
+from ndst_app.sim.track import bundled_track_names, load_track
 
 INPUT_BROWSER = "Browser: keyboard / gamepad"
 INPUT_JOYSTICK = "Local wheel / joystick"
@@ -32,6 +32,12 @@ NO_MODEL = "(no personal model)"
 NO_SESSION = "(no session)"
 TARGET_GUIDED = "Guided take (for Personalize)"
 TARGET_FREE = "Free: set speed / track zones"
+HUD_WIDTH_PX = 330  # the floating HUD: two A/B cars side by side still fit
+
+
+def track_descriptions(names: list[str]) -> dict[str, str]:
+    """Each bundled track's description, for the track list."""
+    return {n: load_track(n).description or "(no description)" for n in names}
 
 
 @dataclass
@@ -89,6 +95,7 @@ class Handles:
     target_mode: Any
     guided_seed: Any
     guided_note: Any
+    track_note: Any  # what the chosen track is (its file's description)
 
 
 @dataclass
@@ -130,7 +137,11 @@ class Panels:
         cfg = self.cfg
         gui.configure_theme(dark_mode=False, control_width="large", show_share_button=False)
         gui.set_panel_label("NDST: drive, personalize, compare")
-        hud = gui.add_html("<i>starting...</i>", order=0)
+        # The HUD floats over the top of the road view (the sky) in a panel of its own:
+        # scrolling through a tab's controls never takes speed, OFF ROAD or REC out of view.
+        cockpit = gui.add_panel()
+        with cockpit.add_tab("Cockpit", viser.Icon.GAUGE):
+            hud = gui.add_html("<i>starting...</i>")
         camera = gui.add_image(
             np.zeros((160, 320, 3), np.uint8),
             label="Car camera (what the network sees)",
@@ -142,9 +153,16 @@ class Panels:
         with tabs.add_tab("Drive", viser.Icon.STEERING_WHEEL):
             driver = gui.add_text("Driver", cfg.driver, hint="letters, digits, _ . -")
             names = bundled_track_names()
+            about = track_descriptions(names)
             track = gui.add_dropdown(
-                "Track", names, initial_value=cfg.track if cfg.track in names else names[0]
+                "Track",
+                names,
+                initial_value=cfg.track if cfg.track in names else names[0],
+                hint="; ".join(f"{n}: {d}" for n, d in about.items()),
             )
+            track_note = gui.add_markdown("")
+            with gui.add_folder("What each track is", expand_by_default=False):
+                gui.add_markdown("\n".join(f"- **{n}**: {d}" for n, d in about.items()))
             target_mode = gui.add_dropdown(
                 "Target",
                 (TARGET_GUIDED, TARGET_FREE),
@@ -188,19 +206,8 @@ class Panels:
         with tabs.add_tab("Coverage", viser.Icon.CHART_DOTS):
             coverage = gui.add_html("")
         with tabs.add_tab("Personalize", viser.Icon.USER):
-            epochs = gui.add_number("Epochs", cfg.budget.epochs, min=1, max=200, step=1)
-            lookahead = gui.add_checkbox(
-                "Road look-ahead",
-                cfg.budget.lookahead,
-                hint="default recipe, not the paper's: the PB also reads the road's curvature "
-                "400 m ahead from the track map (untick both for the paper's four-input PB)",
-            )
-            retrain_all_rows = gui.add_checkbox(
-                "Train again on all rows",
-                cfg.budget.retrain_all_rows,
-                hint="default recipe, not the paper's: once early stopping has chosen the epoch "
-                "count, train again on every row, the validation chunks too",
-            )
+            # Progress, status and the loss curve first: they are what one watches while a
+            # job runs, and the recipe below is set once.
             personalize = gui.add_button("Personalize", color="green", icon=viser.Icon.SPARKLES)
             cancel = gui.add_button("Cancel training", icon=viser.Icon.X, disabled=True)
             progress = gui.add_progress_bar(0.0, animated=False)
@@ -223,6 +230,21 @@ class Panels:
                 padding=(12, 16, 0, 0),
             )
             models = gui.add_markdown("")
+            with gui.add_folder("Recipe"):
+                epochs = gui.add_number("Epochs", cfg.budget.epochs, min=1, max=200, step=1)
+                lookahead = gui.add_checkbox(
+                    "Road look-ahead",
+                    cfg.budget.lookahead,
+                    hint="default recipe, not the paper's: the PB also reads the road's "
+                    "curvature 400 m ahead from the track map (untick both for the paper's "
+                    "four-input PB)",
+                )
+                retrain_all_rows = gui.add_checkbox(
+                    "Train again on all rows",
+                    cfg.budget.retrain_all_rows,
+                    hint="default recipe, not the paper's: once early stopping has chosen the "
+                    "epoch count, train again on every row, the validation chunks too",
+                )
         with tabs.add_tab("Autopilot", viser.Icon.ROBOT):
             model = gui.add_dropdown("Model", ("baseline",), initial_value="baseline")
             pb_on = gui.add_checkbox("PB on", True, hint="the personalized block (personal models)")
@@ -236,6 +258,11 @@ class Panels:
                 "The car drives itself from its camera. Any drive key takes over."
             )
         with tabs.add_tab("A/B", viser.Icon.ARROWS_SPLIT):
+            # The result first: the style table at the end of a drive is what this tab is for.
+            ab_result = gui.add_markdown(
+                "A (baseline, blue) and B (your personal model, red) drive the same track "
+                "at once; at the end, a style table against your own drive."
+            )
             ab_model = gui.add_dropdown("B: personal model", (NO_MODEL,), initial_value=NO_MODEL)
             ab_distance = gui.add_number(
                 "Distance m (0 = one lap)", float(cfg.ab_distance_m), min=0.0, step=100.0
@@ -243,10 +270,6 @@ class Panels:
             ab_start_speed = gui.add_number("Start speed m/s", 0.0, min=0.0, max=40.0, step=1.0)
             start_ab = gui.add_button("Start A/B", color="orange", icon=viser.Icon.ARROWS_SPLIT)
             stop_ab = gui.add_button("Stop A/B", icon=viser.Icon.PLAYER_STOP, disabled=True)
-            ab_result = gui.add_markdown(
-                "A (baseline, translucent) and B (your personal model) drive the same track "
-                "at once; at the end, a style table against your own drive."
-            )
         with tabs.add_tab("Stats", viser.Icon.GAUGE):
             stats = gui.add_markdown("")
         panel = gui.add_panel()
@@ -255,6 +278,7 @@ class Panels:
         panel.dock_right()
         panel.set_width(420)
         gui.main_panel.dock_left()
+        cockpit.float(x=-8, y=8, width=HUD_WIDTH_PX)
 
         h = Handles(
             hud, camera, driver, track, zones, set_speed, input_source, record, stop_recording,
@@ -264,7 +288,7 @@ class Panels:
             personalize, cancel, progress, job_status, loss_plot, models, model, pb_on,
             record_auto, start_auto, stop_auto, hand_back, auto_status, ab_model, ab_distance,
             ab_start_speed, start_ab, stop_ab, ab_result, stats, plots, target_mode,
-            guided_seed, guided_note,
+            guided_seed, guided_note, track_note,
         )  # fmt: skip
         self._wire(h)
         self.accepted = {
@@ -436,6 +460,7 @@ class Panels:
         client._websock_connection.queue_message(
             _messages.RunJavascriptMessage(source=input_script(text._impl.uuid, cfg.heartbeat_ms))
         )
+        client._websock_connection.queue_message(_messages.RunJavascriptMessage(source=AXES_FIX_JS))
         self.commands.put(st.ControlChanged(client.client_id))
 
     def _client_left(self, client: Any) -> None:

@@ -5,6 +5,10 @@ wants one shared, ascending x array per chart, so several traces in one chart sh
 union of their x values with NaN where a trace has no point (uPlot skips NaN points and
 ignores them when ranging). A drive's G-G cloud only grows, so points are kept once per small
 cell: a ten-minute drive stays a few hundred points and a 10 Hz refresh stays cheap.
+
+The G-G diagram is read in m/s^2 on both axes, with grey friction rings at 0.25 g steps (the
+car's grip ends near 0.8 g) and one cloud per driver: you and the autopilot apart in a drive,
+A, B and your own drive in an A/B. PB switches are marked on the speed plot.
 """
 
 from __future__ import annotations
@@ -23,7 +27,13 @@ COLOR_HUMAN = "#2f9e44"  # the driver's own recorded drive
 COLOR_TARGET = "#868e96"
 COLOR_AHEAD = "#1864ab"  # a guided take's targets still to come
 COLOR_NOW = "#e03131"
+COLOR_AUTOPILOT = "#ae3ec9"
+COLOR_RINGS = "#adb5bd"
+COLOR_PB_ON = "#2f9e44"
+COLOR_PB_OFF = "#212529"
 GG_RANGE_MPS2 = 10.0  # both G-G axes span +-this (the car's limit is about 8 m/s^2)
+G_MPS2 = 9.81
+RINGS_G = (0.25, 0.5, 0.75, 1.0)  # friction rings drawn on the G-G diagram
 # Speed axes are fixed, not auto-ranged: uPlot cannot auto-range series holding NaN.
 SPEED_RANGE_MPS = (0.0, 40.0)
 PADDING = (12, 16, 0, 0)  # top, right, bottom, left px: room for the top tick label
@@ -38,11 +48,13 @@ class TimeWindow:
         self._t: deque[float] = deque(maxlen=n)
         self._v: deque[float] = deque(maxlen=n)
         self._target: deque[float] = deque(maxlen=n)
+        self._mark: deque[float] = deque(maxlen=n)  # 1 PB switched on, 0 off, NaN neither
 
     def clear(self) -> None:
         self._t.clear()
         self._v.clear()
         self._target.clear()
+        self._mark.clear()
 
     def append(self, t_s: float, speed_mps: float, target_mps: float) -> None:
         if self._t and t_s < self._t[-1]:
@@ -50,6 +62,12 @@ class TimeWindow:
         self._t.append(t_s)
         self._v.append(speed_mps)
         self._target.append(target_mps)
+        self._mark.append(math.nan)
+
+    def mark_pb(self, on: bool) -> None:
+        """The PB was switched on (or off) at the newest sample."""
+        if self._mark:
+            self._mark[-1] = 1.0 if on else 0.0
 
     def __len__(self) -> int:
         return len(self._t)
@@ -60,6 +78,39 @@ class TimeWindow:
         v = np.fromiter(self._v, float, len(self._v))
         g = np.fromiter(self._target, float, len(self._target))
         return t[keep], v[keep], g[keep]
+
+    def pb_marks(self) -> tuple[np.ndarray, np.ndarray]:
+        """(speed where the PB was switched on, where off), NaN elsewhere, aligned with data()."""
+        t, v, _ = self.data()
+        m = np.fromiter(self._mark, float, len(self._mark))[len(self._mark) - len(t) :]
+        return np.where(m == 1.0, v, np.nan), np.where(m == 0.0, v, np.nan)
+
+
+class SourceClouds:
+    """A drive's G-G cloud per driver: the person and the autopilot apart."""
+
+    SOURCES = ("you", "autopilot")
+
+    def __init__(self, quantum_mps2: float) -> None:
+        self.clouds = {k: GGCloud(quantum_mps2) for k in self.SOURCES}
+
+    def add(self, source: str, ay_mps2: float, ax_mps2: float) -> bool:
+        return self.clouds[source].add(ay_mps2, ax_mps2)
+
+    def clear(self) -> None:
+        for c in self.clouds.values():
+            c.clear()
+
+    def __len__(self) -> int:
+        return sum(len(c) for c in self.clouds.values())
+
+
+def friction_rings(rings_g: Sequence[float] = RINGS_G, per_ring: int = 72) -> tuple:
+    """(ay, ax) dots on circles of these radii in g, as m/s^2: the rings of the G-G diagram."""
+    theta = np.linspace(0.0, 2.0 * np.pi, per_ring, endpoint=False)
+    r = np.repeat(np.asarray(rings_g, float) * G_MPS2, per_ring)
+    th = np.tile(theta, len(rings_g))
+    return r * np.sin(th), r * np.cos(th)
 
 
 class GGCloud:
@@ -132,6 +183,16 @@ def shared_x_data(series: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.n
     return tuple(out)
 
 
+def speed_plot_data(
+    window: TimeWindow, ahead: tuple[np.ndarray, np.ndarray] | None
+) -> tuple[np.ndarray, ...]:
+    """uPlot data (t, speed, target, target ahead, PB on, PB off) of the live speed plot."""
+    t, v, g, a = speed_with_ahead(window.data(), ahead)
+    on, off = window.pb_marks()
+    pad = np.full(len(t) - len(on), np.nan)
+    return t, v, g, a, np.concatenate([on, pad]), np.concatenate([off, pad])
+
+
 def speed_with_ahead(
     past: tuple[np.ndarray, np.ndarray, np.ndarray],
     ahead: tuple[np.ndarray, np.ndarray] | None,
@@ -194,21 +255,51 @@ class DistanceTrace:
 # ----------------------------------------------------------------------------- viser side
 
 
-def _line(label: str, color: str, width: float = 2.0, dash: tuple[float, ...] = ()) -> dict:
+def _line(
+    label: str, color: str, width: float = 2.0, dash: tuple[float, ...] = (), spans: bool = False
+) -> dict:
     s = {"label": label, "stroke": color, "width": width, "points": {"show": False}}
     if dash:
         s["dash"] = dash
+    if spans:
+        s["spanGaps"] = True  # other series' x values between this one's points are no gap
     return s
 
 
 def _dots(label: str, color: str, size: float = 3.0) -> dict:
-    # No line (width 0): G-G points are not a path; x is sorted by ay, not by time.
+    # No line: G-G points are not a path (x is sorted by ay, not by time). A dash of zero
+    # length draws nothing, while the width still gives the legend its coloured marker.
     return {
         "label": label,
         "stroke": color,
-        "width": 0,
+        "width": 2,
+        "dash": (0, 100000),
         "points": {"show": True, "size": size, "stroke": color, "fill": color, "width": 0},
     }
+
+
+GG_AXES = (
+    {"label": f"ay m/s² (left +); rings {', '.join(f'{r:g}' for r in RINGS_G)} g"},
+    {"label": "ax m/s² (1 g = 9.81)"},
+)
+
+# viser 1.1.1 computes a uPlot chart's axes when its scales change or it is resized; the G-G
+# scales are fixed, so a chart laid out before its panel had a size would keep no ticks at
+# all. This page script redraws a chart whose axes found no tick spacing (private hook: the
+# chart registry viser keeps for its own tests; viser is pinned).
+AXES_FIX_JS = r"""
+(function () {
+  if (window.__ndstAxesFix) return;
+  window.__ndstAxesFix = setInterval(() => {
+    const reg = (window.__viserTestpoints || {}).uplots || {};
+    for (const k of Object.keys(reg)) {
+      const c = reg[k].chart;
+      if (!c || !c.bbox || c.bbox.width <= 0) continue;
+      if (c.axes.some((a) => a.show && (!a._found || !a._found[1]))) c.redraw(false, true);
+    }
+  }, 500);
+})();
+"""
 
 
 @dataclass
@@ -226,17 +317,22 @@ class PlotsView:
             "x": {"time": False, "range": (-GG_RANGE_MPS2, GG_RANGE_MPS2)},
             "y": {"range": (-GG_RANGE_MPS2, GG_RANGE_MPS2)},
         }
-        gg_axes = ({"label": "ay m/s² (left +)"}, {"label": "ax m/s²"})
-        empty3 = (np.zeros(1), np.full(1, np.nan), np.full(1, np.nan))
-        empty4 = (np.zeros(1),) + tuple(np.full(1, np.nan) for _ in range(3))
+        self._rings = friction_rings()
+        rings = _dots("friction rings", COLOR_RINGS, 1.5)
+
+        def empty(n: int) -> tuple[np.ndarray, ...]:
+            return (np.zeros(1),) + tuple(np.full(1, np.nan) for _ in range(n - 1))
+
         self.live_speed = _Plot(
             gui.add_uplot(
-                empty4,
+                empty(6),
                 (
                     {"label": "t s"},
-                    _line("speed", COLOR_LIVE),
-                    _line("target", COLOR_TARGET, 1.5, (6, 4)),
+                    _line("speed", COLOR_LIVE, spans=True),
+                    _line("target", COLOR_TARGET, 1.5, (6, 4), spans=True),
                     _line("target ahead", COLOR_AHEAD, 2.0, (2, 3)),
+                    _dots("PB on", COLOR_PB_ON, 11.0),
+                    _dots("PB off", COLOR_PB_OFF, 11.0),
                 ),
                 title="Speed, last minute (m/s)",
                 scales={"x": {"time": False}, "y": {"range": SPEED_RANGE_MPS}},
@@ -244,28 +340,29 @@ class PlotsView:
                 aspect=1.6,
                 padding=PADDING,
             ),
-            4,
+            6,
         )
         self.live_gg = _Plot(
             gui.add_uplot(
-                empty3,
+                empty(5),
                 (
                     {"label": "ay"},
-                    _dots("this drive", COLOR_LIVE, 3.0),
+                    rings,
+                    _dots("you", COLOR_LIVE, 3.0),
+                    _dots("autopilot", COLOR_AUTOPILOT, 3.0),
                     _dots("now", COLOR_NOW, 9.0),
                 ),
                 title="G-G diagram of this drive",
                 scales=gg_scales,
-                axes=gg_axes,
+                axes=GG_AXES,
                 aspect=1.0,
                 padding=PADDING,
             ),
-            3,
+            5,
         )
-        empty5 = (np.zeros(1),) + tuple(np.full(1, np.nan) for _ in range(4))
         self.ab_speed = _Plot(
             gui.add_uplot(
-                empty5,
+                empty(5),
                 (
                     {"label": "distance m"},
                     _line("A baseline", COLOR_A),
@@ -284,21 +381,22 @@ class PlotsView:
         )
         self.ab_gg = _Plot(
             gui.add_uplot(
-                empty5[:4],
+                empty(5),
                 (
                     {"label": "ay"},
+                    rings,
                     _dots("A baseline", COLOR_A),
                     _dots("B personal", COLOR_B),
                     _dots("you", COLOR_HUMAN, 2.0),
                 ),
                 title="A/B: G-G diagrams",
                 scales=gg_scales,
-                axes=gg_axes,
+                axes=GG_AXES,
                 aspect=1.0,
                 padding=PADDING,
                 visible=False,
             ),
-            4,
+            5,
         )
 
     def show_ab(self, ab: bool) -> None:
@@ -316,15 +414,16 @@ class PlotsView:
     def update_live(
         self,
         window: TimeWindow,
-        cloud: GGCloud,
+        clouds: SourceClouds,
         now: tuple[float, float],
         ahead: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         """`ahead`: a guided take's targets to come (times, targets), drawn after the past."""
         if len(window):
-            self._set(self.live_speed, speed_with_ahead(window.data(), ahead))
-        ay, ax = cloud.points()
-        self._set(self.live_gg, shared_x_data([(ay, ax), (np.array([now[0]]), np.array([now[1]]))]))
+            self._set(self.live_speed, speed_plot_data(window, ahead))
+        series = [self._rings] + [clouds.clouds[k].points() for k in SourceClouds.SOURCES]
+        series.append((np.array([now[0]]), np.array([now[1]])))
+        self._set(self.live_gg, shared_x_data(series))
 
     def update_ab(
         self,
@@ -339,7 +438,7 @@ class PlotsView:
         if len(ref) < n:
             ref = np.concatenate([ref, np.full(n - len(ref), np.nan)])
         self._set(self.ab_speed, (a.x[:n], a.speed[:n], b.speed[:n], ref, target[:n]))
-        self._set(self.ab_gg, shared_x_data([c.points() for c in clouds]))
+        self._set(self.ab_gg, shared_x_data([self._rings] + [c.points() for c in clouds]))
 
     @property
     def updates(self) -> int:

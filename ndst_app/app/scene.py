@@ -17,9 +17,16 @@ from ndst_app.sim.road_mesh import road_meshes
 from ndst_app.sim.track import Track
 
 GRASS_RGB = (88, 140, 62)
+SKY_TOP_RGB = (74, 134, 200)  # the zenith of the 3D view's sky (a screen-space gradient)
+SKY_HORIZON_RGB = (214, 230, 244)  # the sky just above the horizon
+HAZE_RGB = (132, 168, 112)  # below the horizon, past the end of the ground mesh
 CAR_RGB = (214, 48, 49)  # the car being driven (human, autopilot, or B in A/B)
-GHOST_RGB = (28, 126, 214)  # A (the baseline) in A/B
-GHOST_OPACITY = 0.35
+GHOST_RGB = (20, 100, 230)  # A (the baseline) in A/B
+# A is drawn a little larger and half see-through: where the two cars overlap (they start on
+# the same spot) B shows inside A instead of the two boxes flickering into each other.
+GHOST_OPACITY = 0.6
+GHOST_SCALE = 1.06
+LABEL_HEIGHTS_M = (2.6, 3.5)  # B's and A's labels, one above the other when the cars meet
 # The browser's depth buffer is coarser than pybullet's: lift the markings a little more.
 MARKING_LIFT_M = {"surface": 0.0, "edge_lines": 0.04, "centre_dashes": 0.07}
 
@@ -50,6 +57,16 @@ def chase_pose(
     return position, look_at
 
 
+def sky_gradient(height_px: int = 256) -> np.ndarray:
+    """The 3D view's background: sky from the top to the middle, grass-coloured haze below
+    (where the ground mesh ends before the horizon), instead of viser's white."""
+    t = np.linspace(0.0, 1.0, height_px)[:, None]
+    top, horizon, haze = (np.array(c, float) for c in (SKY_TOP_RGB, SKY_HORIZON_RGB, HAZE_RGB))
+    upper = top + (horizon - top) * np.clip(t / 0.5, 0.0, 1.0)
+    rows = np.where(t < 0.5, upper, haze)
+    return np.repeat(rows[:, None, :], 4, axis=1).astype(np.uint8)
+
+
 class SceneView:
     """Road, ground and cars in viser's shared scene."""
 
@@ -61,6 +78,7 @@ class SceneView:
         self._cars: list = []
         self._smoothed_yaw: float | None = None
         self.track: Track | None = None
+        scene.set_background_image(sky_gradient(), format="png")
 
     # -- road ---------------------------------------------------------------------------
     def show_track(self, track: Track) -> None:
@@ -142,11 +160,12 @@ class SceneView:
             ghost = i == ghost_index
             rgb = GHOST_RGB if ghost else CAR_RGB
             opacity = GHOST_OPACITY if ghost else None
+            k = GHOST_SCALE if ghost else 1.0
             frame = self.scene.add_frame(f"/cars/{i}", show_axes=False)
             self.scene.add_box(
                 f"/cars/{i}/body",
                 color=rgb,
-                dimensions=(v.length_m, v.width_m, 0.8),
+                dimensions=(v.length_m * k, v.width_m * k, 0.8 * k),
                 position=(0.0, 0.0, 0.55),
                 opacity=opacity,
                 cast_shadow=False,
@@ -154,14 +173,15 @@ class SceneView:
             self.scene.add_box(
                 f"/cars/{i}/cabin",
                 color=tuple(int(c * 0.6) for c in rgb),
-                dimensions=(v.length_m * 0.5, v.width_m * 0.9, 0.6),
+                dimensions=(v.length_m * 0.5 * k, v.width_m * 0.9 * k, 0.6 * k),
                 position=(-0.3, 0.0, 1.25),
                 opacity=opacity,
                 cast_shadow=False,
             )
             self._cars.append(frame)
             if label:
-                self.scene.add_label(f"/cars/{i}/label", label, position=(0.0, 0.0, 2.6))
+                height = LABEL_HEIGHTS_M[min(i, len(LABEL_HEIGHTS_M) - 1)]
+                self.scene.add_label(f"/cars/{i}/label", label, position=(0.0, 0.0, height))
         self._smoothed_yaw = None
 
     def update_cars(self, poses: list[tuple[float, float, float]]) -> None:

@@ -41,6 +41,18 @@ class App:
         self.server = viser.ViserServer(host=cfg.host, port=cfg.port, verbose=False)
         try:
             self.server.scene.configure_default_lights(cast_shadow=False)
+            # No image-based lighting: flat-coloured boxes and road meshes look the same under
+            # the default lights alone, and a software-rendered frame at 1920x1080 takes about
+            # a third less without sampling the environment map per pixel (docs/design.md).
+            self.server.scene.configure_environment_map(None, environment_intensity=0.0)
+            # What the environment gave instead: light from the sky above, dimmer from below,
+            # so that faces away from the default lights (the back of the car) are not black.
+            self.server.scene.add_light_hemisphere(
+                "/lights/sky",
+                sky_color=(235, 242, 255),
+                ground_color=(120, 130, 110),
+                intensity=2.0,
+            )
             self.panels = Panels(self.server, cfg, self.commands, self.hub)
             self.scene = SceneView(self.server.scene, VehicleConfig())
             self.loop = SimLoop(cfg, self.panels, self.scene, self.hub, self.commands)

@@ -144,10 +144,20 @@ def _guidance_html(g: Guidance | None) -> str:
     )
 
 
-def _car_html(c: HudState) -> str:
+def _meter(label: str, value: float, color: str, centred: bool, numbers: bool) -> str:
+    sign = "+" if centred else ""
+    text = f"{label} {value:{sign}.2f}" if numbers else label
+    return (
+        f'<div style="flex:1;min-width:0"><div style="font-size:0.72em;color:#495057;'
+        f'white-space:nowrap;overflow:hidden">{text}</div>'
+        f"{_bar(value, color, centred)}</div>"
+    )
+
+
+def _car_html(c: HudState, numbers: bool = True) -> str:
     warn = (
-        '<div style="background:#e03131;color:white;font-weight:700;text-align:center;'
-        'border-radius:4px;padding:2px 0;margin:3px 0">OFF ROAD</div>'
+        '<span style="background:#e03131;color:white;font-weight:700;border-radius:4px;'
+        'padding:1px 6px;margin-left:auto" data-testid="off-road">OFF ROAD</span>'
         if c.off_road
         else ""
     )
@@ -158,45 +168,49 @@ def _car_html(c: HudState) -> str:
     )
     return (
         f'<div style="flex:1;min-width:0">{title}'
-        f'<div style="display:flex;align-items:baseline;gap:8px">'
+        f'<div style="display:flex;align-items:baseline;gap:6px;flex-wrap:wrap">'
         f'<span style="font-size:1.9em;font-weight:700" data-testid="hud-speed">'
         f"{c.speed_mps * 3.6:.0f}</span>"
-        f'<span>km/h</span><span style="color:#868e96">({c.speed_mps:.1f} m/s)</span></div>'
+        f'<span>km/h</span><span style="color:#868e96">({c.speed_mps:.1f} m/s)</span>{warn}'
+        "</div>"
         f'<div style="font-size:0.85em">target {c.target_mps * 3.6:.0f} km/h '
         f"({c.target_mps:.1f} m/s) &middot; lap {c.lap}</div>"
         f"{_guidance_html(c.guidance)}"
-        f'<div style="font-size:0.75em;color:#495057">steering {c.steering:+.2f}</div>'
-        f"{_bar(c.steering, '#7048e8', centred=True)}"
-        f'<div style="font-size:0.75em;color:#495057">throttle {c.throttle:.2f}</div>'
-        f"{_bar(c.throttle, '#2f9e44')}"
-        f'<div style="font-size:0.75em;color:#495057">brake {c.brake:.2f}</div>'
-        f"{_bar(c.brake, '#e03131')}{warn}</div>"
+        '<div style="display:flex;gap:6px">'
+        f"{_meter('steer', c.steering, '#7048e8', True, numbers)}"
+        f"{_meter('throttle', c.throttle, '#2f9e44', False, numbers)}"
+        f"{_meter('brake', c.brake, '#e03131', False, numbers)}</div></div>"
     )
 
 
 def hud_html(banner: HudBanner, cars: Sequence[HudState]) -> str:
     parts = [f"<b>{html.escape(banner.mode)}</b>"]
     if banner.pb_weight is not None:
-        parts.append(f"PB {'on' if banner.pb_weight >= 0.5 else 'off'} ({banner.pb_weight:.2f})")
+        on = banner.pb_weight >= 0.5
+        parts.append(
+            f'<span style="font-weight:700;color:{"#2f9e44" if on else "#868e96"}" '
+            f'data-testid="hud-pb">PB {"on" if on else "off"}</span> ({banner.pb_weight:.2f})'
+        )
     if banner.recording:
         dot = "#868e96" if banner.paused else "#e03131"
         state = "PAUSED" if banner.paused else "REC"
         parts.append(
-            f'<span style="color:{dot};font-weight:700">&#9679; {state}</span> '
-            f"{banner.rec_s:.0f} s, {banner.rec_frames} frames"
+            f'<span style="color:{dot};font-weight:700" data-testid="hud-rec">&#9679; {state}'
+            f"</span> {banner.rec_s:.0f} s, {banner.rec_frames} frames"
         )
     head = " &middot; ".join(parts)
     note = (
-        f'<div style="background:#fff3bf;border-radius:4px;padding:2px 6px;margin-top:3px">'
-        f"{html.escape(banner.note)}</div>"
+        f'<div style="background:#fff3bf;border-radius:4px;padding:2px 6px;margin-top:3px;'
+        f'font-size:0.85em" data-testid="hud-note">{html.escape(banner.note)}</div>'
         if banner.note
         else ""
     )
-    body = "".join(_car_html(c) for c in cars)
+    # Two cars side by side (A/B) leave no room for the numbers beside the bars.
+    body = "".join(_car_html(c, numbers=len(cars) == 1) for c in cars)
     return (
         f'<div style="font-family:sans-serif;line-height:1.25" data-testid="hud">'
-        f"<div>{head}</div>{note}"
-        f'<div style="display:flex;gap:10px;margin-top:4px">{body}</div></div>'
+        f"<div>{head}</div>"
+        f'<div style="display:flex;gap:10px;margin-top:2px">{body}</div>{note}</div>'
     )
 
 

@@ -33,6 +33,7 @@ class Views:
         self.h = loop.h
         self._due: dict[str, float] = {}
         self._newest_session: str | None = None
+        self._pb_on: bool | None = None  # the PB state last drawn on the speed plot
 
     def _due_now(self, key: str, now: float, hz: float) -> bool:
         due = self._due.get(key, 0.0)
@@ -99,9 +100,23 @@ class Views:
             self.h.plots.update_ab(ab.traces[AB_A], ab.traces[AB_B], ab.human_trace, ab.clouds)
             return
         o = loop.obs[0]
+        self._mark_pb_switch()
         self.h.plots.update_live(
             loop.window, loop.cloud, (o.ay_mps2, o.ax_mps2), self._targets_ahead(o)
         )
+
+    def _mark_pb_switch(self) -> None:
+        """A dot on the speed plot where the autopilot's PB went on or off (its weight crossing
+        one half of the 0.5 s blend)."""
+        loop = self.loop
+        auto = loop.autopilot if loop.mode is Mode.AUTOPILOT else None
+        if auto is None or not auto.driver.has_pb:
+            self._pb_on = None
+            return
+        on = auto.driver.pb_weight >= 0.5
+        if self._pb_on is not None and on != self._pb_on:
+            loop.window.mark_pb(on)
+        self._pb_on = on
 
     def _targets_ahead(self, o: Any) -> tuple[np.ndarray, np.ndarray] | None:
         """A guided take's targets over the next plot_ahead_s, placed in time at the current
@@ -214,6 +229,7 @@ class Views:
         """Under the target choice: what a guided take asks for, and what the track cannot
         give (a gentle driver's top speed on short straights)."""
         loop = self.loop
+        self.h.track_note.content = f"*{loop.track.description or loop.track.name}*"
         if not loop.target.guided:
             self.h.guided_note.content = (
                 "Free driving: the set speed (or the track's zones) is the target."
