@@ -66,6 +66,7 @@ def close_notifications(page) -> None:
     for toast in page.get_by_role("alert").all():
         with contextlib.suppress(Exception):  # a toast that closed by itself meanwhile
             toast.get_by_role("button").first.click(timeout=3000)
+    time.sleep(1.0)  # their fade-out, which a screenshot would catch half-way
 
 
 def run(out: Path, chromium: str) -> None:
@@ -86,7 +87,8 @@ def run(out: Path, chromium: str) -> None:
             budget=TrainBudget(epochs=1, patience_epochs=1, chunk_s=5.0),
             rerun_target="save",
             rerun_dir=root / "rerun",
-            ab_timeout_s=90.0,  # a one-epoch PB may not get round; the table comes anyway
+            ab_timeout_s=40.0,  # a one-epoch PB may not get round; the table comes anyway
+            autopilot_off_road_s=2.0,
         )
         app = App(cfg).start()
         pw = sync_playwright().start()
@@ -142,14 +144,17 @@ def run(out: Path, chromium: str) -> None:
             # A/B: both cars on the road, then the style table.
             page.get_by_role("tab", name="A/B").click()
             field(page, "Distance m (0 = one lap)").fill("400")
+            # A flying start: a one-epoch PB need not launch from standstill (the default, 0).
+            field(page, "Start speed m/s").fill("12")
             wait_until(lambda: loop.h.ab_distance.value == 400, what="the distance")
+            wait_until(lambda: loop.h.ab_start_speed.value == 12, what="the start speed")
             page.get_by_role("button", name="Start A/B").click()
             wait_until(lambda: loop.mode is Mode.AB and loop.ab is not None, what="A/B")
-            wait_until(lambda: max(o.progress_m for o in loop.obs) > 40.0, what="the cars")
-            time.sleep(1.0)
+            # Early, while the two are close: a one-epoch B may fall behind the baseline.
+            wait_until(lambda: max(o.progress_m for o in loop.obs) > 30.0, what="the cars")
             close_notifications(page)
             save(page.screenshot(), out / "cockpit-ab.png")
-            wait_until(lambda: loop.ab is not None and loop.ab.done, 200.0, "the A/B end")
+            wait_until(lambda: loop.ab is not None and loop.ab.done, 400.0, "the A/B end")
             page.get_by_text("A/B finished").first.wait_for()
             time.sleep(1.0)
             close_notifications(page)

@@ -148,7 +148,10 @@ def test_session_list_and_coverage_texts():
         }
     ]
     md = sessions_markdown(rows, "alice")
-    assert "| s1 | circuit-train | human | 61 | 1220 | incomplete |" in md
+    cells = [c.replace("&nbsp;", "").strip() for c in md.splitlines()[-1].split("|")[1:-1]]
+    assert cells == ["s1", "circuit-train", "human", "61", "1220", "incomplete"]
+    # A gap before each header after the first: viser's tables have no cell padding.
+    assert "| &nbsp;&nbsp;s | &nbsp;&nbsp;frames |" in md
     live = LiveCoverage()
     html = coverage_html(live.view(None))
     assert "Still to drive" in html and "launches from standstill: 0 of 3" in html
@@ -171,7 +174,7 @@ def test_style_table_names_the_closer_drive():
         fb,
     )
     assert "Closer to you: B (personalized)" in md
-    assert "| mean speed, m/s | 10 | 14 | 15 | B |" in md
+    assert "| mean speed, m/s | 10 | 14 | 15 | &nbsp;&nbsp;B |" in md
     # A car that left the road cannot be the closer one, whatever its numbers.
     md = style_table_markdown(a, b, h, ab_verdict(clean, crashed, fa, fb), fa, fb)
     assert "Closer to you: A (baseline)" in md and "B (personalized) left the road" in md
@@ -258,3 +261,12 @@ def test_pb_switches_are_marked_on_the_speed_plot():
     w.clear()
     w.mark_pb(True)  # nothing to mark on an empty window
     assert len(w) == 0
+
+
+def test_the_3d_view_has_a_sky_not_white():
+    from ndst_app.app.scene import HAZE_RGB, SKY_TOP_RGB, sky_gradient
+
+    sky = sky_gradient(100)
+    assert sky.shape[0] == 100 and sky.shape[2] == 3 and sky.dtype == np.uint8
+    assert tuple(sky[0, 0]) == SKY_TOP_RGB and tuple(sky[-1, 0]) == HAZE_RGB
+    assert (sky.reshape(-1, 3) < 250).any(axis=1).all()  # no white row

@@ -125,14 +125,17 @@ SCROLL_TABS_TO_END_JS = """() => {
 
 
 def in_viewport(page, selector, width, height):
-    box = page.locator(selector).first.bounding_box()
-    return (
-        box is not None
-        and box["x"] >= 0
-        and box["y"] >= 0
-        and box["x"] + box["width"] <= width
-        and box["y"] + box["height"] <= height
+    """Whether the element lies inside the viewport, measured in the page in one go (the HUD
+    is redrawn ten times a second)."""
+    box = page.evaluate(
+        "(sel) => { const e = document.querySelector(sel); if (!e) return null;"
+        " const r = e.getBoundingClientRect(); return [r.x, r.y, r.width, r.height]; }",
+        selector,
     )
+    if box is None:
+        return False
+    x, y, w, h = box
+    return w > 0 and h > 0 and x >= 0 and y >= 0 and x + w <= width and y + h <= height
 
 
 def close_toasts(page):
@@ -149,13 +152,14 @@ def test_the_hud_stays_in_view_at_1280x800_when_the_tabs_scroll_to_their_end(env
         time.sleep(1.0)  # viser shows its WebGL toast a moment after the page loads
         close_toasts(page)
         page.get_by_text("Clean a session").first.click()  # the Drive tab at its longest
-        assert in_viewport(page, '[data-testid="hud-speed"]', 1280, 800)
+        wait_until(lambda: in_viewport(page, '[data-testid="hud-speed"]', 1280, 800), 10.0, "HUD")
         scrolled = page.evaluate(SCROLL_TABS_TO_END_JS)
         assert scrolled is not None and scrolled["scrolled"] > 0, scrolled  # it did scroll
         page.get_by_role("button", name="Use all of it again").wait_for()
         time.sleep(0.5)
         assert page.get_by_role("button", name="Use all of it again").is_visible()
-        assert in_viewport(page, '[data-testid="hud-speed"]', 1280, 800)
+        hud_seen = lambda: in_viewport(page, '[data-testid="hud-speed"]', 1280, 800)  # noqa: E731
+        wait_until(hud_seen, 10.0, "the HUD in view after scrolling")
         # Not under anything either: the element at its centre is the speed itself.
         on_top = page.evaluate(
             """() => { const e = document.querySelector('[data-testid="hud-speed"]');
@@ -197,5 +201,41 @@ def test_the_gg_plot_has_axis_labels_with_numbers(env):
         # The numbers are on the page, not only in the chart's state.
         chart = page.locator(".uplot-container").filter(has_text="G-G diagram of this drive")
         assert chart.is_visible()
+    finally:
+        page.close()
+
+
+def throttle(hub):
+    reading = hub.reading()
+    return reading is not None and reading.keys.throttle
+
+
+def test_keys_drive_after_a_dropdown_and_the_hud_says_when_a_text_field_has_them(env):
+    app = env["app"]
+    page = open_page(env, 1280, 800)
+    try:
+        time.sleep(1.0)
+        close_toasts(page)
+        wait_until(lambda: app.hub.status().kind == inp.OK, what="this page to drive")
+        hud = page.locator('[data-testid="hud"]')
+        # A text field keeps its keys, and the HUD says how to get them back.
+        driver = page.locator("xpath=//label[normalize-space()='Driver']/../../..//input").first
+        driver.click()
+        wait_until(lambda: app.hub.status().typing, what="typing")
+        wait_until(lambda: "Keys go to the text field" in hud.inner_text(), what="the HUD")
+        page.keyboard.press("KeyW")
+        assert not throttle(app.hub)
+        page.keyboard.press("Escape")  # out of the text field
+        wait_until(lambda: not app.hub.status().typing, what="the keys back")
+        # A dropdown that was used keeps the focus, but not the keys.
+        target = page.locator("xpath=//label[normalize-space()='Target']/../../..//input").first
+        target.click()
+        page.get_by_role("option", name="Guided take (for Personalize)").click()
+        page.keyboard.down("KeyW")
+        try:
+            wait_until(lambda: throttle(app.hub), what="W from the dropdown")
+            assert not app.hub.status().typing
+        finally:
+            page.keyboard.up("KeyW")
     finally:
         page.close()

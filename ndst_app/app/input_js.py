@@ -5,8 +5,8 @@ page needs its own listeners. They sit on `window` in the capture phase, which r
 viser's document listeners: `stopImmediatePropagation` keeps the camera still and
 `preventDefault` keeps Space and the arrows from scrolling or pressing a focused button.
 Text fields are left alone, so a driver name can still contain a "w"; anything else that has
-the focus (a checkbox, a button, a dropdown, which is a read-only input) does not stop the
-keys from driving, and Escape in a text field hands the keys back to the car.
+the focus (a checkbox, a button, a dropdown whose list is closed) does not stop the keys from
+driving, and Escape in a text field hands the keys back to the car.
 
 The state travels as the value of a hidden per-client text input, through viser's own
 websocket (`window.__viserMutable.sendMessage`, a private hook: viser is pinned exactly and a
@@ -41,7 +41,11 @@ _TEMPLATE = r"""
     if (!t || !t.tagName) return false;
     const n = t.tagName;
     if (n === "INPUT") {
-      // A dropdown is a read-only input: it takes no typed text, so the keys drive.
+      // A dropdown (viser's are searchable comboboxes) takes typed text only while its list
+      // is open: once an option is picked, it keeps the focus but the keys drive again.
+      if (t.getAttribute("aria-haspopup") === "listbox" || t.getAttribute("role") === "combobox") {
+        return t.getAttribute("aria-expanded") === "true";
+      }
       return TEXT_TYPES.has((t.type || "text").toLowerCase()) && !t.readOnly && !t.disabled;
     }
     return n === "TEXTAREA" || t.isContentEditable;

@@ -220,17 +220,19 @@ def sessions_markdown(rows: Sequence[Mapping[str, Any]], driver: str) -> str:
         return "Enter a driver name to see and record sessions."
     if not rows:
         return f"No sessions of **{driver}** yet: press Record and drive."
+    # viser's tables have no cell padding: without a gap the headers run together ("sframes").
+    gap = "&nbsp;&nbsp;"
     lines = [
         f"**{driver}**: {len(rows)} session(s)",
         "",
-        "| session | track | source | s | frames | training |",
+        f"| session | {gap}track | {gap}source | {gap}s | {gap}frames | {gap}training |",
         "|---|---|---|---:|---:|---|",
     ]
     for r in rows:
         use = r["training"] if r["complete"] else "incomplete"
         lines.append(
-            f"| {r['id']} | {r['track']} | {r['source']} | {r['duration_s']:.0f} | "
-            f"{r['frames']} | {use} |"
+            f"| {r['id']} | {gap}{r['track']} | {gap}{r['source']} | {r['duration_s']:.0f} | "
+            f"{r['frames']} | {gap}{use} |"
         )
     return "\n".join(lines)
 
@@ -321,14 +323,18 @@ def style_table_markdown(
     fid_b: Mapping[str, Any] | None = None,
 ) -> str:
     """Metrics of A, B and the human side by side, which is closer per measure, and overall."""
-    lines = ["| metric | A baseline | B personal | you | closer |", "|---|---:|---:|---:|---|"]
+    gap = "&nbsp;&nbsp;"  # viser's tables have no cell padding ("youcloser")
+    lines = [
+        f"| metric | {gap}A baseline | {gap}B personal | {gap}you | {gap}closer |",
+        "|---|---:|---:|---:|---|",
+    ]
     per = verdict.per_measure if verdict is not None else {}
     for key, label in STYLE_ROWS:
         h = human.get(key) if human else None
         closer = per.get(key, "")
         closer = closer.split(" ")[0] if closer not in ("tie", "-", "") else closer
         lines.append(
-            f"| {label} | {_fmt(a.get(key))} | {_fmt(b.get(key))} | {_fmt(h)} | {closer} |"
+            f"| {label} | {_fmt(a.get(key))} | {_fmt(b.get(key))} | {_fmt(h)} | {gap}{closer} |"
         )
     if human is None or verdict is None:
         lines += ["", "No recorded drive of yours on this track: nothing to compare with."]

@@ -226,8 +226,8 @@ class Views:
         self.h.coverage.content = texts.coverage_html(view)
 
     def guided_note(self) -> None:
-        """Under the target choice: what a guided take asks for, and what the track cannot
-        give (a gentle driver's top speed on short straights)."""
+        """Under the track: what it is; under the target choice: what a guided take asks for,
+        and what the track cannot give (a gentle driver's top speed on short straights)."""
         loop = self.loop
         self.h.track_note.content = f"*{loop.track.description or loop.track.name}*"
         if not loop.target.guided:
