@@ -102,14 +102,7 @@ def run(out: Path, chromium: str) -> None:
             close_notifications(page)
             loop = app.loop
 
-            # A manual drive: W, a little steering, W again.
-            page.mouse.click(620, 600)
-            page.keyboard.down("KeyW")
-            time.sleep(4.0)
-            save(page.screenshot(), out / "cockpit-drive.png")
-            page.keyboard.up("KeyW")
-
-            # Personalize on a tiny budget, so that the autopilot and A/B have a PB.
+            # Personalize first, on a tiny budget, so that the autopilot and A/B have a PB.
             page.get_by_role("tab", name="Personalize").click()
             page.get_by_role("button", name="Personalize", exact=True).click()
             wait_until(lambda: loop.training.job is not None, what="the job")
@@ -117,8 +110,18 @@ def run(out: Path, chromium: str) -> None:
             if loop.training.job.state.error is not None:
                 raise RuntimeError(f"personalize failed: {loop.training.job.state.error}")
             wait_until(lambda: loop.h.model.value.startswith("personal:"), what="the new model")
+            page.get_by_role("tab", name="Drive").click()
+            close_notifications(page)
+
+            # A manual drive: W held until the car goes at 14 m/s (however slow the machine).
+            page.mouse.click(620, 600)
+            page.keyboard.down("KeyW")
+            wait_until(lambda: loop.obs[0].speed_mps > 14.0, 60.0, "14 m/s")
+            save(page.screenshot(), out / "cockpit-drive.png")
+            page.keyboard.up("KeyW")
 
             # The autopilot with the PB: off, then on again (the dots on the speed plot).
+            # It takes over from the moving car: a one-epoch PB need not launch from standstill.
             page.get_by_role("tab", name="Autopilot").click()
             page.get_by_role("button", name="Start autopilot").click()
             wait_until(lambda: loop.mode is Mode.AUTOPILOT, what="the autopilot")

@@ -151,7 +151,8 @@ def test_session_list_and_coverage_texts():
     cells = [c.replace("&nbsp;", "").strip() for c in md.splitlines()[-1].split("|")[1:-1]]
     assert cells == ["s1", "circuit-train", "human", "61", "1220", "incomplete"]
     # A gap before each header after the first: viser's tables have no cell padding.
-    assert "| &nbsp;&nbsp;s | &nbsp;&nbsp;frames |" in md
+    assert "| &nbsp;&nbsp;s | &nbsp;&nbsp;frames&nbsp;&nbsp; | training |" in md
+    assert md.endswith("| incomplete |")
     live = LiveCoverage()
     html = coverage_html(live.view(None))
     assert "Still to drive" in html and "launches from standstill: 0 of 3" in html

@@ -225,14 +225,14 @@ def sessions_markdown(rows: Sequence[Mapping[str, Any]], driver: str) -> str:
     lines = [
         f"**{driver}**: {len(rows)} session(s)",
         "",
-        f"| session | {gap}track | {gap}source | {gap}s | {gap}frames | {gap}training |",
+        f"| session | {gap}track | {gap}source | {gap}s | {gap}frames{gap} | training |",
         "|---|---|---|---:|---:|---|",
     ]
     for r in rows:
         use = r["training"] if r["complete"] else "incomplete"
         lines.append(
             f"| {r['id']} | {gap}{r['track']} | {gap}{r['source']} | {r['duration_s']:.0f} | "
-            f"{r['frames']} | {gap}{use} |"
+            f"{r['frames']}{gap} | {use} |"
         )
     return "\n".join(lines)
 
