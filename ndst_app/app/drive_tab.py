@@ -105,7 +105,7 @@ class DriveTab:
         if loop.rerun.live is not None:
             loop.rerun.live.log_track(track.name)
         self.h.zones.visible = bool(track.speed_zones)
-        loop.views.guided_note(loop.target)
+        loop.views.guided_note(loop.target, loop.track)
 
     def set_input_source(self, source: str, client_id: int | None) -> None:
         loop = self.loop

@@ -36,7 +36,7 @@ from ndst_app.app.library import DriverData, baseline_status, warm_up
 from ndst_app.app.loaded import AutopilotLoad
 from ndst_app.app.modes import ABMode, AutopilotMode, ManualMode
 from ndst_app.app.panels import TARGET_GUIDED, Panels
-from ndst_app.app.plots import GGCloud, TimeWindow
+from ndst_app.app.plots import SourceClouds, TimeWindow
 from ndst_app.app.recorder import Recorder
 from ndst_app.app.render_worker import FramesAhead, start_worker
 from ndst_app.app.rerun_switch import RerunSwitch, open_live
@@ -101,7 +101,7 @@ class SimLoop:
         self.baseline_ok, self.baseline_note = baseline_status(cfg.models_dir)
         self.window = TimeWindow(cfg.plot_window_s, cfg.plot_hz)
         self.plot_every = max(1, round(self.world_cfg.control_hz / cfg.plot_hz))
-        self.cloud = GGCloud(cfg.gg_quantum_mps2)
+        self.cloud = SourceClouds(cfg.gg_quantum_mps2)  # the G-G points, per driver
         self.stats = LoopStats()
         self.ticks = 0
         self.errors = 0
@@ -130,7 +130,7 @@ class SimLoop:
         self.scene.show_track(self.track)
         self.scene.set_cars(None)
         self.h.zones.visible = bool(self.track.speed_zones)
-        self.views.guided_note(self.target)
+        self.views.guided_note(self.target, self.track)
         self.views.buttons(self.button_state())
         self.views.models(None, self.baseline_ok, self.baseline_note)
         self.tab.set_driver(cfg.driver)
@@ -280,7 +280,7 @@ class SimLoop:
             case st.SetTarget(use_zones=zones, speed_mps=v, guided=guided, seed=seed):
                 self.target.use_zones, self.target.speed_mps = zones, float(v)
                 self.target.set_guided(guided, int(seed))
-                self.views.guided_note(self.target)
+                self.views.guided_note(self.target, self.track)
                 self.views.buttons(self.button_state())
             case st.SetInputSource(source=source):
                 tab.set_input_source(source, cmd.client_id)

@@ -35,7 +35,8 @@ BRAKE = Control(0.0, 0.0, 1.0)
 def drive_one_car(
     loop: SimLoop, u: Control, extra: dict[str, float] | None, writing: bool
 ) -> Observation:
-    """Record, log and step the single car with command u; returns its new observation."""
+    """Record, log and step the single car with command u; returns its new observation.
+    `extra` (the policy's row) is given when the autopilot drives: its G-G points are its own."""
     if loop.recorder.recording:
         if writing:
             loop.recorder.write(loop.seen(0), u, extra)
@@ -47,7 +48,7 @@ def drive_one_car(
     loop.last_controls = [u]
     loop.obs = loop.world.step([u])
     new = loop.obs[0]
-    loop.cloud.add(new.ay_mps2, new.ax_mps2)
+    loop.cloud.add("you" if extra is None else "autopilot", new.ay_mps2, new.ax_mps2)
     # Sampled by simulated time: a late step must not draw the same speed twice.
     if new.frame % loop.plot_every == 0:
         loop.window.append(new.t_s, new.speed_mps, new.target_speed_mps)
@@ -315,8 +316,8 @@ def begin_ab(loop: SimLoop, load: ABLoad) -> None:
     loop.h.plots.show_ab(True)
     ref = f"your drive `{human.meta.session_id}`" if human is not None else "no drive of yours"
     loop.h.ab_result.content = (
-        f"A/B on {loop.track.name}: **A** baseline (translucent) against **B** "
-        f"{load.b.label}, {distance_m:.0f} m; reference: {ref}."
+        f"A/B on {loop.track.name}: **A** baseline (blue) against **B** "
+        f"{load.b.label} (red), {distance_m:.0f} m; reference: {ref}."
     )
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import logging
+import math
 import queue
 import signal
 import sys
@@ -40,6 +41,18 @@ class App:
         self.server = viser.ViserServer(host=cfg.host, port=cfg.port, verbose=False)
         try:
             self.server.scene.configure_default_lights(cast_shadow=False)
+            # No image-based lighting: flat-coloured boxes and road meshes look the same under
+            # the default lights alone, and a software-rendered frame at 1920x1080 takes about
+            # a third less without sampling the environment map per pixel (docs/design.md).
+            self.server.scene.configure_environment_map(None, environment_intensity=0.0)
+            # What the environment gave instead: light from the sky above, dimmer from below,
+            # so that faces away from the default lights (the back of the car) are not black.
+            self.server.scene.add_light_hemisphere(
+                "/lights/sky",
+                sky_color=(235, 242, 255),
+                ground_color=(120, 130, 110),
+                intensity=2.0,
+            )
             self.panels = Panels(self.server, cfg, self.commands, self.hub)
             self.scene = SceneView(self.server.scene, VehicleConfig())
             self.loop = SimLoop(cfg, self.panels, self.scene, self.hub, self.commands)
@@ -86,6 +99,7 @@ def config_from_args(args: argparse.Namespace) -> AppConfig:
         host=args.host,
         port=int(args.port),
         open_browser=not args.no_browser,
+        input_timeout_s=float(args.input_timeout),
         rerun_target=args.rerun,
         rerun_web_port=int(args.rerun_port),
     )
@@ -98,6 +112,9 @@ def _interrupt(signum: int, frame: object) -> None:
 def serve(args: argparse.Namespace) -> int:
     """Run the GUI until interrupted; returns the exit code."""
     cfg = config_from_args(args)
+    if not math.isfinite(cfg.input_timeout_s):
+        print("ndst-app serve: error: --input-timeout must be a finite number", file=sys.stderr)
+        return 2
     problem = bind_problem(cfg.host, cfg.port)
     if problem is not None:
         print(f"ndst-app serve: error: {problem}", file=sys.stderr)

@@ -15,7 +15,7 @@ import numpy as np
 
 from ndst_app.app import texts
 from ndst_app.app.ab import AB_A, AB_B, LABELS
-from ndst_app.app.plots import DistanceTrace, GGCloud, TimeWindow
+from ndst_app.app.plots import DistanceTrace, GGCloud, SourceClouds, TimeWindow
 from ndst_app.app.state import Guidance, Mode
 from ndst_app.app.stats import percentile
 from ndst_app.types import Control, Observation
@@ -38,7 +38,7 @@ class LivePlots:
     """The speed and G-G plots of the single car."""
 
     window: TimeWindow  # speed and target over the last minute
-    cloud: GGCloud  # the drive's G-G points
+    cloud: SourceClouds  # the drive's G-G points, per driver
     now: tuple[float, float]  # (ay, ax) m/s^2 this step
     # A guided take's targets to come (t_s, m/s), or None; computed only when plotted.
     ahead: Callable[[], tuple[np.ndarray, np.ndarray] | None]
@@ -113,11 +113,10 @@ def _banner(loop: SimLoop) -> tuple[str, float | None]:
         if not loop.takeover:
             note = texts.guard_note(d.rule_counts, d.last.get("guard", 0.0))
     human_driving = loop.mode is Mode.MANUAL or loop.takeover
-    if human_driving and loop.human_driver.silent:
-        if loop.hub.controller is None and loop.human.source == "browser":
-            note = note or "Nobody drives: press Take control."
-        else:
-            note = note or "Input silent (tab hidden, or no input yet): the car brakes."
+    if human_driving and loop.human.source == "browser":
+        note = note or texts.input_note(loop.hub.status())
+    elif human_driving and loop.human_driver.silent:
+        note = note or "Dead-man stop: no joystick reading on this machine, so the car brakes."
     return note, pb
 
 

@@ -13,6 +13,7 @@ from typing import Any
 
 from ndst_app.analysis.coverage import PHASES
 from ndst_app.analysis.verdict import Verdict
+from ndst_app.app import input as inp
 from ndst_app.app.live_coverage import CoverageView
 from ndst_app.app.state import Guidance
 from ndst_app.drivers.guard_rules import rules_of
@@ -67,6 +68,38 @@ def guard_note(counts: Mapping[str, int], last_mask: float) -> str:
     return head + (f" Steps so far: {', '.join(seen)}." if seen else "")
 
 
+DRIVE_HINT = "Click the road view and press W to drive (S brakes, A/D steer)."
+
+
+def input_note(s: inp.InputStatus) -> str:
+    """What the HUD says about the driving tab's keys: why the car brakes by itself (the
+    dead-man stop), why keys cannot reach it, or how to start; "" when all is well."""
+    if s.kind == inp.NOBODY:
+        return "Nobody drives: press Take control."
+    if s.kind == inp.CLOSED:
+        return (
+            "Dead-man stop: the driving tab closed or lost its connection, so the car brakes. "
+            "Press Take control in a tab to drive."
+        )
+    if s.kind == inp.WAITING:
+        return DRIVE_HINT
+    if s.kind == inp.HIDDEN:
+        return "Dead-man stop: the driving tab is hidden, so the car brakes. Show it to drive."
+    if s.kind == inp.STALE:
+        return (
+            f"Dead-man stop: no input from the driving tab for {s.quiet_s:.1f} s (its timeout "
+            f"is {s.timeout_s:.1f} s; the page is busy or the connection stalls), so the car "
+            "brakes."
+        )
+    if s.typing:
+        return "Keys go to the text field: press Esc or click the road view to drive."
+    if not s.focused:
+        return "The page does not have the keyboard focus: click the road view to drive."
+    if not s.pressed:
+        return DRIVE_HINT
+    return ""
+
+
 def _bar(value: float, color: str, centred: bool = False) -> str:
     v = 0.0 if not math.isfinite(value) else value
     if centred:
@@ -111,10 +144,20 @@ def _guidance_html(g: Guidance | None) -> str:
     )
 
 
-def _car_html(c: HudState) -> str:
+def _meter(label: str, value: float, color: str, centred: bool, numbers: bool) -> str:
+    sign = "+" if centred else ""
+    text = f"{label} {value:{sign}.2f}" if numbers else label
+    return (
+        f'<div style="flex:1;min-width:0"><div style="font-size:0.72em;color:#495057;'
+        f'white-space:nowrap;overflow:hidden">{text}</div>'
+        f"{_bar(value, color, centred)}</div>"
+    )
+
+
+def _car_html(c: HudState, numbers: bool = True) -> str:
     warn = (
-        '<div style="background:#e03131;color:white;font-weight:700;text-align:center;'
-        'border-radius:4px;padding:2px 0;margin:3px 0">OFF ROAD</div>'
+        '<span style="background:#e03131;color:white;font-weight:700;border-radius:4px;'
+        'padding:1px 6px;margin-left:auto" data-testid="off-road">OFF ROAD</span>'
         if c.off_road
         else ""
     )
@@ -125,44 +168,49 @@ def _car_html(c: HudState) -> str:
     )
     return (
         f'<div style="flex:1;min-width:0">{title}'
-        f'<div style="display:flex;align-items:baseline;gap:8px">'
-        f'<span style="font-size:1.9em;font-weight:700">{c.speed_mps * 3.6:.0f}</span>'
-        f'<span>km/h</span><span style="color:#868e96">({c.speed_mps:.1f} m/s)</span></div>'
+        f'<div style="display:flex;align-items:baseline;gap:6px;flex-wrap:wrap">'
+        f'<span style="font-size:1.9em;font-weight:700" data-testid="hud-speed">'
+        f"{c.speed_mps * 3.6:.0f}</span>"
+        f'<span>km/h</span><span style="color:#868e96">({c.speed_mps:.1f} m/s)</span>{warn}'
+        "</div>"
         f'<div style="font-size:0.85em">target {c.target_mps * 3.6:.0f} km/h '
         f"({c.target_mps:.1f} m/s) &middot; lap {c.lap}</div>"
         f"{_guidance_html(c.guidance)}"
-        f'<div style="font-size:0.75em;color:#495057">steering {c.steering:+.2f}</div>'
-        f"{_bar(c.steering, '#7048e8', centred=True)}"
-        f'<div style="font-size:0.75em;color:#495057">throttle {c.throttle:.2f}</div>'
-        f"{_bar(c.throttle, '#2f9e44')}"
-        f'<div style="font-size:0.75em;color:#495057">brake {c.brake:.2f}</div>'
-        f"{_bar(c.brake, '#e03131')}{warn}</div>"
+        '<div style="display:flex;gap:6px">'
+        f"{_meter('steer', c.steering, '#7048e8', True, numbers)}"
+        f"{_meter('throttle', c.throttle, '#2f9e44', False, numbers)}"
+        f"{_meter('brake', c.brake, '#e03131', False, numbers)}</div></div>"
     )
 
 
 def hud_html(banner: HudBanner, cars: Sequence[HudState]) -> str:
     parts = [f"<b>{html.escape(banner.mode)}</b>"]
     if banner.pb_weight is not None:
-        parts.append(f"PB {'on' if banner.pb_weight >= 0.5 else 'off'} ({banner.pb_weight:.2f})")
+        on = banner.pb_weight >= 0.5
+        parts.append(
+            f'<span style="font-weight:700;color:{"#2f9e44" if on else "#868e96"}" '
+            f'data-testid="hud-pb">PB {"on" if on else "off"}</span> ({banner.pb_weight:.2f})'
+        )
     if banner.recording:
         dot = "#868e96" if banner.paused else "#e03131"
         state = "PAUSED" if banner.paused else "REC"
         parts.append(
-            f'<span style="color:{dot};font-weight:700">&#9679; {state}</span> '
-            f"{banner.rec_s:.0f} s, {banner.rec_frames} frames"
+            f'<span style="color:{dot};font-weight:700" data-testid="hud-rec">&#9679; {state}'
+            f"</span> {banner.rec_s:.0f} s, {banner.rec_frames} frames"
         )
     head = " &middot; ".join(parts)
     note = (
-        f'<div style="background:#fff3bf;border-radius:4px;padding:2px 6px;margin-top:3px">'
-        f"{html.escape(banner.note)}</div>"
+        f'<div style="background:#fff3bf;border-radius:4px;padding:2px 6px;margin-top:3px;'
+        f'font-size:0.85em" data-testid="hud-note">{html.escape(banner.note)}</div>'
         if banner.note
         else ""
     )
-    body = "".join(_car_html(c) for c in cars)
+    # Two cars side by side (A/B) leave no room for the numbers beside the bars.
+    body = "".join(_car_html(c, numbers=len(cars) == 1) for c in cars)
     return (
         f'<div style="font-family:sans-serif;line-height:1.25" data-testid="hud">'
-        f"<div>{head}</div>{note}"
-        f'<div style="display:flex;gap:10px;margin-top:4px">{body}</div></div>'
+        f"<div>{head}</div>"
+        f'<div style="display:flex;gap:10px;margin-top:2px">{body}</div>{note}</div>'
     )
 
 
@@ -172,17 +220,19 @@ def sessions_markdown(rows: Sequence[Mapping[str, Any]], driver: str) -> str:
         return "Enter a driver name to see and record sessions."
     if not rows:
         return f"No sessions of **{driver}** yet: press Record and drive."
+    # viser's tables have no cell padding: without a gap the headers run together ("sframes").
+    gap = "&nbsp;&nbsp;"
     lines = [
         f"**{driver}**: {len(rows)} session(s)",
         "",
-        "| session | track | source | s | frames | training |",
+        f"| session | {gap}track | {gap}source | {gap}s | {gap}frames{gap} | training |",
         "|---|---|---|---:|---:|---|",
     ]
     for r in rows:
         use = r["training"] if r["complete"] else "incomplete"
         lines.append(
-            f"| {r['id']} | {r['track']} | {r['source']} | {r['duration_s']:.0f} | "
-            f"{r['frames']} | {use} |"
+            f"| {r['id']} | {gap}{r['track']} | {gap}{r['source']} | {r['duration_s']:.0f} | "
+            f"{r['frames']}{gap} | {use} |"
         )
     return "\n".join(lines)
 
@@ -273,14 +323,18 @@ def style_table_markdown(
     fid_b: Mapping[str, Any] | None = None,
 ) -> str:
     """Metrics of A, B and the human side by side, which is closer per measure, and overall."""
-    lines = ["| metric | A baseline | B personal | you | closer |", "|---|---:|---:|---:|---|"]
+    gap = "&nbsp;&nbsp;"  # viser's tables have no cell padding ("youcloser")
+    lines = [
+        f"| metric | {gap}A baseline | {gap}B personal | {gap}you | {gap}closer |",
+        "|---|---:|---:|---:|---|",
+    ]
     per = verdict.per_measure if verdict is not None else {}
     for key, label in STYLE_ROWS:
         h = human.get(key) if human else None
         closer = per.get(key, "")
         closer = closer.split(" ")[0] if closer not in ("tie", "-", "") else closer
         lines.append(
-            f"| {label} | {_fmt(a.get(key))} | {_fmt(b.get(key))} | {_fmt(h)} | {closer} |"
+            f"| {label} | {_fmt(a.get(key))} | {_fmt(b.get(key))} | {_fmt(h)} | {gap}{closer} |"
         )
     if human is None or verdict is None:
         lines += ["", "No recorded drive of yours on this track: nothing to compare with."]
@@ -303,7 +357,7 @@ KEYS_HELP = (
 )
 IDLE_TEXT = "Trains your PB from your sessions in the background."
 AB_IDLE_TEXT = (
-    "A (baseline, translucent) and B (your personal model) drive the same track at once; at "
+    "A (baseline, blue) and B (your personal model, red) drive the same track at once; at "
     "the end, a style table against your own drive."
 )
 CLEAN_IDLE_TEXT = "Excluded rows stay on disk but are left out of Personalize."

@@ -50,6 +50,7 @@ class Views:
         self.cfg = cfg
         self.h = panels.h
         self._due: dict[str, float] = {}
+        self._pb_on: bool | None = None  # the PB state last drawn on the speed plot
         self._newest_session: str | None = None
 
     def _due_now(self, key: str, now: float, hz: float) -> bool:
@@ -124,7 +125,19 @@ class Views:
             self.h.plots.update_ab(ab.a, ab.b, ab.human, ab.clouds)
             return
         live = snap.live
+        self._mark_pb_switch(snap)
         self.h.plots.update_live(live.window, live.cloud, live.now, live.ahead())
+
+    def _mark_pb_switch(self, snap: Snapshot) -> None:
+        """A dot on the speed plot where the autopilot's PB went on or off (its weight crossing
+        one half of the 0.5 s blend)."""
+        if snap.mode is not Mode.AUTOPILOT or snap.pb_weight is None or snap.live is None:
+            self._pb_on = None
+            return
+        on = snap.pb_weight >= 0.5
+        if self._pb_on is not None and on != self._pb_on:
+            snap.live.window.mark_pb(on)
+        self._pb_on = on
 
     def image(self, snap: Snapshot) -> None:
         if not self.panels.clients():
@@ -196,9 +209,10 @@ class Views:
         view = live.view(track) if driver else None
         self.h.coverage.content = texts.coverage_html(view)
 
-    def guided_note(self, target: Any) -> None:
-        """Under the target choice: what a guided take asks for, and what the track cannot
-        give (a gentle driver's top speed on short straights)."""
+    def guided_note(self, target: Any, track: Any) -> None:
+        """Under the track: what it is; under the target choice: what a guided take asks for,
+        and what the track cannot give (a gentle driver's top speed on short straights)."""
+        self.h.track_note.content = f"*{track.description or track.name}*"
         if not target.guided:
             self.h.guided_note.content = (
                 "Free driving: the set speed (or the track's zones) is the target."
