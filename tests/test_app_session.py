@@ -48,6 +48,11 @@ def make_app(dirs, tmp_path):
             sessions = kw.pop("sessions_dir", dirs / "sessions")
             # A render process is a spawned process: only the slow tests start one.
             kw.setdefault("render_ahead", False)
+            # These tests step the loop by hand, one tab message per tick: on a loaded machine
+            # a tick can outlast the dead-man timeout, which would read as silence. Silence
+            # here is made explicit (a hidden tab, a closed socket); the timeout has its own
+            # tests (tests/test_app_input.py).
+            kw.setdefault("input_timeout_s", 30.0)
             kw.setdefault("budget", TrainBudget(epochs=1, patience_epochs=1, chunk_s=1.0))
             return apps.enter_context(headless_app(sessions, dirs / "models", CID, **kw))
 
