@@ -29,12 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from ndst_app.data.publish import check_new_out, publishing
 from ndst_app.data.session import POLICY_COLUMNS, Session
 from ndst_app.interop import InteropError
+from ndst_app.interop.lerobot_stats import aggregate, image_stats, stats
 
 __all__ = [
     "ACTION_NAMES",
@@ -68,8 +68,6 @@ STATE_NAMES: tuple[str, ...] = (
 )
 ACTION_NAMES: tuple[str, ...] = ("steering", "throttle", "brake")
 IMAGE_MODES: tuple[str, ...] = ("both", "embedded", "files")
-# Frames decoded per episode for the image statistics (LeRobot samples a few too).
-_STATS_FRAMES = 60
 # LeRobot's default tolerance when it checks that timestamps step by 1/fps.
 _LEROBOT_TOLERANCE_S = 1e-4
 
@@ -108,63 +106,6 @@ def _runs(mask: np.ndarray) -> list[np.ndarray]:
         return []
     breaks = np.flatnonzero(np.diff(idx) != 1) + 1
     return np.split(idx, breaks)
-
-
-def _stats(values: np.ndarray) -> dict[str, list[Any]]:
-    """min/max/mean/std/count over axis 0, as LeRobot's episodes_stats.jsonl holds them."""
-    v = np.asarray(values, dtype=np.float64)
-    if v.ndim == 1:
-        v = v[:, None]
-    return {
-        "min": v.min(0).tolist(),
-        "max": v.max(0).tolist(),
-        "mean": v.mean(0).tolist(),
-        "std": v.std(0).tolist(),
-        "count": [len(v)],
-    }
-
-
-def _image_stats(jpegs: Sequence[bytes]) -> dict[str, list[Any]]:
-    # Per channel, in [0, 1], shaped (3, 1, 1): what LeRobot computes for camera features.
-    pick = np.unique(np.linspace(0, len(jpegs) - 1, min(len(jpegs), _STATS_FRAMES)).astype(int))
-    frames = []
-    for i in pick:
-        bgr = cv2.imdecode(np.frombuffer(jpegs[i], np.uint8), cv2.IMREAD_COLOR)
-        if bgr is not None:
-            frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).reshape(-1, 3) / 255.0)
-    px = np.concatenate(frames) if frames else np.zeros((1, 3))
-
-    def shaped(a: np.ndarray) -> list[Any]:
-        return [[[float(x)]] for x in a]
-
-    return {
-        "min": shaped(px.min(0)),
-        "max": shaped(px.max(0)),
-        "mean": shaped(px.mean(0)),
-        "std": shaped(px.std(0)),
-        "count": [len(frames)],
-    }
-
-
-def _aggregate(per_episode: list[dict[str, dict[str, list[Any]]]]) -> dict[str, Any]:
-    """Dataset-wide stats from per-episode ones (pooled mean and variance)."""
-    out: dict[str, Any] = {}
-    for key in per_episode[0]:
-        parts = [e[key] for e in per_episode]
-        counts = np.array([p["count"][0] for p in parts], dtype=np.float64)
-        means = np.array([p["mean"] for p in parts], dtype=np.float64)
-        stds = np.array([p["std"] for p in parts], dtype=np.float64)
-        w = (counts / max(counts.sum(), 1.0)).reshape((-1,) + (1,) * (means.ndim - 1))
-        mean = (w * means).sum(0)
-        var = (w * (stds**2 + (means - mean) ** 2)).sum(0)
-        out[key] = {
-            "min": np.min([p["min"] for p in parts], axis=0).tolist(),
-            "max": np.max([p["max"] for p in parts], axis=0).tolist(),
-            "mean": mean.tolist(),
-            "std": np.sqrt(var).tolist(),
-            "count": [int(counts.sum())],
-        }
-    return out
 
 
 def _hf_value(dtype: str) -> dict[str, str]:
@@ -457,9 +398,9 @@ def _write_dataset(
         ep_stats: dict[str, dict[str, list[Any]]] = {}
         for key, v in columns.items():
             if key == IMAGE_KEY:
-                ep_stats[key] = _image_stats(jpegs)
+                ep_stats[key] = image_stats(jpegs)
             else:
-                ep_stats[key] = _stats(np.asarray(v))
+                ep_stats[key] = stats(np.asarray(v))
         all_stats.append(ep_stats)
         episode_lines.append({"episode_index": ep, "tasks": [e.task], "length": n})
         stats_lines.append({"episode_index": ep, "stats": ep_stats})
@@ -506,6 +447,6 @@ def _write_dataset(
     _write_jsonl(meta / "episodes_stats.jsonl", stats_lines)
     _write_jsonl(meta / "ndst_sources.jsonl", source_lines)
     (meta / "stats.json").write_text(
-        json.dumps(_aggregate(all_stats), indent=4) + "\n", encoding="utf-8"
+        json.dumps(aggregate(all_stats), indent=4) + "\n", encoding="utf-8"
     )
     return LeRobotExport(out, len(episodes), index, fps, tuple(features), tuple(notes))
