@@ -30,6 +30,7 @@ def app(tmp_path):
         open_browser=False,
         warm_up_models=False,
         driver="gina",
+        render_ahead=False,  # ticked back to back: no wait for a render process to fill
     )
     app = App(cfg)
     app.hub.set_controller(CID)

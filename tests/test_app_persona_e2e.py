@@ -52,6 +52,9 @@ def app(tmp_path_factory):
         open_browser=False,
         warm_up_models=False,
         driver=DRIVER,
+        # The loop is ticked back to back here: a frame rendered ahead would have no wait
+        # to overlap, only a process to wake.
+        render_ahead=False,
     )
     app = App(cfg)
     app.hub.set_controller(CID)

@@ -413,6 +413,7 @@ def test_the_app_starts_and_says_so_without_a_baseline(dirs, tmp_path):
         port=0,
         open_browser=False,
         driver="ivan",
+        render_ahead=False,  # a render process is a spawned process: not in the fast tier
     )
     app = App(cfg)
     try:
