@@ -57,7 +57,14 @@ def headless_app(
     from ndst_app.app.server import App
     from ndst_app.app.settings import AppConfig
 
-    settings = {"port": 0, "open_browser": False, "warm_up_models": False} | changes
+    # The loop is ticked back to back in tests: a frame rendered ahead in a process of its own
+    # would have no wait to overlap, only a process to wake (a test asks for it by name).
+    settings = {
+        "port": 0,
+        "open_browser": False,
+        "warm_up_models": False,
+        "render_ahead": False,
+    } | changes
     app = App(AppConfig(sessions_dir=sessions_dir, models_dir=models_dir, **settings))
     try:
         if controller is not None:

@@ -46,8 +46,6 @@ def make_app(dirs, tmp_path):
 
         def make(**kw):
             sessions = kw.pop("sessions_dir", dirs / "sessions")
-            # A render process is a spawned process: only the slow tests start one.
-            kw.setdefault("render_ahead", False)
             # These tests step the loop by hand, one tab message per tick: on a loaded machine
             # a tick can outlast the dead-man timeout, which would read as silence. Silence
             # here is made explicit (a hidden tab, a closed socket); the timeout has its own
@@ -406,6 +404,7 @@ def test_the_app_starts_and_says_so_without_a_baseline(dirs, tmp_path):
         port=0,
         open_browser=False,
         driver="ivan",
+        render_ahead=False,  # a render process is a spawned process: not in the fast tier
     )
     app = App(cfg)
     try:
