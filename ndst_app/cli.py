@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ndst_app import __version__
-from ndst_app.cli_args import UserError, dirs
+from ndst_app.cli_args import UserError, dirs, positive
 
 _dirs = dirs  # the name tests and older callers use
 
@@ -139,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
     p.add_argument(
         "--input-timeout",
-        type=_positive(float),
+        type=positive(float),
         default=0.35,
         metavar="SECONDS",
         help="dead-man stop: the car brakes when the driving tab sends nothing for this long "
