@@ -10,7 +10,7 @@ import pytest
 from conftest import headless_app
 
 from ndst_app.app import state as st
-from ndst_app.app.panels import TARGET_FREE, TARGET_GUIDED
+from ndst_app.app.handles import TARGET_FREE, TARGET_GUIDED
 from ndst_app.data.session import list_sessions
 from ndst_app.drivers.human import HumanDriver
 from ndst_app.drivers.scripted import PRESETS, ScriptedDriver

@@ -10,8 +10,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from ndst_app.app import state as st
+from ndst_app.app.handles import NO_SESSION
 from ndst_app.app.library import load_driver_data
-from ndst_app.app.panels import NO_SESSION
 from ndst_app.app.recorder import take_name
 from ndst_app.app.state import Mode
 from ndst_app.app.texts import AB_IDLE_TEXT, CLEAN_IDLE_TEXT, KEYS_HELP

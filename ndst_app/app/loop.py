@@ -31,11 +31,12 @@ from ndst_app.app import modes
 from ndst_app.app import state as st
 from ndst_app.app.ab import ABRun
 from ndst_app.app.drive_tab import DriveTab
+from ndst_app.app.handles import TARGET_GUIDED
 from ndst_app.app.input import HumanInput, InputHub
 from ndst_app.app.library import DriverData, baseline_status, warm_up
 from ndst_app.app.loaded import AutopilotLoad
 from ndst_app.app.modes import ABMode, AutopilotMode, ManualMode
-from ndst_app.app.panels import TARGET_GUIDED, Panels
+from ndst_app.app.panels import Panels
 from ndst_app.app.plots import SourceClouds, TimeWindow
 from ndst_app.app.recorder import Recorder
 from ndst_app.app.render_worker import FramesAhead, start_worker

@@ -16,9 +16,9 @@ import numpy as np
 
 from ndst_app.app import state as st
 from ndst_app.app.ab import AB_A, AB_B, LABELS, ABRun
+from ndst_app.app.handles import NO_MODEL
 from ndst_app.app.library import LoadedPolicy, load_policy
 from ndst_app.app.loaded import ABLoad, AutopilotLoad
-from ndst_app.app.panels import NO_MODEL
 from ndst_app.app.render_worker import FramesAhead, start_worker
 from ndst_app.app.state import Mode
 from ndst_app.data.names import InvalidNameError, validate_driver_name

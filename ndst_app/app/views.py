@@ -18,7 +18,8 @@ import numpy as np
 
 from ndst_app.app import texts
 from ndst_app.app.ab import AB_A, AB_B, LABELS
-from ndst_app.app.panels import NO_SESSION, Panels
+from ndst_app.app.handles import NO_SESSION
+from ndst_app.app.panels import Panels
 from ndst_app.app.scene import SceneView
 from ndst_app.app.settings import AppConfig
 from ndst_app.app.snapshot import ButtonState, Snapshot
