@@ -143,6 +143,9 @@ def train(spec: str, take: str, seed: int, sessions: Path, models: Path) -> dict
     from ndst_app.app.settings import TrainBudget
     from ndst_app.personalize import personalize
 
+    reused = trained_on_take(driver_name(spec, take, seed), sessions, models)
+    if reused is not None:
+        return reused
     t0 = time.perf_counter()
     r = personalize(
         driver_name(spec, take, seed),
@@ -158,6 +161,27 @@ def train(spec: str, take: str, seed: int, sessions: Path, models: Path) -> dict
         "best_val_loss": r.get("best_val_loss"),
         "coverage_gaps": r["coverage"].get("gaps"),
     }
+
+
+def trained_on_take(driver: str, sessions: Path, models: Path) -> dict[str, Any] | None:
+    """The newest complete PB of `driver` trained on exactly its takes in `sessions` (a rerun
+    after a crash trains nothing again), or None."""
+    from ndst_app.data.session import list_sessions
+
+    takes = sorted(t.meta.session_id for t in list_sessions(sessions, driver) if t.meta.complete)
+    folder = models / "personal" / driver
+    for model in sorted(folder.glob("*/card.json"), reverse=True) if folder.is_dir() else []:
+        card = json.loads(model.read_text())
+        if sorted(card.get("training_data", {}).get("sessions", [])) == takes:
+            return {
+                "model_dir": str(model.parent),
+                "wall_s": None,  # trained by an earlier run
+                "best_epoch": (card.get("metrics") or {}).get("best_epoch"),
+                "best_val_loss": (card.get("metrics") or {}).get("best_val_loss"),
+                "coverage_gaps": card.get("coverage", {}).get("gaps"),
+                "reused": True,
+            }
+    return None
 
 
 def run_drive(
@@ -209,6 +233,10 @@ def checks(pb: dict, src: dict, bdm: dict) -> dict[str, Any]:
     }
 
 
+def wall(t: dict[str, Any]) -> str:
+    return "trained earlier" if t["wall_s"] is None else f"{t['wall_s']:.0f} s"
+
+
 def fmt(v: Any) -> str:
     if v is None:
         return "null"
@@ -255,7 +283,7 @@ def main() -> None:
         }
         trained = {k: f.result() for k, f in trained.items()}
         print(
-            "trained: " + ", ".join(f"{p}: {t['wall_s']:.0f} s" for p, t in trained.items()),
+            "trained: " + ", ".join(f"{p}: {wall(t)}" for p, t in trained.items()),
             flush=True,
         )
         jobs: dict[tuple[str, str], Any] = {}
@@ -325,7 +353,7 @@ def main() -> None:
     lines += ["## Training", ""]
     for (spec, seed), t in trained.items():
         lines.append(
-            f"- {spec} s{seed}: {t['wall_s']:.0f} s, best epoch {t['best_epoch']}, "
+            f"- {spec} s{seed}: {wall(t)}, best epoch {t['best_epoch']}, "
             f"coverage gaps: {t['coverage_gaps'] or 'none'}"
         )
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
