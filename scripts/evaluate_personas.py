@@ -141,25 +141,27 @@ def record_take(
 def train(spec: str, take: str, seed: int, sessions: Path, models: Path) -> dict[str, Any]:
     from ndst_app.app.jobs import personalize_config
     from ndst_app.app.settings import TrainBudget
-    from ndst_app.personalize import personalize
+    from ndst_app.workflows.personalize import PersonalizeJob, personalize
 
     reused = trained_on_take(driver_name(spec, take, seed), sessions, models)
     if reused is not None:
         return reused
     t0 = time.perf_counter()
     r = personalize(
-        driver_name(spec, take, seed),
-        sessions,
-        models,
-        personalize_config(TrainBudget(seed=seed)),
+        PersonalizeJob(
+            driver_name(spec, take, seed),
+            sessions,
+            models,
+            config=personalize_config(TrainBudget(seed=seed)),
+        ),
         log=lambda m: None,
     )
     return {
-        "model_dir": r["model_dir"],
+        "model_dir": str(r.model_dir),
         "wall_s": time.perf_counter() - t0,
-        "best_epoch": r.get("best_epoch"),
-        "best_val_loss": r.get("best_val_loss"),
-        "coverage_gaps": r["coverage"].get("gaps"),
+        "best_epoch": r.best_epoch,
+        "best_val_loss": r.best_val_loss,
+        "coverage_gaps": r.coverage.get("gaps"),
     }
 
 
