@@ -60,7 +60,7 @@ def test_guided_take_is_the_default_and_records_its_stop(app):
     loop.views.hud(loop.snapshot())
     assert f"next: {guidance.next_mps:.0f} m/s in" in h.hud.content
     loop.views.plots(loop.snapshot())
-    t, _, _, ahead = (np.asarray(a) for a in h.plots.live_speed.handle.data)
+    t, _, _, ahead, *_ = (np.asarray(a) for a in h.plots.live_speed.handle.data)
     assert np.isfinite(ahead[t > loop.obs[0].t_s]).any()
     saw_stop_hud = False
     stood_s = launched = 0.0
