@@ -142,11 +142,11 @@ def test_the_next_change_comes_where_upcoming_said(circuit):
     assert checked >= 20
 
 
-def five_minutes(track, style: str, seed: int):
-    """A scripted style following the programme for 300 s, physics only: its coverage and
-    the speeds it drove."""
+def five_minutes(track, style: str, seed: int, **programme):
+    """A scripted style following the programme (GuidedTake fields `programme`) for 300 s,
+    physics only: its coverage and the speeds it drove."""
     cfg = WorldConfig(render=False)
-    p = GuidedTake(track, seed=seed)
+    p = GuidedTake(track, seed=seed, **programme)
     world = World(track, cfg, profiles=[p])
     driver = ScriptedDriver(track, PRESETS[style], cfg.vehicle, cfg.dt_s)
     obs = world.reset(0)
@@ -159,16 +159,18 @@ def five_minutes(track, style: str, seed: int):
 
 
 def test_personal_train_shows_a_gentle_and_a_brisk_driver_their_top_speed():
-    # personal-train exists for the five-minute take: its 2.4 km straight from the start is
-    # a fast pass, so even style A (0 -> 30 m/s in about 2 km) gets near its own top speed,
-    # and a brisk driver fills the top band; the paper's 550 m arcs and 60-300 m curves follow.
+    # personal-train is made for a five-minute take: with its 2.4 km straight from the start
+    # run as a fast pass that eases off late (the programme's options, not its defaults), even
+    # style A (0 -> 30 m/s in about 2 km) gets near its own top speed, and a brisk driver fills
+    # the top band; the paper's 550 m arcs and 60-300 m curves follow.
     track = load_track("personal-train")
     assert GuidedTake(track).notes == []
     radii = {round(1 / abs(p.curvature_1pm)) for p in track.curves}
     assert min(radii) <= 65 and max(radii) >= 549 and len(radii) >= 5
-    _, v_gentle, _ = five_minutes(track, "style-a", 0)
+    launch_pass = {"hold_parity": 1, "launch_ease_fraction": 0.85}
+    _, v_gentle, _ = five_minutes(track, "style-a", 0, **launch_pass)
     assert v_gentle.max() >= 28.0
-    cov, v, target = five_minutes(track, "style-b", 0)
+    cov, v, target = five_minutes(track, "style-b", 0, **launch_pass)
     assert v.max() >= 30.0 and (target == 0).any()
     assert cov.launches >= 3 and cov.curve_approaches >= 4
     assert min(cov.cells["28-60"].values()) >= 4.0

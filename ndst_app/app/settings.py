@@ -30,8 +30,9 @@ class AppConfig:
     models_dir: Path = Path("models")  # baseline/ and personal/<driver>/<id>/
     host: str = "127.0.0.1"  # bind address; anything but loopback must be asked for
     port: int = 8080  # 0 picks a free port (tests)
-    # The track the app opens with: made for a five-minute take (docs/design.md, "Guided takes").
-    track: str = "personal-train"
+    # The track the app opens with (the training circuit). personal-train was tried as the
+    # default for a take and measured worse on the test tracks (docs/results.md).
+    track: str = "circuit-train"
     driver: str = ""  # driver name filled in at start ("" asks the user)
     panel_image_hz: float = 6.0  # camera image sent to the GUI (JPEG)
     hud_hz: float = 10.0  # HUD (speed, bars, lap) refresh

@@ -71,9 +71,11 @@ class GuidedTake:
     ease_max_mps: float = 29.6  # highest one: slowing a little above 28 m/s is braking there
     # Fast straights alternate hold and fast passes, lap by lap; 1: the first is a fast pass,
     # so a take that starts on its longest straight shows the launch all the way up.
-    hold_parity: int = 1
+    hold_parity: int = 0
     ease_fraction: float = 0.55  # a fast straight eases off after this fraction of its length
-    launch_ease_fraction: float = 0.85  # the same, on the straight the car starts on
+    # The same on the straight the car starts on (0.85 with hold_parity 1: a gentle driver's
+    # launch all the way up on personal-train; measured, not the default: docs/results.md).
+    launch_ease_fraction: float = 0.55
     zone_min_mps: float = 12.0  # lowest zone target
     zone_max_mps: float = 25.0  # highest zone target
     zone_bands: int = 4  # zone targets are drawn from this many slices in turn
