@@ -508,7 +508,8 @@ def test_a_driver_change_clears_the_previous_driver_s_results(make_app):
     h.ab_result.content = "**A/B finished.** carol's table"
     h.clean_status.content = "carol/x: excluded 1.0-2.0 s"
     h.driver.value = "mona"  # as typing would: the callback queues SetDriver
-    settle(app)
+    settle(app)  # the loop takes the command and starts loading mona's data...
+    wait_for(app, lambda: app.loop.driver_data is not None)  # ...which lands in a later tick
     assert h.job_status.content == IDLE_TEXT and h.progress.value == 0.0
     assert h.ab_result.content == AB_IDLE_TEXT and h.clean_status.content == CLEAN_IDLE_TEXT
     assert app.loop.driver_data.models == [] and "carol" not in h.models.content
