@@ -113,7 +113,8 @@ def test_cancel_while_caching_features_ends_the_job_at_once(env):
     assert job.state.stage == "features", job.state.error
     t0 = time.monotonic()
     page.get_by_role("button", name="Cancel training").click()
-    page.get_by_text("Cancelling...").first.wait_for(timeout=10000)
+    # "Cancelling..." may be replaced before the page is looked at again (an idle machine ends
+    # the job within a batch); tests/test_app_actions.py checks that it stays until the end.
     wait_until(lambda: job.state.finished, timeout_s=30.0, what="the job's end", every_s=0.02)
     ended_s = time.monotonic() - t0
     assert job.state.cancelled and job.state.error is None
