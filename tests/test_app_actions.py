@@ -2,6 +2,7 @@
 progress, ETA, cancel and clean-up, stopping per batch, and the cleaning timeline."""
 
 import threading
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -45,19 +46,11 @@ def test_stats_are_rates_over_the_recent_window():
     assert r.plot_updates_per_s == pytest.approx(12.0, rel=0.05)
     text = stats_markdown(
         {
-            "window_s": r.window_s,
-            "steps": r.steps,
-            "period_ms_p50": r.period_ms_p50,
-            "period_ms_p95": r.period_ms_p95,
-            "period_ms_p99": r.period_ms_p99,
-            "work_ms_p50": r.work_ms_p50,
-            "work_ms_p95": r.work_ms_p95,
-            "behind_per_min": r.behind_per_min,
+            **asdict(r),
             "key_to_command_ms_p50": None,
             "key_to_command_ms_p95": None,
             "key_samples": 0,
             "key_transit_ms_p50": None,
-            "plot_updates_per_s": r.plot_updates_per_s,
         }
     )
     assert "p99 50.0 ms" in text and "40.0 per minute" in text and "12.0 per second" in text

@@ -8,7 +8,7 @@ the loop's own state, so what the GUI shows and how the loop keeps it can change
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -170,20 +170,12 @@ def stats_of(loop: SimLoop) -> dict[str, Any]:
     r = loop.stats.rates(now)
     lat, transit = list(loop.human.latencies_ms), list(loop.hub.transit_ms)
     return {
-        "window_s": r.window_s,
-        "steps": r.steps,
-        "period_ms_p50": r.period_ms_p50,
-        "period_ms_p95": r.period_ms_p95,
-        "period_ms_p99": r.period_ms_p99,
-        "work_ms_p50": r.work_ms_p50,
-        "work_ms_p95": r.work_ms_p95,
-        "behind_per_min": r.behind_per_min,
+        **asdict(r),
         "key_to_command_ms_p50": percentile(lat, 50),
         "key_to_command_ms_p95": percentile(lat, 95),
         "key_samples": len(lat),
         "key_transit_ms_p50": percentile(transit, 50),
         "key_transit_ms_p95": percentile(transit, 95),
-        "plot_updates_per_s": r.plot_updates_per_s,
         "training": loop.training.busy,
         "errors": loop.errors,
         "ticks": loop.ticks,
