@@ -18,6 +18,7 @@ import numpy as np
 
 from ndst_app.analysis.coverage import coverage_of_sessions
 from ndst_app.analysis.metrics import load_session_track
+from ndst_app.analysis.row_balance import band_ids
 from ndst_app.analysis.training_rows import training_rows
 from ndst_app.data.names import validate_driver_name
 from ndst_app.data.session import Session, SessionError, list_sessions
@@ -73,6 +74,32 @@ def lookahead_inputs(
             out[start : start + n] = curvature_lookahead(track, stations_m[start : start + n], cfg)
         start += n
     return out
+
+
+def situation_bands(
+    sessions: Sequence[Session],
+    arrays: DriveArrays,
+    ahead: np.ndarray | None,
+    ahead_cfg: LookaheadConfig | None,
+) -> np.ndarray:
+    """The situation band of every training row (analysis/row_balance.py), from the labels
+    already in `arrays`. The road ahead is the look-ahead input's first 200 m when there is
+    one, else the same from each session's track (a track that does not load: straight)."""
+    near = LookaheadConfig(horizon_m=200.0)
+    if ahead is not None and ahead_cfg is not None:
+        bins = max(1, int(round(near.horizon_m / ahead_cfg.bin_m)))
+        curvature = ahead[:, :bins].max(axis=1) / ahead_cfg.curvature_scale_m
+    else:
+        curvature = np.zeros(len(arrays))
+        start = 0
+        for session, n in zip(sessions, arrays.session_rows, strict=True):
+            track = load_session_track(session)
+            if track is not None and n:
+                rows = curvature_lookahead(track, arrays.stations_m[start : start + n], near)
+                curvature[start : start + n] = rows.max(axis=1) / near.curvature_scale_m
+            start += n
+    pedal = arrays.actions[:, 1] - arrays.actions[:, 2]
+    return band_ids(arrays.speeds_mps, pedal, curvature)
 
 
 def training_sessions(
@@ -263,6 +290,10 @@ def _personalize(
     if ahead_cfg is not None:
         ahead = lookahead_inputs(sessions, arrays.session_rows, arrays.stations_m, ahead_cfg)
         log(f"look-ahead input: {ahead_cfg.size} bins of {ahead_cfg.bin_m:g} m (an option)")
+    bands = None
+    if cfg.balance_strength > 0:
+        bands = situation_bands(sessions, arrays, ahead, ahead_cfg)
+        log(f"rare situations weigh more: balance strength {cfg.balance_strength:g} (an option)")
     stage("lookahead_s")
     check_stop(stop, "computing the look-ahead input")
 
@@ -311,6 +342,8 @@ def _personalize(
             head_refit=cfg.head_refit,
             lookahead=ahead,
             retrain_all_rows=cfg.retrain_all_rows,
+            bands=bands,
+            balance_strength=cfg.balance_strength,
         )
         publish_model(work, out_dir, result)
         if not result.get("model_path") and given_dir is None:

@@ -54,6 +54,10 @@ class PersonalizeConfig:
     # Not the authors' (default recipe): measure the driver's envelope (drivers/envelope.py)
     # into the card; driving then keeps the PB inside it, or inside what the BDM does.
     envelope: bool = True
+    # Not the authors' (0 = their plain MSE): the training rows of rare situations (speed band
+    # x pedal phase x road ahead, analysis/row_balance.py) are repeated in every epoch, a
+    # band of c rows (c_max / c) ** this times (capped); validation rows never are.
+    balance_strength: float = 0.0
 
     def __post_init__(self) -> None:
         # One check for every caller: the CLI, reproduce, the app and scripts.
@@ -68,6 +72,8 @@ class PersonalizeConfig:
             raise ValueError(f"val_fraction must be between 0 and 1, got {self.val_fraction}")
         if not self.longitudinal_scale > 0:
             raise ValueError(f"longitudinal_scale must be > 0, got {self.longitudinal_scale}")
+        if not 0 <= self.balance_strength <= 1:
+            raise ValueError(f"balance_strength must be in [0, 1], got {self.balance_strength}")
         if not self.pedal_window_s >= 0:
             raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
 
@@ -82,6 +88,7 @@ class PersonalizeConfig:
                 "pedal_window_s": 0.0,
                 "waits_target_zero": False,
                 "envelope": False,
+                "balance_strength": 0.0,
                 **changes,
             }
         )

@@ -17,7 +17,13 @@ and each seed:
 
 Usage: python scripts/evaluate_personas.py [--drivers "persona:calm;persona:sporty"]
        [--take guided|free|random] [--seeds 0,1,2] [--out runs/persona-eval] [--jobs 2]
-       [--models-dir models] [--duration 300]
+       [--models-dir models] [--duration 300] [--recipe balance_strength=0.5]
+       [--reference runs/an-earlier-run]
+
+`--recipe` changes PersonalizeConfig fields from the app's defaults (to compare a recipe);
+`--reference` takes the BDM's and the drivers' own drives from an earlier run's results.json
+instead of driving them again (they do not depend on the PB). Takes and PBs already in OUT
+and the models folder are used again when they were made the same way.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import os
 import re
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -138,22 +144,42 @@ def record_take(
     return str(summary.path)
 
 
-def train(spec: str, take: str, seed: int, sessions: Path, models: Path) -> dict[str, Any]:
+def recipe(seed: int, changes: dict[str, Any]):
+    """The app's Personalize config for `seed`, with `changes` (--recipe) applied."""
     from ndst_app.app.jobs import personalize_config
     from ndst_app.app.settings import TrainBudget
+
+    return replace(personalize_config(TrainBudget(seed=seed)), **changes)
+
+
+def parse_recipe(text: str) -> dict[str, Any]:
+    """`k=v,k=v` -> PersonalizeConfig field changes, typed like the fields' defaults."""
+    from ndst_app.personalize_config import PersonalizeConfig
+
+    defaults = asdict(PersonalizeConfig())
+    known = {f.name for f in fields(PersonalizeConfig)}
+    out: dict[str, Any] = {}
+    for item in filter(None, text.split(",")):
+        key, _, value = item.partition("=")
+        if key not in known:
+            raise SystemExit(f"--recipe: unknown field {key!r}; known: {', '.join(sorted(known))}")
+        kind = type(defaults[key])
+        out[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return out
+
+
+def train(
+    spec: str, take: str, seed: int, sessions: Path, models: Path, changes: dict[str, Any]
+) -> dict[str, Any]:
     from ndst_app.workflows.personalize import PersonalizeJob, personalize
 
-    reused = trained_on_take(driver_name(spec, take, seed), sessions, models)
+    config = recipe(seed, changes)
+    reused = trained_on_take(driver_name(spec, take, seed), sessions, models, asdict(config))
     if reused is not None:
         return reused
     t0 = time.perf_counter()
     r = personalize(
-        PersonalizeJob(
-            driver_name(spec, take, seed),
-            sessions,
-            models,
-            config=personalize_config(TrainBudget(seed=seed)),
-        ),
+        PersonalizeJob(driver_name(spec, take, seed), sessions, models, config=config),
         log=lambda m: None,
     )
     return {
@@ -165,16 +191,24 @@ def train(spec: str, take: str, seed: int, sessions: Path, models: Path) -> dict
     }
 
 
-def trained_on_take(driver: str, sessions: Path, models: Path) -> dict[str, Any] | None:
-    """The newest complete PB of `driver` trained on exactly its takes in `sessions` (a rerun
-    after a crash trains nothing again), or None."""
+def trained_on_take(
+    driver: str, sessions: Path, models: Path, config: dict[str, Any]
+) -> dict[str, Any] | None:
+    """The newest complete PB of `driver` trained on exactly its takes in `sessions` with
+    `config` (a rerun after a crash trains nothing again), or None. A field its card lacks
+    (a model older than the field) had the field's default."""
     from ndst_app.data.session import list_sessions
+    from ndst_app.personalize_config import PersonalizeConfig
+
+    defaults = asdict(PersonalizeConfig())
 
     takes = sorted(t.meta.session_id for t in list_sessions(sessions, driver) if t.meta.complete)
     folder = models / "personal" / driver
     for model in sorted(folder.glob("*/card.json"), reverse=True) if folder.is_dir() else []:
         card = json.loads(model.read_text())
-        if sorted(card.get("training_data", {}).get("sessions", [])) == takes:
+        made = {**defaults, **(card.get("personalize_config") or {})}
+        same = all(made.get(k) == v for k, v in config.items() if k != "threads")
+        if same and sorted(card.get("training_data", {}).get("sessions", [])) == takes:
             return {
                 "model_dir": str(model.parent),
                 "wall_s": None,  # trained by an earlier run
@@ -261,7 +295,13 @@ def main() -> None:
     ap.add_argument("--take-track", default=TAKE_TRACK, help=f"track of the takes ({TAKE_TRACK})")
     ap.add_argument("--roads", default=",".join(ROADS), help="roads to drive, comma-separated")
     ap.add_argument("--max-distance", type=float, help="cut every drive to M metres (a check)")
+    ap.add_argument("--recipe", default="", help="PersonalizeConfig changes, k=v,k=v")
+    ap.add_argument("--reference", type=Path, help="an earlier run: its BDM and driver drives")
     args = ap.parse_args()
+    changes = parse_recipe(args.recipe)
+    reference = {}
+    if args.reference is not None:
+        reference = json.loads((args.reference / "results.json").read_text())["drives"]
     specs = [s for s in args.drivers.split(";") if s]
     roads = [r for r in args.roads.split(",") if r]
     if unknown := sorted(set(roads) - set(ROADS)):
@@ -280,7 +320,9 @@ def main() -> None:
         takes = {k: f.result() for k, f in takes.items()}
         print(f"takes recorded: {len(takes)}", flush=True)
         trained = {
-            (spec, seed): pool.submit(train, spec, args.take, seed, sessions, args.models_dir)
+            (spec, seed): pool.submit(
+                train, spec, args.take, seed, sessions, args.models_dir, changes
+            )
             for spec, seed in pairs
         }
         trained = {k: f.result() for k, f in trained.items()}
@@ -289,18 +331,14 @@ def main() -> None:
             flush=True,
         )
         jobs: dict[tuple[str, str], Any] = {}
+        reused: dict[str, Any] = {}
         for road in roads:
-            jobs[("BDM", road)] = pool.submit(
-                run_drive, "baseline", road, args.out, args.models_dir, args.max_distance
-            )
-            for spec in specs:
-                jobs[(spec, road)] = pool.submit(
-                    run_drive,
-                    f"scripted:{spec}",
-                    road,
-                    args.out,
-                    args.models_dir,
-                    args.max_distance,
+            for name, policy in [("BDM", "baseline"), *((s, f"scripted:{s}") for s in specs)]:
+                if f"{name}|{road}" in reference:
+                    reused[f"{name}|{road}"] = reference[f"{name}|{road}"]
+                    continue
+                jobs[(name, road)] = pool.submit(
+                    run_drive, policy, road, args.out, args.models_dir, args.max_distance
                 )
             for (spec, seed), t in trained.items():
                 model = Path(t["model_dir"])
@@ -308,10 +346,10 @@ def main() -> None:
                 jobs[(f"PB {spec} s{seed}", road)] = pool.submit(
                     run_drive, policy, road, args.out, args.models_dir, args.max_distance
                 )
-        results = {f"{k[0]}|{k[1]}": f.result() for k, f in jobs.items()}
+        results = reused | {f"{k[0]}|{k[1]}": f.result() for k, f in jobs.items()}
     lines = [
         f"# Drivers from a {args.duration / 60:g}-minute {args.take} take on {args.take_track} "
-        "(app defaults)",
+        + (f"(app defaults, with {args.recipe})" if changes else "(app defaults)"),
         "",
     ]
     verdicts: dict[str, Any] = {}
@@ -364,6 +402,8 @@ def main() -> None:
             {
                 "take": args.take,
                 "take_track": args.take_track,
+                "recipe": changes,
+                "reference": str(args.reference) if args.reference else None,
                 "drivers": specs,
                 "seeds": seeds,
                 "roads": ROADS,

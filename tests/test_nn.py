@@ -532,3 +532,21 @@ def test_bad_model_folders_raise_model_error_naming_the_file(tmp_path):
         load_bdm(pb_dir)
     with pytest.raises(ModelError, match="parent_bdm_sha256"):
         save_model(pb_dir, PB(7040), {"action_scale": SCALE})
+
+
+@pytest.mark.slow
+def test_balanced_training_reweights_training_rows_only(tmp_path):
+    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
+    data = _pb_dataset(bdm, n=256)
+    bands = (data[2] > 25).astype(np.int64)  # fast rows are the rare band
+    cfg = TrainConfig(epochs=2, patience_epochs=2, num_threads=1, resumable=False)
+    plain = train_pb(*data[:6], cfg, tmp_path / "plain", SCALE, "0" * 64, head_refit=False)
+    out = tmp_path / "balanced"
+    result = train_pb(
+        *data[:6], cfg, out, SCALE, "0" * 64, head_refit=False, bands=bands, balance_strength=1.0
+    )
+    assert result["n_val"] == plain["n_val"]  # validation rows are never repeated
+    assert result["n_train"] == plain["n_train"]  # the same cost per epoch
+    card = load_pb(out)[1]
+    assert card["training_data"]["balance_strength"] == 1.0
+    assert card["training_data"]["split"] == "chunks"

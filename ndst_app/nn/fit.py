@@ -22,6 +22,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ndst_app.fileio import atomic_write
+from ndst_app.nn.balance import epoch_order
 from ndst_app.nn.checkpoint import WEIGHTS_NAME, ModelError, save_model
 from ndst_app.nn.stopping import StopEvent
 
@@ -242,7 +243,14 @@ def fit(
     progress: ProgressFn | None,
     stop: StopEvent | None,
     resume: bool,
+    weights: np.ndarray | None = None,
 ) -> dict[str, Any]:
+    """Train `task.model` on `train_idx`, validating on `val_idx` each epoch.
+
+    weights: optional, one per train_idx row; an epoch then draws len(train_idx) rows with
+    replacement in proportion to them (rare situations more often at the same cost per
+    epoch), instead of every row once.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     last_path = out_dir / LAST_NAME
@@ -319,7 +327,7 @@ def fit(
         for epoch in range(done_epochs + 1, last_epoch + 1):
             model.train()
             # Shuffling keyed by (seed, epoch) needs no saved state to resume identically.
-            order = np.random.default_rng([cfg.seed, epoch]).permutation(train_idx)
+            order = epoch_order(train_idx, weights, np.random.default_rng([cfg.seed, epoch]))
             epoch_start = time.perf_counter()
             loss_sum, seen = 0.0, 0
             for b in range(batches):

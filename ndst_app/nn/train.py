@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ndst_app.nn.balance import row_repeats
 from ndst_app.nn.bdm import BDM
 from ndst_app.nn.checkpoint import load_pb, save_model
 from ndst_app.nn.fit import (
@@ -207,6 +208,8 @@ def train_pb(
     head_refit: bool = True,
     lookahead: np.ndarray | None = None,
     retrain_all_rows: bool = False,
+    bands: np.ndarray | None = None,
+    balance_strength: float = 0.0,
 ) -> dict[str, Any]:
     """Train a PB on one driver's data and save the best to out_dir.
 
@@ -222,6 +225,10 @@ def train_pb(
     too) for E epochs. Why: a gentle driver spends only seconds near its top speed, and the
     chunks held out for validation take a fifth of those away from the PB. The validation
     loss of that second run is in-sample; the card keeps the first run's figures as well.
+    bands, balance_strength: an option, not the paper's: an integer situation per row; each
+    epoch draws its rows in proportion to `nn.balance.row_repeats` (rare bands more often, the
+    same number of rows per epoch), and the head refit weighs them alike; validation rows are
+    never reweighted.
     """
     n = len(features)
     if features.ndim != 2:
@@ -244,6 +251,15 @@ def train_pb(
     ahead_size = 0 if ahead is None else ahead.shape[1]
     targets = np.asarray(scale.scale(raw), dtype=np.float32)
     train_idx, val_idx = chunk_split(groups, cfg.val_fraction, cfg.seed)
+    if bands is not None:
+        bands = np.asarray(bands)
+        _check_len("bands", bands, n)
+
+    def row_weights(rows: np.ndarray) -> np.ndarray | None:
+        if bands is None or balance_strength == 0:
+            return None
+        return row_repeats(bands, rows, balance_strength).astype(np.float64)
+
     size = features.shape[1]
     # torch gathers float16 rows and widens them to float32 (exactly, as numpy does) about
     # 3x faster than numpy's fancy index + astype; the features stay float16 in memory.
@@ -268,6 +284,7 @@ def train_pb(
             "n_val": len(val_idx),
             "n_chunks": int(len(np.unique(groups))),
             "split": "chunks" if len(train_rows) < n else "chunks, then all rows",
+            "balance_strength": balance_strength if bands is not None else 0.0,
             "speed_mps_max": float(speeds.max()) if n else 0.0,
         }
         return Task(
@@ -297,6 +314,7 @@ def train_pb(
         progress,
         stop,
         resume,
+        row_weights(train_idx),
     )
     stages = dict(result["stages"])
     if retrain_all_rows and result["model_path"] and not result["stopped"]:
@@ -314,11 +332,15 @@ def train_pb(
             progress,
             stop,
             False,
+            row_weights(train_idx),
         ) | {"retrain_all_rows": first}
         stages |= {f"retrain_{k}": v for k, v in result["stages"].items()}
     if head_refit and result["model_path"] and not result["stopped"]:
         refit_start = time.perf_counter()
-        result["head_refit"] = refit_pb_head(out_dir, batch, train_idx, val_idx, cfg)
+        # Weighted like training: a row repeated k times is a k-fold least-squares weight.
+        weights = row_weights(train_idx)
+        refit_rows = train_idx if weights is None else np.repeat(train_idx, weights.astype(int))
+        result["head_refit"] = refit_pb_head(out_dir, batch, refit_rows, val_idx, cfg)
         stages["head_refit_s"] = time.perf_counter() - refit_start
     # Seconds per stage of the whole call (the run's own result keeps its own figures).
     result["stages"] = stages
