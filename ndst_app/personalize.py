@@ -344,6 +344,7 @@ def _personalize(
             retrain_all_rows=cfg.retrain_all_rows,
             bands=bands,
             balance_strength=cfg.balance_strength,
+            road_dropout=cfg.road_dropout,
         )
         publish_model(work, out_dir, result)
         if not result.get("model_path") and given_dir is None:

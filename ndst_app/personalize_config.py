@@ -58,6 +58,9 @@ class PersonalizeConfig:
     # x pedal phase x road ahead, analysis/row_balance.py) are repeated in every epoch, a
     # band of c rows (c_max / c) ** this times (capped); validation rows never are.
     balance_strength: float = 0.0
+    # Not the authors' (0 = their PB): dropout on the PB's road path in training (nn/pb.py),
+    # so that what it learns from one road's pictures carries to roads it never saw.
+    road_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         # One check for every caller: the CLI, reproduce, the app and scripts.
@@ -74,6 +77,8 @@ class PersonalizeConfig:
             raise ValueError(f"longitudinal_scale must be > 0, got {self.longitudinal_scale}")
         if not 0 <= self.balance_strength <= 1:
             raise ValueError(f"balance_strength must be in [0, 1], got {self.balance_strength}")
+        if not 0 <= self.road_dropout < 1:
+            raise ValueError(f"road_dropout must be in [0, 1), got {self.road_dropout}")
         if not self.pedal_window_s >= 0:
             raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
 
@@ -89,6 +94,7 @@ class PersonalizeConfig:
                 "waits_target_zero": False,
                 "envelope": False,
                 "balance_strength": 0.0,
+                "road_dropout": 0.0,
                 **changes,
             }
         )

@@ -23,12 +23,23 @@ class PB(nn.Module):
 
     Option, not the authors': `lookahead_size` > 0 adds a fifth input, the road's curvature
     ahead from the track map (`sim.lookahead`), through its own Dense 100 (concat 900).
+    Option, not the authors': `road_dropout` drops that share of the road path's 500 units in
+    training (none when driving). The road path holds 3.5 M of the PB's weights and a take
+    is one road: without it the PB learns that road's pictures, and on a road it never saw
+    its pedal was farther from its driver's than the BDM's (scripts/pb_transfer.py).
     """
 
     def __init__(
-        self, road_features_size: int, dropout: float = 0.2, lookahead_size: int = 0
+        self,
+        road_features_size: int,
+        dropout: float = 0.2,
+        lookahead_size: int = 0,
+        road_dropout: float = 0.0,
     ) -> None:
         super().__init__()
+        if not 0 <= road_dropout < 1:
+            raise ValueError(f"PB: road_dropout must be in [0, 1), got {road_dropout}")
+        self.road_dropout = float(road_dropout)
         self.road_features_size = int(road_features_size)
         self.lookahead_size = int(lookahead_size)
         if self.lookahead_size < 0:
@@ -65,7 +76,9 @@ class PB(nn.Module):
         dtype = self.fc_road.weight.dtype
         parts = [
             F.relu(self.fc_action(bdm_action.to(dtype))),
-            F.relu(self.fc_road(road_features.to(dtype))),
+            F.dropout(
+                F.relu(self.fc_road(road_features.to(dtype))), self.road_dropout, self.training
+            ),
             F.relu(self.fc_speed(speed.reshape(-1, 1).to(dtype))),
             F.relu(self.fc_speed_error(speed_error.reshape(-1, 1).to(dtype))),
         ]

@@ -210,6 +210,7 @@ def train_pb(
     retrain_all_rows: bool = False,
     bands: np.ndarray | None = None,
     balance_strength: float = 0.0,
+    road_dropout: float = 0.0,
 ) -> dict[str, Any]:
     """Train a PB on one driver's data and save the best to out_dir.
 
@@ -229,6 +230,7 @@ def train_pb(
     epoch draws its rows in proportion to `nn.balance.row_repeats` (rare bands more often, the
     same number of rows per epoch), and the head refit weighs them alike; validation rows are
     never reweighted.
+    road_dropout: an option, not the paper's (`PB`): dropout on the road path in training.
     """
     n = len(features)
     if features.ndim != 2:
@@ -285,11 +287,14 @@ def train_pb(
             "n_chunks": int(len(np.unique(groups))),
             "split": "chunks" if len(train_rows) < n else "chunks, then all rows",
             "balance_strength": balance_strength if bands is not None else 0.0,
+            "road_dropout": road_dropout,
             "speed_mps_max": float(speeds.max()) if n else 0.0,
         }
         return Task(
             kind="PB",
-            model=seeded_model(run_cfg.seed, lambda: PB(size, lookahead_size=ahead_size)),
+            model=seeded_model(
+                run_cfg.seed, lambda: PB(size, lookahead_size=ahead_size, road_dropout=road_dropout)
+            ),
             batch=batch,
             card=_card(scale, run_cfg, data, {"parent_bdm_sha256": bdm_sha256, **extra}),
             fingerprint={

@@ -1,0 +1,111 @@
+"""How well a PB imitates its driver, open loop, on a road it has not seen.
+
+The closed-loop drives of `evaluate_personas.py` take minutes each; this asks the quicker
+question underneath them: fed the driver's own frames and states from a drive on another
+road (the driver's session there), how far are the PB's pedal and steering from the
+driver's labels (the same intended labels personalize trains on), and how far is the BDM
+alone? A PB that only learnt its take's road is close there and far here.
+
+Usage: python scripts/pb_transfer.py --model models/personal/<driver>/<id>
+       --session runs/x/ndst_test/scripted-style-b/<id> [--session ...]
+   or: python scripts/pb_transfer.py --train DRIVER --sessions-dir DIR [--recipe k=v,...]
+       --models-dir DIR --session ...   (personalize with the app's defaults and the recipe's
+       changes first, then measure that PB)
+Prints, per session, the mean absolute error of the signed pedal (throttle - brake) and of
+the steering for the PB and for the BDM, and the PB's mean pedal against the driver's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def evaluate(model_dir: Path, session_dir: Path) -> dict[str, float]:
+    import torch
+
+    from ndst_app.analysis.training_rows import training_rows
+    from ndst_app.data.session import Session
+    from ndst_app.nn.checkpoint import load_bdm, load_pb
+    from ndst_app.nn.dataset import load_drive_arrays, usable_rows
+    from ndst_app.nn.preprocess import ActionScale, InputConfig
+    from ndst_app.nn.train import compute_features
+    from ndst_app.personalize import lookahead_inputs
+    from ndst_app.personalize_config import PersonalizeConfig
+    from ndst_app.sim.lookahead import LookaheadConfig
+
+    pb, card = load_pb(model_dir)
+    bdm, bdm_card = load_bdm(model_dir.parents[2] / "baseline")
+    recipe = PersonalizeConfig(**{**card.get("personalize_config", {}), "threads": 1})
+    session = Session.open(session_dir)
+    arrays = load_drive_arrays([session_dir], InputConfig.from_dict(bdm_card["input_config"]))
+    rows = training_rows(session, recipe.intent)
+    pick = usable_rows(session)
+    pedal = rows.throttle[pick] - rows.brake[pick]
+    steering = session.column("steering")[pick]
+    target = rows.target_mps[pick].astype(np.float32)
+    bdm_act, feats = compute_features(bdm, arrays.images, arrays.speeds_mps)
+    ahead = None
+    if card.get("lookahead"):
+        cfg = LookaheadConfig.from_dict(card["lookahead"])
+        ahead = lookahead_inputs([session], arrays.session_rows, arrays.stations_m, cfg)
+    speeds = arrays.speeds_mps.astype(np.float32)
+    with torch.inference_mode():
+        out = pb(
+            torch.from_numpy(bdm_act),
+            torch.from_numpy(feats.astype(np.float32)),
+            torch.from_numpy(speeds),
+            torch.from_numpy(target - speeds),
+            None if ahead is None else torch.from_numpy(ahead),
+        ).numpy()
+    pb_raw = ActionScale.from_dict(card["action_scale"]).unscale(out)
+    bdm_raw = ActionScale.from_dict(bdm_card["action_scale"]).unscale(bdm_act)
+    pb_pedal = np.clip(pb_raw[:, 1], 0, 1) - np.clip(pb_raw[:, 2], 0, 1)
+    bdm_pedal = np.clip(bdm_raw[:, 1], 0, 1) - np.clip(bdm_raw[:, 2], 0, 1)
+    return {
+        "rows": int(len(pedal)),
+        "pb_pedal_mae": float(np.mean(np.abs(pb_pedal - pedal))),
+        "bdm_pedal_mae": float(np.mean(np.abs(bdm_pedal - pedal))),
+        "pb_steering_mae": float(np.mean(np.abs(pb_raw[:, 0] - steering))),
+        "bdm_steering_mae": float(np.mean(np.abs(bdm_raw[:, 0] - steering))),
+        "driver_pedal_mean": float(np.mean(pedal)),
+        "pb_pedal_mean": float(np.mean(pb_pedal)),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--model", type=Path, help="a PB folder (models/personal/...)")
+    ap.add_argument("--session", type=Path, action="append", required=True)
+    ap.add_argument("--train", metavar="DRIVER", help="personalize this driver first")
+    ap.add_argument("--sessions-dir", type=Path, default=Path("sessions"))
+    ap.add_argument("--models-dir", type=Path, default=Path("models"))
+    ap.add_argument("--recipe", default="", help="PersonalizeConfig changes, k=v,k=v")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    model = args.model
+    if args.train:
+        from evaluate_personas import parse_recipe, recipe
+
+        from ndst_app.personalize import personalize
+
+        cfg = recipe(args.seed, parse_recipe(args.recipe))
+        r = personalize(args.train, args.sessions_dir, args.models_dir, cfg, log=lambda m: None)
+        model = Path(r["model_dir"])
+        print(
+            json.dumps({"model": str(model), "recipe": args.recipe, "best_epoch": r["best_epoch"]})
+        )
+    if model is None:
+        ap.error("give --model or --train")
+    for s in args.session:
+        print(json.dumps({"session": str(s), **evaluate(model, s)}))
+
+
+if __name__ == "__main__":
+    main()
