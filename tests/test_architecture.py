@@ -1,6 +1,7 @@
 """Imports run one way: sim never imports torch, viser or the app; only app imports viser;
 nn never imports sim; data never imports torch or viser; nothing but the CLI imports the CLI;
-no relative imports; no import cycles between ndst_app's modules.
+no relative imports; no import cycles between ndst_app's modules; viser's private API is used
+only in app/viser_hooks.py.
 
 The checks are functions of a package tree (`check_tree`), so the tests below also plant a
 violation in a copy of the package and see it reported.
@@ -73,6 +74,37 @@ def type_only_lines(source: str) -> set[int]:
     return lines
 
 
+# viser's private API: modules named viser._*, and the attributes the app's hooks reach into.
+# Only app/viser_hooks.py may use them, so that a viser upgrade has one file to check.
+VISER_HOOKS = "app/viser_hooks.py"
+PRIVATE_VISER_ATTRS = {"_websock_connection", "_impl"}
+
+
+def private_viser_uses(source: str) -> list[tuple[int, str]]:
+    """(line, what) for every use of viser's private API in `source`."""
+    out: list[tuple[int, str]] = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names if a.name.startswith("viser._")]
+        elif isinstance(node, ast.ImportFrom) and not node.level:
+            mod = node.module or ""
+            if mod.startswith("viser._"):
+                out.append((node.lineno, mod))
+            elif mod == "viser":
+                names = [f"viser.{a.name}" for a in node.names if a.name.startswith("_")]
+                out += [(node.lineno, n) for n in names]
+        elif isinstance(node, ast.Attribute):
+            if node.attr in PRIVATE_VISER_ATTRS:
+                out.append((node.lineno, f".{node.attr}"))
+            elif (
+                isinstance(node.value, ast.Name)
+                and node.value.id == "viser"
+                and node.attr.startswith("_")
+            ):
+                out.append((node.lineno, f"viser.{node.attr}"))
+    return out
+
+
 def _banned(name: str, banned: set[str]) -> str | None:
     return next((b for b in banned if name == b or name.startswith(b + ".")), None)
 
@@ -128,6 +160,9 @@ def check_tree(root: Path) -> list[str]:
                 problems.append(f"{where}: only sim/render.py imports pybullet")
             if _is_cli(name) and not _is_cli(module):
                 problems.append(f"{where}: {module} imports the CLI ({name}); call a workflow")
+        if str(rel) != VISER_HOOKS:
+            for line, what in private_viser_uses(source):
+                problems.append(f"{rel}:{line}: viser's private {what} only in {VISER_HOOKS}")
         type_only = type_only_lines(source)
         for name, line, _ in imports_of(source, module, f.name == "__init__.py"):
             if line in type_only:
@@ -176,3 +211,18 @@ def test_a_relative_import_fails_and_is_resolved(tmp_path):
     problems = check_tree(copy)
     assert any("sim/vehicle.py" in p and "relative import of ndst_app.nn" in p for p in problems)
     assert any("sim/vehicle.py" in p and "must not import ndst_app.nn" in p for p in problems)
+
+
+def test_private_viser_use_outside_the_hooks_fails(tmp_path):
+    copy = _copy(tmp_path)
+    target = copy / "app" / "scene.py"
+    target.write_text(
+        target.read_text()
+        + "\nfrom viser import _messages\nimport viser._gui_handles\n"
+        + "def _planted(client, handle):\n"
+        + "    return client._websock_connection, handle._impl.uuid, viser._scene_api\n"
+    )
+    problems = [p for p in check_tree(copy) if p.startswith("app/scene.py")]
+    for what in ("viser._messages", "viser._gui_handles", "._websock_connection", "._impl"):
+        assert any(f"viser's private {what} only in" in p for p in problems), (what, problems)
+    assert any("viser's private viser._scene_api only in" in p for p in problems), problems

@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import viser
-from viser import _messages
 
 from ndst_app.app import state as st
 from ndst_app.app.gui_values import GuiValues
@@ -38,6 +37,7 @@ from ndst_app.app.plots import AXES_FIX_JS, PlotsView
 from ndst_app.app.settings import AppConfig
 from ndst_app.app.texts import AB_IDLE_TEXT, CLEAN_IDLE_TEXT, IDLE_TEXT, KEYS_HELP
 from ndst_app.app.timeline import PLOT_OPTIONS, PLOT_SERIES, plot_data
+from ndst_app.app.viser_hooks import element_uuid, run_javascript
 from ndst_app.limits import MAX_DISTANCE_M, MAX_DURATION_S
 from ndst_app.sim.track import bundled_track_names
 
@@ -418,10 +418,8 @@ class Panels:
             self.hub.set_controller(client.client_id)
         client.camera.near = 0.5
         client.camera.far = 6000.0
-        client._websock_connection.queue_message(
-            _messages.RunJavascriptMessage(source=input_script(text._impl.uuid, cfg.heartbeat_ms))
-        )
-        client._websock_connection.queue_message(_messages.RunJavascriptMessage(source=AXES_FIX_JS))
+        run_javascript(client, input_script(element_uuid(text), cfg.heartbeat_ms))
+        run_javascript(client, AXES_FIX_JS)
         self.commands.put(st.ControlChanged(client.client_id))
 
     def _client_left(self, client: Any) -> None:

@@ -26,6 +26,7 @@ from ndst_app.app.loop import SimLoop
 from ndst_app.app.panels import Panels
 from ndst_app.app.scene import SceneView
 from ndst_app.app.settings import AppConfig
+from ndst_app.app.viser_hooks import check_viser_version, viser_problem
 from ndst_app.config import VehicleConfig
 
 log = logging.getLogger(__name__)
@@ -35,6 +36,9 @@ class App:
     """A running app: server, panels, scene and loop. `stop()` ends all of it."""
 
     def __init__(self, cfg: AppConfig) -> None:
+        # Before anything is served: a viser the private hooks do not fit would otherwise
+        # fail only when a tab connects, deep in a callback.
+        check_viser_version()
         self.cfg = cfg
         self.commands: queue.Queue = queue.Queue()
         self.hub = InputHub(cfg.input_timeout_s, time.perf_counter)
@@ -115,7 +119,7 @@ def serve(args: argparse.Namespace) -> int:
     if not math.isfinite(cfg.input_timeout_s):
         print("ndst-app serve: error: --input-timeout must be a finite number", file=sys.stderr)
         return 2
-    problem = bind_problem(cfg.host, cfg.port)
+    problem = viser_problem() or bind_problem(cfg.host, cfg.port)
     if problem is not None:
         print(f"ndst-app serve: error: {problem}", file=sys.stderr)
         return 2
