@@ -1,6 +1,9 @@
 """Screenshots of the app's cockpit for docs/design.md, taken in headless Chromium at 1280x800.
 
-    python scripts/cockpit_screenshots.py [--out docs/img] [--chromium /usr/bin/chromium]
+    python scripts/cockpit_screenshots.py [--out docs/img] [--chromium PATH]
+
+Chromium is --chromium, else $NDST_CHROMIUM, else `chromium` on the PATH (as for the browser
+tests, whose set-up in tests/browser_support.py this script shares).
 
 Starts the app on a scratch folder (the shipped baseline, a 40 s scripted take of driver
 `demo`), drives by key presses, personalizes on a one-epoch budget, lets the autopilot drive
@@ -18,7 +21,6 @@ Takes two to four minutes on two cores.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import shutil
 import sys
 import tempfile
@@ -27,11 +29,19 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # browser_support: the browser tests' set-up
 
+from browser_support import (  # noqa: E402
+    NO_CHROMIUM,
+    browser_app,
+    chromium_path,
+    close_toasts,
+    field,
+    open_page,
+)
 from PIL import Image  # noqa: E402
 
-from ndst_app.app.bench import CHROMIUM_ARGS, record_scripted  # noqa: E402
-from ndst_app.app.server import App  # noqa: E402
+from ndst_app.app.bench import record_scripted  # noqa: E402
 from ndst_app.app.settings import AppConfig, TrainBudget  # noqa: E402
 from ndst_app.app.state import Mode  # noqa: E402
 
@@ -57,21 +67,13 @@ def save(png: bytes, path: Path) -> None:
     print(f"{path} ({path.stat().st_size // 1024} KB)")
 
 
-def field(page, label: str):
-    return page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first
-
-
 def close_notifications(page) -> None:
     """Close the toasts (viser's 'Software WebGL rendering detected' stays until closed)."""
-    for toast in page.get_by_role("alert").all():
-        with contextlib.suppress(Exception):  # a toast that closed by itself meanwhile
-            toast.get_by_role("button").first.click(timeout=3000)
+    close_toasts(page)
     time.sleep(1.0)  # their fade-out, which a screenshot would catch half-way
 
 
 def run(out: Path, chromium: str) -> None:
-    from playwright.sync_api import sync_playwright
-
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="ndst-shots-") as tmp:
         root = Path(tmp)
@@ -90,14 +92,8 @@ def run(out: Path, chromium: str) -> None:
             ab_timeout_s=40.0,  # a one-epoch PB may not get round; the table comes anyway
             autopilot_off_road_s=2.0,
         )
-        app = App(cfg).start()
-        pw = sync_playwright().start()
-        browser = pw.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport=VIEWPORT)
-            page.goto(app.url)
-            page.wait_for_function("window.__ndstInput !== undefined", timeout=60000)
-            page.locator('[data-testid="hud-speed"]').wait_for(timeout=60000)
+        with browser_app(cfg, chromium) as (app, browser):
+            page = open_page(browser, app.url, VIEWPORT["width"], VIEWPORT["height"], hud=True)
             time.sleep(2.0)
             close_notifications(page)
             loop = app.loop
@@ -162,18 +158,18 @@ def run(out: Path, chromium: str) -> None:
             time.sleep(1.0)
             close_notifications(page)
             save(page.screenshot(), out / "cockpit-ab-table.png")
-        finally:
-            browser.close()
-            pw.stop()
-            app.stop()
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img", help="docs/img")
-    ap.add_argument("--chromium", default="/usr/bin/chromium", help="Chromium to drive")
+    ap.add_argument("--chromium", help="Chromium to drive (default: $NDST_CHROMIUM, PATH)")
     args = ap.parse_args()
-    run(args.out, args.chromium)
+    chromium = args.chromium or chromium_path()
+    if chromium is None:
+        print(f"cockpit_screenshots: error: {NO_CHROMIUM}", file=sys.stderr)
+        return 2
+    run(args.out, chromium)
     return 0
 
 

@@ -8,13 +8,12 @@ headless-Chromium tests `browser`, and `.ci/run` runs them as its second step.
 from __future__ import annotations
 
 import contextlib
-import os
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from browser_support import NO_CHROMIUM, chromium_path
 
 
 def untrained_baseline(models_dir: Path, seed: int = 0) -> Path:
@@ -32,12 +31,15 @@ def untrained_baseline(models_dir: Path, seed: int = 0) -> Path:
     return target
 
 
-def chromium_path() -> str | None:
-    """Chromium for the browser tests: $NDST_CHROMIUM, else `chromium` on the PATH."""
-    given = os.environ.get("NDST_CHROMIUM")
-    if given:
-        return given if Path(given).is_file() else None
-    return shutil.which("chromium") or shutil.which("chromium-browser")
+@pytest.fixture(scope="session")
+def chromium() -> str:
+    """The path of Chromium for the browser tests (tests/browser_support.py starts it); the
+    test is skipped without one."""
+    path = chromium_path()
+    if path is None:
+        # .ci/run fails before it gets here when it cannot install Chromium.
+        pytest.skip(NO_CHROMIUM)
+    return path
 
 
 @pytest.fixture

@@ -10,25 +10,16 @@ import shutil
 import time
 
 import pytest
-from conftest import chromium_path, untrained_baseline
+from browser_support import browser_app, open_page, wait_until
+from conftest import untrained_baseline
 
-from ndst_app.app.bench import CHROMIUM_ARGS, record_scripted
-from ndst_app.app.server import App
+from ndst_app.app.bench import record_scripted
 from ndst_app.app.settings import AppConfig, TrainBudget
 from ndst_app.data.session import list_sessions
 
 pytestmark = pytest.mark.browser
-CHROMIUM = chromium_path()
 DRIVER = "act-driver"
 COPIES = 5  # of one 40 s take: 4,800 frames, so that feature caching lasts a while
-
-
-def wait_until(pred, timeout_s=60.0, what="condition", every_s=0.1):
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout_s:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(every_s)
 
 
 def copy_take(sessions, n):
@@ -42,11 +33,7 @@ def copy_take(sessions, n):
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    if CHROMIUM is None:
-        pytest.skip("no Chromium: apt-get install chromium, or set NDST_CHROMIUM to its path")
-    from playwright.sync_api import sync_playwright
-
+def env(tmp_path_factory, chromium):
     root = tmp_path_factory.mktemp("browser-actions")
     models, sessions = root / "models", root / "sessions"
     untrained_baseline(models)
@@ -62,16 +49,9 @@ def env(tmp_path_factory):
         scene_hz=10.0,
         budget=TrainBudget(epochs=1, patience_epochs=1, chunk_s=2.0),
     )
-    app = App(cfg).start()
-    pw = sync_playwright().start()
-    browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
-    page.goto(app.url)
-    page.wait_for_function("window.__ndstInput !== undefined", timeout=60000)
-    yield {"app": app, "page": page, "sessions": sessions, "models": models}
-    browser.close()
-    pw.stop()
-    app.stop()
+    with browser_app(cfg, chromium) as (app, browser):
+        page = open_page(browser, app.url, 1280, 800)
+        yield {"app": app, "page": page, "sessions": sessions, "models": models}
 
 
 def test_discard_asks_and_names_the_take(env):

@@ -12,34 +12,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import chromium_path, untrained_baseline
+from browser_support import browser_app, field, open_page, wait_until
+from conftest import untrained_baseline
 
-from ndst_app.app.bench import CHROMIUM_ARGS, record_scripted
-from ndst_app.app.server import App
+from ndst_app.app.bench import record_scripted
 from ndst_app.app.settings import AppConfig, TrainBudget
 from ndst_app.app.state import Mode
 from ndst_app.data.session import list_sessions
 
 pytestmark = pytest.mark.browser
-CHROMIUM = chromium_path()
 DRIVER = "e2e-driver"
 
 
-def wait_until(pred, timeout_s=60.0, what="condition"):
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout_s:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
-
-
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    if CHROMIUM is None:
-        # .ci/run fails before it gets here when it cannot install Chromium.
-        pytest.skip("no Chromium: apt-get install chromium, or set NDST_CHROMIUM to its path")
-    from playwright.sync_api import sync_playwright
-
+def env(tmp_path_factory, chromium):
     root = tmp_path_factory.mktemp("browser")
     models, sessions = root / "models", root / "sessions"
     untrained_baseline(models)
@@ -58,21 +44,9 @@ def env(tmp_path_factory):
         rerun_target="save",  # no viewer or web server in a test
         rerun_dir=root / "rerun",
     )
-    app = App(cfg).start()
-    pw = sync_playwright().start()
-    browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
-    page.goto(app.url)
-    page.wait_for_function("window.__ndstInput !== undefined", timeout=60000)
-    yield {"app": app, "browser": browser, "page": page, "sessions": sessions}
-    browser.close()
-    pw.stop()
-    app.stop()
-
-
-def field(page, label):
-    """The input of a labelled viser element (the label sits in a box beside it)."""
-    return page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first
+    with browser_app(cfg, chromium) as (app, browser):
+        page = open_page(browser, app.url, 1280, 800)
+        yield {"app": app, "browser": browser, "page": page, "sessions": sessions}
 
 
 def test_record_a_take_with_key_presses(env):
@@ -306,9 +280,7 @@ def test_ab_two_cars_and_both_plots(env):
 def test_control_passes_between_tabs_and_a_closed_tab_brakes(env):
     app, page, browser = env["app"], env["page"], env["browser"]
     first = app.hub.controller
-    other = browser.new_page(viewport={"width": 1000, "height": 700})
-    other.goto(app.url)
-    other.wait_for_function("window.__ndstInput !== undefined", timeout=60000)
+    other = open_page(browser, app.url, 1000, 700)
     other.get_by_text("Watching").first.wait_for()
     other.keyboard.down("KeyW")  # a watcher's keys do nothing
     time.sleep(0.8)

@@ -5,36 +5,21 @@ adaptive one; nothing here raises it). Waits poll the app's state; nothing asser
 anything happened, only that a held key keeps driving.
 """
 
-import contextlib
 import threading
 import time
 
 import pytest
-from conftest import chromium_path
+from browser_support import browser_app, close_toasts, field, wait_until
+from browser_support import open_page as open_app_page
 
 from ndst_app.app import input as inp
-from ndst_app.app.bench import CHROMIUM_ARGS
-from ndst_app.app.server import App
 from ndst_app.app.settings import AppConfig
 
 pytestmark = pytest.mark.browser
-CHROMIUM = chromium_path()
-
-
-def wait_until(pred, timeout_s=60.0, what="condition"):
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout_s:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    if CHROMIUM is None:
-        pytest.skip("no Chromium: apt-get install chromium, or set NDST_CHROMIUM to its path")
-    from playwright.sync_api import sync_playwright
-
+def env(tmp_path_factory, chromium):
     root = tmp_path_factory.mktemp("cockpit")
     cfg = AppConfig(
         sessions_dir=root / "sessions",
@@ -44,21 +29,12 @@ def env(tmp_path_factory):
         track="straight-10km",  # nothing to steer for: the held W is the whole test
     )
     assert cfg.input_timeout_s == AppConfig().input_timeout_s  # the default, not raised
-    app = App(cfg).start()
-    pw = sync_playwright().start()
-    browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-    yield {"app": app, "browser": browser}
-    browser.close()
-    pw.stop()
-    app.stop()
+    with browser_app(cfg, chromium) as (app, browser):
+        yield {"app": app, "browser": browser}
 
 
 def open_page(env, width, height):
-    page = env["browser"].new_page(viewport={"width": width, "height": height})
-    page.goto(env["app"].url)
-    page.wait_for_function("window.__ndstInput !== undefined", timeout=60000)
-    page.locator('[data-testid="hud-speed"]').wait_for(timeout=60000)
-    return page
+    return open_app_page(env["browser"], env["app"].url, width, height, hud=True)
 
 
 class StatusWatch:
@@ -138,14 +114,6 @@ def in_viewport(page, selector, width, height):
     return w > 0 and h > 0 and x >= 0 and y >= 0 and x + w <= width and y + h <= height
 
 
-def close_toasts(page):
-    """Close the toasts, as a person would (viser's 'Software WebGL rendering detected' in a
-    headless browser stays until closed, over the top of the road view)."""
-    for toast in page.get_by_role("alert").all():
-        with contextlib.suppress(Exception):  # a toast that closed by itself meanwhile
-            toast.get_by_role("button").first.click(timeout=3000)
-
-
 def test_the_hud_stays_in_view_at_1280x800_when_the_tabs_scroll_to_their_end(env):
     page = open_page(env, 1280, 800)
     try:
@@ -219,7 +187,7 @@ def test_keys_drive_after_a_dropdown_and_the_hud_says_when_a_text_field_has_them
         wait_until(lambda: app.hub.status().kind == inp.OK, what="this page to drive")
         hud = page.locator('[data-testid="hud"]')
         # A text field keeps its keys, and the HUD says how to get them back.
-        driver = page.locator("xpath=//label[normalize-space()='Driver']/../../..//input").first
+        driver = field(page, "Driver")
         driver.click()
         wait_until(lambda: app.hub.status().typing, what="typing")
         wait_until(lambda: "Keys go to the text field" in hud.inner_text(), what="the HUD")
@@ -228,7 +196,7 @@ def test_keys_drive_after_a_dropdown_and_the_hud_says_when_a_text_field_has_them
         page.keyboard.press("Escape")  # out of the text field
         wait_until(lambda: not app.hub.status().typing, what="the keys back")
         # A dropdown that was used keeps the focus, but not the keys.
-        target = page.locator("xpath=//label[normalize-space()='Target']/../../..//input").first
+        target = field(page, "Target")
         target.click()
         page.get_by_role("option", name="Guided take (for Personalize)").click()
         page.keyboard.down("KeyW")
