@@ -14,7 +14,7 @@ from ndst_app.cli import main
 from ndst_app.data.session import TELEMETRY_COLUMNS, Session, SessionWriter, update_meta
 from ndst_app.interop.lerobot import ACTION_NAMES, IMAGE_KEY, STATE_NAMES, export_lerobot
 
-SAMPLE = Path(__file__).resolve().parents[2] / "shared/reference/oscar_ndst_sample_style_a.csv"
+SAMPLE = Path(__file__).resolve().parent / "fixtures" / "oscar_sample_excerpt.csv"
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -182,7 +182,6 @@ def test_policy_outputs_are_features_and_files_mode(tmp_path):
     assert json.loads(tasks) == {"task_index": 0, "task": "follow the lane"}
 
 
-@pytest.mark.skipif(not SAMPLE.is_file(), reason="sample CSV not present")
 def test_telemetry_only_export_drops_unknown_state_and_notes_irregular_time(tmp_path):
     from ndst_app.interop.oscar import import_oscar
 
@@ -193,7 +192,7 @@ def test_telemetry_only_export_drops_unknown_state_and_notes_irregular_time(tmp_
     names = info["features"]["observation.state"]["names"]
     assert "station_m" not in names and "speed_mps" in names
     assert any("do not step by 1/fps" in n for n in r.notes)
-    assert r.frames == 1501
+    assert r.frames == 150
 
 
 def test_errors_are_clear(sessions, tmp_path, capsys):

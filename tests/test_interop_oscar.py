@@ -12,8 +12,9 @@ from ndst_app.cli import main
 from ndst_app.data.session import Session
 from ndst_app.interop.oscar import OSCAR_COLUMNS, export_oscar, import_oscar, read_oscar_csv
 
-SAMPLE = Path(__file__).resolve().parents[2] / "shared/reference/oscar_ndst_sample_style_a.csv"
-needs_sample = pytest.mark.skipif(not SAMPLE.is_file(), reason=f"{SAMPLE} not present")
+# 150 rows of the authors' sample, in four stretches with jumps in time between them
+# (tests/fixtures/README.md).
+SAMPLE = Path(__file__).resolve().parent / "fixtures" / "oscar_sample_excerpt.csv"
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -50,7 +51,6 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-@needs_sample
 def test_sample_imports_as_telemetry_only_with_clipped_rows(tmp_path, capsys):
     code, out, err = run(
         capsys,
@@ -64,29 +64,30 @@ def test_sample_imports_as_telemetry_only_with_clipped_rows(tmp_path, capsys):
         str(tmp_path),
     )
     assert code == 0, err
-    assert "imported 1501 rows" in out
-    assert "clipped 147 row(s)" in out and "throttle 118" in out and "brake 31" in out
+    assert "imported 150 rows" in out
+    assert "clipped 36 row(s)" in out and "throttle 12" in out and "brake 25" in out
     assert "14.29 Hz" in out and "telemetry-only" in out
     s = Session.open(out.strip().splitlines()[-1])
-    assert len(s) == 1501 and s.meta.complete and s.meta.telemetry_only
+    assert len(s) == 150 and s.meta.complete and s.meta.telemetry_only
     assert s.meta.source == "human" and s.meta.driver == "authors-a"
+    # The median step: the jumps between the excerpt's stretches leave it at the sample's.
     assert s.meta.control_hz == pytest.approx(14.2857, abs=1e-3)
     info = s.meta.extra["imported_from"]
-    assert info["clipped_rows"] == 147 and info["rows"] == 1501
-    assert 13.0 < info["mean_hz"] < 14.0
+    assert info["clipped_rows"] == 36 and info["rows"] == 150
+    assert info["mean_hz"] == pytest.approx(1.5287, abs=1e-3)  # the jumps count in the mean
     assert s.column("throttle").max() <= 1.0 and s.column("brake").max() <= 1.0
-    assert s.column("t_s")[0] == 0.0 and s.column("t_s")[-1] == pytest.approx(113.52, abs=0.01)
+    assert s.column("t_s")[0] == 0.0 and s.column("t_s")[-1] == pytest.approx(97.47, abs=0.01)
     assert s.column("speed_mps").max() == pytest.approx(28.47, abs=0.01)
     assert set(np.unique(s.column("target_speed_mps"))) == {0.0, 10.0, 20.0, 30.0}
     assert np.isnan(s.column("station_m")).all()  # no --track
-    # Moving forward along +x, as the sample does: heading near 0, vx the speed, vy about 0.
-    moving = s.column("speed_mps") > 1.0
-    assert np.abs(s.column("yaw_rad")[moving][:500]).max() < 0.1
+    # Moving forward along +x, as the sample does: heading near 0, vx the speed, vy about 0
+    # (in the first three stretches; in the last one the car brakes hard and turns a little).
+    moving = s.column("speed_mps")[:90] > 1.0
+    assert moving.sum() > 50 and np.abs(s.column("yaw_rad")[:90][moving]).max() < 0.1
     assert np.abs(s.column("vy_mps")).max() < 0.05
     assert np.isfinite(s.column("ax_mps2")).all() and np.isfinite(s.column("ay_mps2")).all()
 
 
-@needs_sample
 def test_personalize_refuses_a_telemetry_only_import(tmp_path):
     from ndst_app.personalize import PersonalizeConfig, personalize, training_sessions
 
@@ -101,7 +102,6 @@ def test_personalize_refuses_a_telemetry_only_import(tmp_path):
     assert any("telemetry only" in m for m in messages)
 
 
-@needs_sample
 def test_sample_with_a_track_and_an_image_folder_lacking_the_images(tmp_path):
     images = tmp_path / "imgs"
     images.mkdir()
@@ -111,7 +111,8 @@ def test_sample_with_a_track_and_an_image_folder_lacking_the_images(tmp_path):
     s = Session.open(r.path)
     assert s.meta.track == "ndst-train"
     station = s.column("station_m")
-    assert np.isfinite(station).all() and station.max() > 1000  # drove 1.6 km along +x
+    # Along +x from the start of the track: the last stretch is 1.4 km on.
+    assert np.isfinite(station).all() and station[-1] == pytest.approx(1447.35, abs=0.1)
     assert np.isfinite(s.column("lateral_offset_m")).all()
 
 
