@@ -292,7 +292,7 @@ def _personalize(
     # Write, then publish: the PB is trained in a hidden folder and its files move into the
     # model's folder only once the whole recipe is done. An interrupted, stopped or failed run
     # publishes nothing, so the driver's newest model stays the previous complete one.
-    work = out_dir / ".training"
+    work = store.start_training(out_dir)  # names this process: see ModelStore
     try:
         result = train_pb(
             features,

@@ -27,6 +27,7 @@ import pytest
 from ndst_app.cli import main
 from ndst_app.data import writer as writer_module
 from ndst_app.data.session import TELEMETRY_COLUMNS, Session, SessionWriter
+from ndst_app.modelstore import OWNER_FILE, TRAINING_DIR
 
 REPO = Path(__file__).resolve().parents[1]
 HZ = 20
@@ -311,7 +312,11 @@ def test_kill_9_during_personalize_leaves_no_model_and_drive_says_so(tiny, tmp_p
     proc, _ = personalize_until(tiny, "epoch 2/")
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
+    # What the kill leaves: the work folder, naming the dead process (issue 17).
+    left = list((models / "personal" / "alice").glob(f"*/{TRAINING_DIR}"))
+    assert left and all((work / OWNER_FILE).is_file() for work in left)
     assert published(models) == []  # the killed run's id holds no card: not a model
+    assert not any(work.exists() for work in left)  # and listing removed its work folder
     code, _, err = drive_personal(tiny, tmp_path, capsys)
     line = error_line(err, "drive")
     assert code == 2 and "has no personal model" in line
