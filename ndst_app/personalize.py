@@ -19,8 +19,8 @@ import numpy as np
 from ndst_app.analysis.coverage import coverage_of_sessions
 from ndst_app.analysis.metrics import load_session_track
 from ndst_app.analysis.training_rows import training_rows
-from ndst_app.data.names import validate_driver_name
-from ndst_app.data.session import Session, SessionError, list_sessions
+from ndst_app.data.session import Session, SessionError
+from ndst_app.data.training_set import training_sessions  # the rule the app's list shows too
 from ndst_app.drivers.envelope import DriverEnvelope
 from ndst_app.modelstore import ModelStore
 from ndst_app.nn.checkpoint import WEIGHTS_NAME, file_sha256, load_bdm
@@ -73,41 +73,6 @@ def lookahead_inputs(
             out[start : start + n] = curvature_lookahead(track, stations_m[start : start + n], cfg)
         start += n
     return out
-
-
-def training_sessions(
-    sessions_dir: Path, driver: str, session_ids: Sequence[str] | None = None
-) -> tuple[list[Session], list[str]]:
-    """The driver's sessions a PB may learn from, and why the others were left out."""
-    driver = validate_driver_name(driver)
-    chosen, skipped = [], []
-    for s in list_sessions(sessions_dir, driver):
-        m = s.meta
-        if session_ids and m.session_id not in session_ids:
-            continue
-        why = (
-            f"damaged ({s.damage[0]})"
-            if s.damage
-            else "incomplete"
-            if not m.complete
-            else "telemetry only (no camera frames)"
-            if m.telemetry_only
-            else "excluded from training"
-            if m.excluded_all
-            else "an autopilot drive, not the driver's own"
-            if m.source == "policy"
-            else ""
-        )
-        (skipped.append(f"{m.session_id}: {why}") if why else chosen.append(s))
-    if session_ids:
-        missing = (
-            set(session_ids)
-            - {s.meta.session_id for s in chosen}
-            - {line.split(":")[0] for line in skipped}
-        )
-        if missing:
-            raise SessionError(f"driver '{driver}' has no session {', '.join(sorted(missing))}")
-    return chosen, skipped
 
 
 def apply_training_rows(

@@ -13,10 +13,8 @@ from typing import Any
 from ndst_app.analysis.coverage import Coverage, coverage_of_sessions
 from ndst_app.config import VehicleConfig
 from ndst_app.data.session import Session, scan_sessions
+from ndst_app.data.training_set import left_out
 from ndst_app.policies import PolicySpec, baseline_dir, parse_policy, personal_models
-
-# The sources whose rows are a driver's own driving (what Personalize learns from).
-OWN_SOURCES = ("human", "scripted")
 
 
 @dataclass
@@ -32,19 +30,16 @@ class DriverData:
 
 
 def trainable(s: Session) -> bool:
-    m = s.meta
-    return m.complete and not m.telemetry_only and not m.excluded_all and m.source in OWN_SOURCES
+    """Whether Personalize learns from the session (`personalize.training_sessions`' rule)."""
+    return left_out(s) is None
 
 
 def training_use(s: Session) -> str:
     """What Personalize takes of a session, for the session list."""
+    why = left_out(s)
+    if why is not None:
+        return why
     m = s.meta
-    if m.source not in OWN_SOURCES:
-        return "not own driving"
-    if m.telemetry_only:
-        return "no images"
-    if m.excluded_all:
-        return "excluded"
     if m.excluded:
         gone = sum(max(0.0, min(b, m.duration_s) - max(a, 0.0)) for a, b in m.excluded)
         return f"{gone:.0f} s excluded"
