@@ -270,8 +270,10 @@ def lines_of(stream) -> queue.Queue:
     return q
 
 
-def personalize_until(tiny, marker: str) -> tuple[subprocess.Popen, str]:
-    """Spawn a long personalize and return once its stderr shows `marker`."""
+def personalize_until(tiny, marker: str) -> tuple[subprocess.Popen, queue.Queue]:
+    """Spawn a long personalize and return once its stderr shows `marker`, with the queue of
+    its further stderr lines (None once it closes): a thread keeps reading the pipe, so the
+    rest is read from the queue, not the pipe (two readers would split the lines)."""
     proc = spawn(
         ["personalize", "--driver", "alice", "--epochs", "400", "--patience", "400"]
         + ["--threads", "1", *dirs(tiny)],
@@ -292,7 +294,7 @@ def personalize_until(tiny, marker: str) -> tuple[subprocess.Popen, str]:
             break
         seen.append(line)
         if line.startswith(marker):
-            return proc, "".join(seen)
+            return proc, q
     proc.kill()
     pytest.fail(f"personalize never printed {marker!r}: {''.join(seen)[-800:]}")
 
@@ -348,9 +350,10 @@ def test_ctrl_c_during_personalize_says_interrupted_and_publishes_nothing(tiny):
     models, _ = tiny
     before = published(models)
     folders = set((models / "personal" / "alice").glob("*"))
-    proc, _ = personalize_until(tiny, "epoch 2/")
+    proc, lines = personalize_until(tiny, "epoch 2/")
     os.kill(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    proc.wait(timeout=120)
+    err = "".join(iter(lambda: lines.get(timeout=60), None))
     assert proc.returncode == 130 and "Traceback" not in err
     assert err.strip().splitlines()[-1] == "ndst-app personalize: interrupted"
     assert published(models) == before
