@@ -70,6 +70,14 @@ def test_a_client_without_its_websocket_attribute_is_named(monkeypatch):
     assert problem is not None and "viser.ClientHandle._websock_connection" in problem
 
 
+def test_a_release_without_the_private_module_is_named_not_an_import_error(monkeypatch):
+    assert viser_hooks._private_module("_no_such_module") is None
+    monkeypatch.setattr(viser_hooks, "_gui_handles", None)
+    problem = viser_hooks.viser_problem()
+    assert problem is not None and "viser._gui_handles._GuiHandle._impl" in problem
+    assert "viser._gui_handles._GuiHandleState.uuid" in problem
+
+
 def test_serve_stops_with_the_line_instead_of_a_traceback(monkeypatch, tmp_path, capsys):
     from ndst_app.cli import main
 

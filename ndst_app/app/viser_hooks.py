@@ -9,12 +9,11 @@ instead of an AttributeError in a client callback.
 
 from __future__ import annotations
 
+import importlib
 import importlib.metadata
 from typing import Any
 
 import viser
-from viser import _messages
-from viser._gui_handles import _GuiHandle, _GuiHandleState
 
 # The viser releases these hooks were written and tested against (inclusive), the same as the
 # pin in pyproject.toml (tests/test_viser_hooks.py checks that the two agree).
@@ -24,6 +23,19 @@ INSTALL_HINT = "install with `pip install -c constraints.txt -e .`"
 
 class ViserMismatch(RuntimeError):
     """The installed viser is not one the private hooks fit."""
+
+
+def _private_module(name: str) -> Any:
+    """viser's private module `name`, or None: a release without it must still reach the
+    check's one line, not fail this module's import."""
+    try:
+        return importlib.import_module(f"viser.{name}")
+    except ImportError:
+        return None
+
+
+_messages = _private_module("_messages")
+_gui_handles = _private_module("_gui_handles")
 
 
 def _version_key(version: str) -> tuple[int, ...]:
@@ -49,19 +61,24 @@ def _tested_range() -> str:
 def _missing_hooks() -> list[str]:
     """The private names the hooks use that this viser lacks. Instance attributes are looked
     for in the names the constructors assign, so no server or client is needed to check."""
+
+    def assigned_in_init(cls: Any) -> tuple[str, ...]:
+        code = getattr(getattr(cls, "__init__", None), "__code__", None)
+        return code.co_names if code is not None else ()
+
     missing = []
-    if not hasattr(_messages, "RunJavascriptMessage"):
+    message = getattr(_messages, "RunJavascriptMessage", None)
+    if message is None:
         missing.append("viser._messages.RunJavascriptMessage")
-    elif "source" not in getattr(_messages.RunJavascriptMessage, "__annotations__", {}):
+    elif "source" not in getattr(message, "__annotations__", {}):
         missing.append("viser._messages.RunJavascriptMessage.source")
-    client_init = getattr(viser.ClientHandle.__init__, "__code__", None)
-    if client_init is None or "_websock_connection" not in client_init.co_names:
+    if "_websock_connection" not in assigned_in_init(getattr(viser, "ClientHandle", None)):
         missing.append("viser.ClientHandle._websock_connection")
-    handle_init = getattr(_GuiHandle.__init__, "__code__", None)
-    if handle_init is None or "_impl" not in handle_init.co_names:
-        missing.append("viser GUI handle ._impl")
-    if "uuid" not in getattr(_GuiHandleState, "__dataclass_fields__", {}):
-        missing.append("viser GUI handle state .uuid")
+    if "_impl" not in assigned_in_init(getattr(_gui_handles, "_GuiHandle", None)):
+        missing.append("viser._gui_handles._GuiHandle._impl")
+    state = getattr(_gui_handles, "_GuiHandleState", None)
+    if "uuid" not in getattr(state, "__dataclass_fields__", {}):
+        missing.append("viser._gui_handles._GuiHandleState.uuid")
     return missing
 
 
