@@ -108,7 +108,11 @@ class ModelStore:
                     )
                 shutil.rmtree(work)
             work.mkdir()
-            write_json(work / OWNER_FILE, {"pid": os.getpid(), "machine": _machine()})
+            try:
+                write_json(work / OWNER_FILE, {"pid": os.getpid(), "machine": _machine()})
+            except BaseException:
+                shutil.rmtree(work, ignore_errors=True)  # just made, and no one else's
+                raise
         return work
 
     def remove_stale_training(self, driver: str) -> list[Path]:

@@ -257,7 +257,12 @@ def _personalize(
     # Write, then publish: the PB is trained in a hidden folder and its files move into the
     # model's folder only once the whole recipe is done. An interrupted, stopped or failed run
     # publishes nothing, so the driver's newest model stays the previous complete one.
-    work = store.start_training(out_dir)  # names this process: see ModelStore
+    try:
+        work = store.start_training(out_dir)  # names this process: see ModelStore
+    except BaseException:
+        if given_dir is None:
+            _remove_empty(out_dir, store.driver_dir(driver))  # the id this run claimed
+        raise
     try:
         result = train_pb(
             features,

@@ -153,3 +153,18 @@ def test_kill_9_during_training_leaves_a_folder_the_next_listing_removes(tmp_pat
         child.stdout.close()
     assert store.personal(DRIVER) == []
     assert not work.exists() and claimed.is_dir()
+
+
+def test_a_full_disk_while_naming_the_owner_leaves_no_work_folder(tmp_path, monkeypatch):
+    import errno
+
+    from ndst_app import modelstore
+
+    def full(path, obj, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(modelstore, "write_json", full)
+    claimed = ModelStore(tmp_path).claim(DRIVER)
+    with pytest.raises(OSError, match="No space left"):
+        ModelStore.start_training(claimed)
+    assert not (claimed / TRAINING_DIR).exists()
