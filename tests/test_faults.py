@@ -27,6 +27,7 @@ import pytest
 from ndst_app.cli import main
 from ndst_app.data import writer as writer_module
 from ndst_app.data.session import TELEMETRY_COLUMNS, Session, SessionWriter
+from ndst_app.modelstore import OWNER_FILE, TRAINING_DIR
 
 REPO = Path(__file__).resolve().parents[1]
 HZ = 20
@@ -269,8 +270,10 @@ def lines_of(stream) -> queue.Queue:
     return q
 
 
-def personalize_until(tiny, marker: str) -> tuple[subprocess.Popen, str]:
-    """Spawn a long personalize and return once its stderr shows `marker`."""
+def personalize_until(tiny, marker: str) -> tuple[subprocess.Popen, queue.Queue]:
+    """Spawn a long personalize and return once its stderr shows `marker`, with the queue of
+    its further stderr lines (None once it closes): a thread keeps reading the pipe, so the
+    rest is read from the queue, not the pipe (two readers would split the lines)."""
     proc = spawn(
         ["personalize", "--driver", "alice", "--epochs", "400", "--patience", "400"]
         + ["--threads", "1", *dirs(tiny)],
@@ -291,7 +294,7 @@ def personalize_until(tiny, marker: str) -> tuple[subprocess.Popen, str]:
             break
         seen.append(line)
         if line.startswith(marker):
-            return proc, "".join(seen)
+            return proc, q
     proc.kill()
     pytest.fail(f"personalize never printed {marker!r}: {''.join(seen)[-800:]}")
 
@@ -311,7 +314,11 @@ def test_kill_9_during_personalize_leaves_no_model_and_drive_says_so(tiny, tmp_p
     proc, _ = personalize_until(tiny, "epoch 2/")
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
+    # What the kill leaves: the work folder, naming the dead process (issue 17).
+    left = list((models / "personal" / "alice").glob(f"*/{TRAINING_DIR}"))
+    assert left and all((work / OWNER_FILE).is_file() for work in left)
     assert published(models) == []  # the killed run's id holds no card: not a model
+    assert not any(work.exists() for work in left)  # and listing removed its work folder
     code, _, err = drive_personal(tiny, tmp_path, capsys)
     line = error_line(err, "drive")
     assert code == 2 and "has no personal model" in line
@@ -343,9 +350,10 @@ def test_ctrl_c_during_personalize_says_interrupted_and_publishes_nothing(tiny):
     models, _ = tiny
     before = published(models)
     folders = set((models / "personal" / "alice").glob("*"))
-    proc, _ = personalize_until(tiny, "epoch 2/")
+    proc, lines = personalize_until(tiny, "epoch 2/")
     os.kill(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    proc.wait(timeout=120)
+    err = "".join(iter(lambda: lines.get(timeout=60), None))
     assert proc.returncode == 130 and "Traceback" not in err
     assert err.strip().splitlines()[-1] == "ndst-app personalize: interrupted"
     assert published(models) == before
