@@ -99,6 +99,12 @@ class PersonalizeConfig:
             }
         )
 
+    @classmethod
+    def app(cls, **changes: Any) -> PersonalizeConfig:
+        """The app's Personalize: the default recipe on a budget of a minute or two for a
+        five-minute take, on one torch thread (the driving loop keeps the other core)."""
+        return cls(**{"epochs": 15, "patience_epochs": 4, "threads": 1, **changes})
+
     @property
     def intent(self) -> IntentConfig:
         from ndst_app.analysis.training_rows import IntentConfig

@@ -42,8 +42,9 @@ from browser_support import (  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from ndst_app.app.bench import record_scripted  # noqa: E402
-from ndst_app.app.settings import AppConfig, TrainBudget  # noqa: E402
+from ndst_app.app.settings import AppConfig  # noqa: E402
 from ndst_app.app.state import Mode  # noqa: E402
+from ndst_app.personalize_config import PersonalizeConfig  # noqa: E402
 
 DRIVER = "demo"
 VIEWPORT = {"width": 1280, "height": 800}
@@ -86,7 +87,7 @@ def run(out: Path, chromium: str) -> None:
             port=0,
             open_browser=False,
             driver=DRIVER,
-            budget=TrainBudget(epochs=1, patience_epochs=1, chunk_s=5.0),
+            personalize=PersonalizeConfig.app(epochs=1, patience_epochs=1, chunk_s=5.0),
             rerun_target="save",
             rerun_dir=root / "rerun",
             ab_timeout_s=40.0,  # a one-epoch PB may not get round; the table comes anyway

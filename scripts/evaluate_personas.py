@@ -6,7 +6,7 @@ and each seed:
 1. the take: 300 s on circuit-train, guided (`--take guided`: the guided programme, seed =
    the seed), free (`--take free`: a set speed of 20 m/s, and the driver makes one stop of
    their own at 120 s, holding it 4 s while the set speed stays 20), or `random`;
-2. personalize with the app's defaults (`app.jobs.personalize_config(TrainBudget(seed))`);
+2. personalize with the app's defaults (`PersonalizeConfig.app(seed=seed)`);
 3. from standstill, the driver itself, the BDM alone and BDM + PB drive straight-10km (30 m/s,
    4 km), ndst-test (20 m/s, 6 km: four curve exits) and circuit-test (18 m/s, one lap);
 4. the table: per drive the launch, off-road events, max speed, the highest speed above the
@@ -146,10 +146,9 @@ def record_take(
 
 def recipe(seed: int, changes: dict[str, Any]):
     """The app's Personalize config for `seed`, with `changes` (--recipe) applied."""
-    from ndst_app.app.jobs import personalize_config
-    from ndst_app.app.settings import TrainBudget
+    from ndst_app.personalize_config import PersonalizeConfig
 
-    return replace(personalize_config(TrainBudget(seed=seed)), **changes)
+    return PersonalizeConfig.app(seed=seed, **changes)
 
 
 def parse_recipe(text: str) -> dict[str, Any]:

@@ -17,12 +17,12 @@ from ndst_app.app.jobs import (
     progress_fraction,
     whole_job_eta_s,
 )
-from ndst_app.app.settings import TrainBudget
 from ndst_app.app.stats import LoopStats
 from ndst_app.app.texts import stats_markdown
 from ndst_app.app.timeline import TakeTimeline, describe, plot_data
 from ndst_app.interop.cleaning import ExclusionState
 from ndst_app.nn.stopping import Stopped
+from ndst_app.personalize_config import PersonalizeConfig
 
 
 def test_stats_are_rates_over_the_recent_window():
@@ -161,14 +161,14 @@ def test_the_personalize_tab_forgets_the_previous_driver():
 @pytest.mark.parametrize("kind", ["error", "cancelled"])
 def test_a_failed_or_cancelled_job_leaves_no_empty_driver_folder(tmp_path, kind):
     models = tmp_path / "models"
-    job = PersonalizeJob("nobody", tmp_path / "sessions", models, TrainBudget())
+    job = PersonalizeJob("nobody", tmp_path / "sessions", models, PersonalizeConfig.app())
     assert job.out_dir.is_dir()  # claimed at the start
     job._apply(kind, {"message": "driver 'nobody' has no usable session"})
     assert not (models / "personal" / "nobody").exists()
     # Another model of the driver keeps the driver's folder.
     other = models / "personal" / "kept" / "20250101-000000"
     other.mkdir(parents=True)
-    job = PersonalizeJob("kept", tmp_path / "sessions", models, TrainBudget())
+    job = PersonalizeJob("kept", tmp_path / "sessions", models, PersonalizeConfig.app())
     job._apply(kind, {"message": "failed"})
     assert other.is_dir() and not job.out_dir.exists()
 
@@ -301,7 +301,9 @@ class _Process:
 
 
 def test_a_process_that_does_not_stop_is_ended_after_the_grace(tmp_path):
-    job = PersonalizeJob("olga", tmp_path / "sessions", tmp_path / "models", TrainBudget())
+    job = PersonalizeJob(
+        "olga", tmp_path / "sessions", tmp_path / "models", PersonalizeConfig.app()
+    )
     job._proc = _Process()
     job.cancel_grace_s = 0.0  # the process never answers the stop
     job.cancel()

@@ -69,7 +69,7 @@ def test_a_guided_take_personalized_with_the_defaults_launches_laps_and_compares
     assert take.meta.extra["target_profile"].startswith("guided")
     assert (take.column("target_speed_mps") == 0).any()  # the programme's stop
 
-    app.commands.put(st.StartPersonalize(CID, epochs=app.cfg.budget.epochs))
+    app.commands.put(st.StartPersonalize(CID, epochs=app.cfg.personalize.epochs))
     loop.tick()
     wait_until(app, lambda: not loop.training.busy, 1200.0, "Personalize", sleep_s=0.02)
     state = loop.training.job.state

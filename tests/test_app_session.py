@@ -16,7 +16,7 @@ from conftest import headless_app, untrained_baseline
 from ndst_app.app import state as st
 from ndst_app.app.bench import record_scripted
 from ndst_app.app.server import App
-from ndst_app.app.settings import AppConfig, TrainBudget
+from ndst_app.app.settings import AppConfig
 from ndst_app.app.state import Mode
 from ndst_app.data.session import list_sessions
 from ndst_app.personalize import PersonalizeConfig, personalize
@@ -51,7 +51,9 @@ def make_app(dirs, tmp_path):
             # here is made explicit (a hidden tab, a closed socket); the timeout has its own
             # tests (tests/test_app_input.py).
             kw.setdefault("input_timeout_s", 30.0)
-            kw.setdefault("budget", TrainBudget(epochs=1, patience_epochs=1, chunk_s=1.0))
+            kw.setdefault(
+                "personalize", PersonalizeConfig.app(epochs=1, patience_epochs=1, chunk_s=1.0)
+            )
             return apps.enter_context(headless_app(sessions, dirs / "models", CID, **kw))
 
         yield make
@@ -300,7 +302,10 @@ def test_a_lookahead_pb_trained_again_on_all_rows_is_driven_by_the_app(make_app)
 
 @pytest.mark.slow
 def test_personalize_can_be_cancelled(make_app):
-    app = make_app(driver="carol", budget=TrainBudget(epochs=200, patience_epochs=200, chunk_s=1.0))
+    app = make_app(
+        driver="carol",
+        personalize=PersonalizeConfig.app(epochs=200, patience_epochs=200, chunk_s=1.0),
+    )
     settle(app)
     before = set(app.loop.driver_data.models)
     app.commands.put(st.StartPersonalize(CID, 200))

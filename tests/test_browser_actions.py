@@ -14,8 +14,9 @@ from browser_support import browser_app, open_page, wait_until
 from conftest import untrained_baseline
 
 from ndst_app.app.bench import record_scripted
-from ndst_app.app.settings import AppConfig, TrainBudget
+from ndst_app.app.settings import AppConfig
 from ndst_app.data.session import list_sessions
+from ndst_app.personalize_config import PersonalizeConfig
 
 pytestmark = pytest.mark.browser
 DRIVER = "act-driver"
@@ -47,7 +48,7 @@ def env(tmp_path_factory, chromium):
         driver=DRIVER,
         input_timeout_s=1.0,  # see test_browser_app.py: software WebGL on a loaded machine
         scene_hz=10.0,
-        budget=TrainBudget(epochs=1, patience_epochs=1, chunk_s=2.0),
+        personalize=PersonalizeConfig.app(epochs=1, patience_epochs=1, chunk_s=2.0),
     )
     with browser_app(cfg, chromium) as (app, browser):
         page = open_page(browser, app.url, 1280, 800)

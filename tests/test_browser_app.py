@@ -16,9 +16,10 @@ from browser_support import browser_app, field, open_page, wait_until
 from conftest import untrained_baseline
 
 from ndst_app.app.bench import record_scripted
-from ndst_app.app.settings import AppConfig, TrainBudget
+from ndst_app.app.settings import AppConfig
 from ndst_app.app.state import Mode
 from ndst_app.data.session import list_sessions
+from ndst_app.personalize_config import PersonalizeConfig
 
 pytestmark = pytest.mark.browser
 DRIVER = "e2e-driver"
@@ -39,7 +40,7 @@ def env(tmp_path_factory, chromium):
         # few hundred ms: a longer dead-man timeout keeps the heartbeat from reading as silence.
         input_timeout_s=1.0,
         scene_hz=10.0,
-        budget=TrainBudget(epochs=1, patience_epochs=1, chunk_s=2.0),
+        personalize=PersonalizeConfig.app(epochs=1, patience_epochs=1, chunk_s=2.0),
         autopilot_off_road_s=1e9,  # an untrained baseline would leave the road at once
         rerun_target="save",  # no viewer or web server in a test
         rerun_dir=root / "rerun",

@@ -29,7 +29,7 @@ from typing import Any
 
 from ndst_app.app import state as st
 from ndst_app.app.server import App
-from ndst_app.app.settings import AppConfig, TrainBudget
+from ndst_app.app.settings import AppConfig
 from ndst_app.app.state import Mode
 from ndst_app.app.stats import percentile
 
@@ -191,7 +191,8 @@ def bench_app(
     viewport: tuple[int, int] = (1280, 800),
 ) -> dict[str, Any]:
     """All scenarios in one app; returns {scenario: figures}."""
-    from ndst_app.personalize import PersonalizeConfig, personalize
+    from ndst_app.personalize import personalize
+    from ndst_app.personalize_config import PersonalizeConfig
 
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -209,7 +210,7 @@ def bench_app(
             port=0,
             driver="bench",
             open_browser=False,
-            budget=TrainBudget(epochs=30, patience_epochs=30),
+            personalize=PersonalizeConfig.app(epochs=30, patience_epochs=30),
             # An untrained baseline leaves the road at once; keep it driving for the figures.
             autopilot_off_road_s=1e9,
         )
@@ -229,13 +230,13 @@ def bench_app(
             out["load_average_1min_at_start"] = os.getloadavg()[0]
             _wait(lambda: bool(_models(app)), 60.0)
             _modes(app, page, seconds, out, "")
-            app.commands.put(st.StartPersonalize(None, cfg.budget.epochs))
+            app.commands.put(st.StartPersonalize(None, cfg.personalize.epochs))
             training = app.loop.training
             _wait(lambda: training.job is not None and training.job.state.stage == "train", 300.0)
             _modes(app, page, seconds, out, "_while_training")
             out["cancel_while_training_s"] = _cancel(app)
             # Cancel while the frames are read or the features cached (the stage of issue 18).
-            app.commands.put(st.StartPersonalize(None, cfg.budget.epochs))
+            app.commands.put(st.StartPersonalize(None, cfg.personalize.epochs))
             _wait(
                 lambda: training.job is not None and training.job.state.stage == "features", 300.0
             )

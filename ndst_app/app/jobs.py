@@ -20,9 +20,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ndst_app.app.settings import TrainBudget
 from ndst_app.data.names import validate_driver_name
 from ndst_app.modelstore import ModelStore
+from ndst_app.personalize_config import PersonalizeConfig
 
 # Shares of the progress bar by stage, about their shares of a 5-minute take's wall time with
 # the default recipe (docs/results.md, "Personalize wall time"); the head refit is the rest.
@@ -41,22 +41,11 @@ class JobEvent:
     data: Any = None  # progress: dict of ndst_app.nn.train.Progress; done: the result summary
 
 
-def personalize_config(budget: TrainBudget):
-    """The PersonalizeConfig the app's Personalize button trains with (one torch thread, the
-    driving loop keeps the other core); `scripts/evaluate_personas.py` uses it too."""
-    from dataclasses import replace
-
-    from ndst_app.personalize_config import PersonalizeConfig
-
-    # TrainBudget names only PersonalizeConfig fields: every other option keeps its default.
-    return replace(PersonalizeConfig(), threads=1, **asdict(budget))
-
-
 def _worker(
     driver: str,
     sessions_dir: str,
     models_dir: str,
-    budget: TrainBudget,
+    config: PersonalizeConfig,
     model_id: str,
     events: Any,
     stop: Any,
@@ -71,9 +60,7 @@ def _worker(
         torch.set_num_threads(1)
         from ndst_app.workflows.personalize import PersonalizeJob, personalize
 
-        job = PersonalizeJob(
-            driver, Path(sessions_dir), Path(models_dir), None, personalize_config(budget), model_id
-        )
+        job = PersonalizeJob(driver, Path(sessions_dir), Path(models_dir), None, config, model_id)
         result = asdict(
             personalize(
                 job,
@@ -145,15 +132,15 @@ class PersonalizeJob:
     """One background personalization for one driver."""
 
     def __init__(
-        self, driver: str, sessions_dir: Path, models_dir: Path, budget: TrainBudget
+        self, driver: str, sessions_dir: Path, models_dir: Path, config: PersonalizeConfig
     ) -> None:
         self.driver = validate_driver_name(driver)
         self.sessions_dir = Path(sessions_dir)
         self.models_dir = Path(models_dir)
-        self.budget = budget
+        self.config = config
         # Claiming the folder now keeps two jobs started in the same second apart.
         self.model_id = ModelStore(self.models_dir).claim(self.driver).name
-        self.state = JobState(epochs=budget.epochs)
+        self.state = JobState(epochs=config.epochs)
         ctx = mp.get_context("spawn")  # fork would copy the server's threads and sockets
         self._events = ctx.Queue()
         self._stop = ctx.Event()
@@ -163,7 +150,7 @@ class PersonalizeJob:
                 self.driver,
                 str(self.sessions_dir),
                 str(self.models_dir),
-                budget,
+                config,
                 self.model_id,
                 self._events,
                 self._stop,
@@ -228,7 +215,7 @@ class PersonalizeJob:
         s = self.state
         if kind == "progress":
             s.fraction = max(
-                s.fraction, progress_fraction(data, s.runs_done, self.budget.retrain_all_rows)
+                s.fraction, progress_fraction(data, s.runs_done, self.config.retrain_all_rows)
             )
             if data.get("stage") == "train" and data.get("done"):
                 s.runs_done += 1

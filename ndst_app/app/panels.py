@@ -170,17 +170,17 @@ class Panels:
             )
             models = gui.add_markdown("")
             with gui.add_folder("Recipe"):
-                epochs = gui.add_number("Epochs", cfg.budget.epochs, min=1, max=200, step=1)
+                epochs = gui.add_number("Epochs", cfg.personalize.epochs, min=1, max=200, step=1)
                 lookahead = gui.add_checkbox(
                     "Road look-ahead",
-                    cfg.budget.lookahead,
+                    cfg.personalize.lookahead,
                     hint="default recipe, not the paper's: the PB also reads the road's "
                     "curvature 400 m ahead from the track map (untick both for the paper's "
                     "four-input PB)",
                 )
                 retrain_all_rows = gui.add_checkbox(
                     "Train again on all rows",
-                    cfg.budget.retrain_all_rows,
+                    cfg.personalize.retrain_all_rows,
                     hint="default recipe, not the paper's: once early stopping has chosen the "
                     "epoch count, train again on every row, the validation chunks too",
                 )

@@ -6,19 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ndst_app.app.input import RampConfig
-
-
-@dataclass(frozen=True)
-class TrainBudget:
-    """The app's Personalize budget, turned into a PersonalizeConfig in the training process
-    (importing ndst_app.personalize here would pull torch into the app's start-up)."""
-
-    epochs: int = 15  # a minute or two for a few thousand frames; early stopping ends sooner
-    patience_epochs: int = 4  # epochs without a better validation loss before stopping
-    chunk_s: float = 10.0  # validation chunk length (a take needs two chunks at least)
-    seed: int = 0  # initialisation, split and shuffling
-    lookahead: bool = True  # the default recipe: the road's curvature ahead as a fifth input
-    retrain_all_rows: bool = True  # the default recipe: train again on every row
+from ndst_app.personalize_config import PersonalizeConfig
 
 
 @dataclass(frozen=True)
@@ -57,7 +45,8 @@ class AppConfig:
     # every frame itself (one core).
     render_ahead: bool = True
     ramps: RampConfig = field(default_factory=RampConfig)  # keyboard ramps
-    budget: TrainBudget = field(default_factory=TrainBudget)  # Personalize budget
+    # What the Personalize button trains with (its tab can change epochs and the recipe).
+    personalize: PersonalizeConfig = field(default_factory=PersonalizeConfig.app)
     open_browser: bool = True  # open the URL in the default browser once serving
     warm_up_models: bool = True  # import torch and load the baseline in the background
     # "Log to Rerun": "web" serves Rerun's web viewer on rerun_web_port (a link in the panel),

@@ -87,18 +87,18 @@ class Training:
     def start(
         self, driver: str, epochs: int, lookahead: bool = True, retrain_all_rows: bool = True
     ) -> None:
-        budget = dataclasses.replace(
-            self.cfg.budget,
+        config = dataclasses.replace(
+            self.cfg.personalize,
             epochs=max(1, int(epochs)),
             lookahead=bool(lookahead),
             retrain_all_rows=bool(retrain_all_rows),
         )
         self._reaped = False
-        self.job = PersonalizeJob(driver, self.cfg.sessions_dir, self.cfg.models_dir, budget)
+        self.job = PersonalizeJob(driver, self.cfg.sessions_dir, self.cfg.models_dir, config)
         self.job.start()
         self.h.progress.value = 0.0
         self.h.progress.animated = True
-        self.h.job_status.content = f"Training **{driver}**'s PB ({budget.epochs} epochs max)..."
+        self.h.job_status.content = f"Training **{driver}**'s PB ({config.epochs} epochs max)..."
         self.h.loss_plot.data = loss_plot_data(self.job.state)
 
     def cancel(self) -> None:
