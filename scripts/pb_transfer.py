@@ -12,7 +12,8 @@ Usage: python scripts/pb_transfer.py --model models/personal/<driver>/<id>
        --models-dir DIR --session ...   (personalize with the app's defaults and the recipe's
        changes first, then measure that PB)
 Prints, per session, the mean absolute error of the signed pedal (throttle - brake) and of
-the steering for the PB and for the BDM, and the PB's mean pedal against the driver's.
+the steering for the PB and for the BDM, the PB's mean pedal against the driver's, and the
+mean pedals per situation (speed error x the sharpest curve in the look-ahead input).
 """
 
 from __future__ import annotations
@@ -65,7 +66,9 @@ def evaluate(model_dir: Path, session_dir: Path) -> dict[str, float]:
     bdm_raw = ActionScale.from_dict(bdm_card["action_scale"]).unscale(bdm_act)
     pb_pedal = np.clip(pb_raw[:, 1], 0, 1) - np.clip(pb_raw[:, 2], 0, 1)
     bdm_pedal = np.clip(bdm_raw[:, 1], 0, 1) - np.clip(bdm_raw[:, 2], 0, 1)
+    ahead_max = ahead.max(axis=1) if ahead is not None else np.zeros(len(pedal))
     return {
+        "by_situation": by_situation(target - speeds, ahead_max, pedal, pb_pedal, bdm_pedal),
         "rows": int(len(pedal)),
         "pb_pedal_mae": float(np.mean(np.abs(pb_pedal - pedal))),
         "bdm_pedal_mae": float(np.mean(np.abs(bdm_pedal - pedal))),
@@ -74,6 +77,44 @@ def evaluate(model_dir: Path, session_dir: Path) -> dict[str, float]:
         "driver_pedal_mean": float(np.mean(pedal)),
         "pb_pedal_mean": float(np.mean(pb_pedal)),
     }
+
+
+# Speed error (target - speed, m/s) and the look-ahead input's largest value (the sharpest
+# curve within its horizon, x its scale: 0 straight, 0.36 a 550 m arc, 0.67 a 300 m curve).
+ERROR_EDGES = (-1.0, -0.2, 0.2, 1.0, 3.0)
+AHEAD_EDGES = (0.2, 0.6)
+
+
+def by_situation(
+    speed_error: np.ndarray,
+    ahead_max: np.ndarray,
+    pedal: np.ndarray,
+    pb_pedal: np.ndarray,
+    bdm_pedal: np.ndarray,
+    min_rows: int = 20,
+) -> list[dict[str, float]]:
+    """The mean pedal of the driver, the PB and the BDM per (speed error, road ahead) cell:
+    where a PB's open-loop error comes from."""
+    e = np.digitize(speed_error, ERROR_EDGES)
+    a = np.digitize(ahead_max, AHEAD_EDGES)
+    lo_e, hi_e = (-np.inf, *ERROR_EDGES), (*ERROR_EDGES, np.inf)
+    lo_a, hi_a = (0.0, *AHEAD_EDGES), (*AHEAD_EDGES, np.inf)
+    cells = []
+    for i in range(len(ERROR_EDGES) + 1):
+        for j in range(len(AHEAD_EDGES) + 1):
+            m = (e == i) & (a == j)
+            if np.count_nonzero(m) >= min_rows:
+                cells.append(
+                    {
+                        "speed_error_mps": [float(lo_e[i]), float(hi_e[i])],
+                        "ahead": [float(lo_a[j]), float(hi_a[j])],
+                        "rows": int(np.count_nonzero(m)),
+                        "driver_pedal": float(pedal[m].mean()),
+                        "pb_pedal": float(pb_pedal[m].mean()),
+                        "bdm_pedal": float(bdm_pedal[m].mean()),
+                    }
+                )
+    return cells
 
 
 def main() -> None:
