@@ -4,16 +4,53 @@ metrics. Thin adapters over `ndst_app.workflows.record` and `ndst_app.workflows.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
-from ndst_app.cli_args import UserError, dirs, finite, limit_and_target_args
-from ndst_app.limits import NO_PROGRESS_M
+from ndst_app.cli_args import UserError, dirs
+from ndst_app.cliflags import add_config_flags, bounded, given
+from ndst_app.limits import MAX_DISTANCE_M, MAX_DURATION_S, MAX_LAPS, NO_PROGRESS_M, budget_arg
 
-__all__ = ["add_parsers", "cmd_drive", "cmd_metrics", "cmd_record"]
+__all__ = ["NOT_FLAGS", "add_parsers", "cmd_drive", "cmd_metrics", "cmd_record", "route_flags"]
+
+# The flags of `record` and `drive` are the fields of RecordConfig and DriveConfig (and of
+# Route, which both extend); the tables below are all that is not the field itself.
+
+# Flags whose names users and docs knew before they were fields.
+FLAGS = {"out_dir": "--out", "dart_sigma": "--dart", "noise_sigma": "--noise"}
+LIMITS = {
+    "duration_s": budget_arg(float, MAX_DURATION_S, " s"),
+    "laps": budget_arg(int, MAX_LAPS, ""),
+    "distance_m": budget_arg(float, MAX_DISTANCE_M, " m"),
+}
+TARGETS = ("target_speed_mps", "target_profile")
+# A budget must end in finite time (ndst_app/limits.py); a speed, a disturbance or a seed
+# below zero means nothing (a seed < 0 fails deep in numpy, without naming the flag).
+ARG_TYPES = LIMITS | {
+    "start_speed_mps": bounded(float, low=0.0),
+    "dart_sigma": bounded(float, low=0.0),
+    "noise_sigma": bounded(float, low=0.0),
+    "seed": bounded(int, low=0),
+}
+NOTES = {
+    "duration_s": f"at most {MAX_DURATION_S:g} s",
+    "laps": f"at most {MAX_LAPS}",
+    "distance_m": f"at most {MAX_DISTANCE_M:g} m",
+}
+METAVARS = {"duration_s": "S", "laps": "N", "distance_m": "M", "target_speed_mps": "V"}
+METAVARS |= {"target_profile": "random[:SEED]|guided[:SEED]", "autodrive": "SPEC"}
+METAVARS |= {"start_station_m": "M", "start_speed_mps": "V", "label": "NAME"}
+METAVARS |= {"dart_sigma": "SIGMA", "noise_sigma": "SIGMA"}
+# sessions_dir and models_dir are the flags every subcommand shares (cli_args.dirs).
+FOLDERS = {"sessions_dir", "models_dir"}
+# Config fields that are deliberately not flags, and why.
+NOT_FLAGS = {
+    "no_progress_s": "a safety net, not a knob: a command-line drive that never gets going "
+    "must end (status no_progress); only callers that bound the drive otherwise turn it off",
+}
 
 
 class _DriveBar:
@@ -59,33 +96,11 @@ def _with_bar(label: str, run: Callable[[_DriveBar], Any]) -> Any:
     return result
 
 
-def _route(args: argparse.Namespace) -> dict[str, Any]:
-    """What `record` and `drive` share: the track, the limit, the target, the start, the seed
-    (RecordConfig's and DriveConfig's field names)."""
-    return {
-        "track": args.track,
-        "duration_s": args.duration,
-        "laps": args.laps,
-        "distance_m": args.distance,
-        "target_speed_mps": args.target_speed,
-        "target_profile": args.target_profile,
-        "start_station_m": args.start_station,
-        "start_speed_mps": args.start_speed,
-        "seed": args.seed,
-    }
-
-
 def cmd_record(args: argparse.Namespace) -> int:
     from ndst_app.workflows.record import RecordConfig, record
 
-    cfg = RecordConfig(
-        driver=args.driver,
-        autodrive=args.autodrive,
-        sessions_dir=args.sessions_dir,
-        dart_sigma=args.dart,
-        **_route(args),
-    )
-    result = _with_bar(f"record {args.driver}", lambda bar: record(cfg, bar))
+    cfg = RecordConfig(**given(args, RecordConfig))
+    result = _with_bar(f"record {cfg.driver}", lambda bar: record(cfg, bar))
     for note in result.notes:
         print(f"note: {note}", file=sys.stderr)
     print(result.path)
@@ -95,16 +110,9 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_drive(args: argparse.Namespace) -> int:
     from ndst_app.workflows.drive import DriveConfig, drive
 
-    cfg = DriveConfig(
-        policy=args.policy,
-        out_dir=args.out,
-        models_dir=args.models_dir,
-        pb=args.pb,
-        noise_sigma=args.noise,
-        **_route(args),
-    )
+    cfg = DriveConfig(**given(args, DriveConfig))
     try:
-        result = _with_bar(f"drive {args.policy}", lambda bar: drive(cfg, bar))
+        result = _with_bar(f"drive {cfg.policy}", lambda bar: drive(cfg, bar))
     except ValueError as e:
         raise UserError(str(e)) from None
     metrics = result.metrics
@@ -150,66 +158,47 @@ def cmd_metrics(args: argparse.Namespace) -> int:
     return 0
 
 
+def route_flags(p: argparse.ArgumentParser, cls: type) -> None:
+    """Every flag of `cls`, a Route config (RecordConfig, DriveConfig): the track, the
+    config's own fields, one limit, at most one target, the start, the seed and the folders.
+    `cls(**given(args, cls))` is then the config the user asked for."""
+    from ndst_app.workflows.route import Route
+
+    style: dict[str, Any] = {"flags": FLAGS, "arg_types": ARG_TYPES, "metavars": METAVARS}
+    style["notes"] = NOTES
+    route = {f.name for f in dataclasses.fields(Route)}
+    add_config_flags(p, Route, only=("track",), **style)
+    add_config_flags(p, cls, skip=route | FOLDERS | NOT_FLAGS.keys(), **style)
+    add_config_flags(p.add_mutually_exclusive_group(required=True), Route, only=LIMITS, **style)
+    add_config_flags(p.add_mutually_exclusive_group(), Route, only=TARGETS, **style)
+    add_config_flags(p, Route, skip=("track", *LIMITS, *TARGETS), **style)
+    # Both folders on both commands, so that one `--sessions-dir X --models-dir Y` fits all.
+    dirs(p)
+
+
 def add_parsers(sub: Any) -> None:
     """Add `record`, `drive` and `metrics` to the `ndst-app` subparsers `sub`."""
+    from ndst_app.workflows.drive import DriveConfig
+    from ndst_app.workflows.record import RecordConfig
+
     p = sub.add_parser(
         "record",
         help="drive headless with a scripted driver and record a session",
         description="Drive a scripted driver headless (faster than real time) and record a "
-        "session. Prints the session folder as the last line.",
+        "session. Prints the session folder as the last line. The options are RecordConfig's "
+        "fields (ndst_app/workflows/record.py, route.py).",
     )
-    p.add_argument("--driver", required=True, help="driver name (letters, digits, _ . -)")
-    p.add_argument("--track", required=True, help="bundled track name or path to a track file")
-    p.add_argument(
-        "--autodrive",
-        required=True,
-        metavar="SPEC",
-        help="PRESET or PRESET:key=value,... with PRESET standard|style-a|style-b and keys "
-        "accel, decel, jerk, curve_ay, noise, ... e.g. style-b:accel=1.4,decel=2.5; or a "
-        "keyboard persona persona:NAME[:key=value,...] with NAME calm|sporty, e.g. "
-        "persona:calm:throttle_duty=0.3 (docs/personas.md)",
-    )
-    limit_and_target_args(p)
-    p.add_argument("--seed", type=int, default=0, help="seed of the driver's noise (0)")
-    p.add_argument(
-        "--dart",
-        type=finite,
-        default=0.0,
-        metavar="SIGMA",
-        help="DART: correlated steering disturbance (fraction of full lock, e.g. 0.05); the "
-        "recorded label stays the clean command",
-    )
-    p.add_argument("--start-station", type=finite, default=0.0, metavar="M", help="start station")
-    p.add_argument("--start-speed", type=finite, default=0.0, metavar="V", help="start speed, m/s")
-    dirs(p)
+    route_flags(p, RecordConfig)
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser(
         "drive",
         help="a headless closed-loop drive of a policy, recorded, with metrics.json",
         description="Drive a policy headless on a track, record it as a session under OUT and "
-        "write metrics.json in the session folder (printed as the last line).",
+        "write metrics.json in the session folder (printed as the last line). The options are "
+        "DriveConfig's fields (ndst_app/workflows/drive.py, route.py).",
     )
-    p.add_argument("--track", required=True, help="bundled track name or path to a track file")
-    p.add_argument(
-        "--policy",
-        required=True,
-        help="baseline | personal:NAME[/ID] | scripted:SPEC (a style or persona:NAME[:k=v,...])",
-    )
-    p.add_argument("--pb", choices=("on", "off"), help="personal policies: PB on (default) or off")
-    limit_and_target_args(p)
-    p.add_argument("--start-speed", type=finite, default=0.0, metavar="V", help="m/s (0)")
-    p.add_argument("--start-station", type=finite, default=0.0, metavar="M", help="start station")
-    p.add_argument(
-        "--noise",
-        type=finite,
-        default=0.0,
-        metavar="SIGMA",
-        help="correlated steering noise injected while driving (fraction of full lock)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="noise seed (0)")
-    p.add_argument("--out", type=Path, required=True, help="folder for the drive's session")
-    dirs(p)
+    route_flags(p, DriveConfig)
     p.set_defaults(func=cmd_drive)
 
     p = sub.add_parser("metrics", help="the drive metrics of a session")

@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ndst_app.limits import NO_PROGRESS_S
 from ndst_app.recording import DriveSummary
@@ -22,12 +22,16 @@ from ndst_app.workflows.route import Route, record_route
 class DriveConfig(Route):
     """One closed-loop drive."""
 
-    policy: str  # baseline | personal:NAME[/ID] | scripted:SPEC
-    out_dir: Path  # the drive is recorded as a session under this folder
+    # baseline | personal:NAME[/ID] | scripted:SPEC (a style or persona:NAME[:k=v,...])
+    policy: str
+    out_dir: Path  # folder for the drive's session
     models_dir: Path = Path("models")  # baseline/ and personal/<driver>/<id>/
-    pb: str | None = None  # personal policies: "on" (default) or "off"
-    noise_sigma: float = 0.0  # correlated steering noise while driving (fraction of full lock)
-    label: str | None = None  # the session's driver name; None: the policy's (baseline, ...)
+    pb: Literal["on", "off"] | None = None  # personal policies: PB on (default) or off
+    # correlated steering noise injected while driving (fraction of full lock)
+    noise_sigma: float = 0.0
+    # the session's driver name (letters, digits, _ . -); default: the policy's (baseline,
+    # the personal driver's name, ...)
+    label: str | None = None
     # End the drive, status "no_progress", when the car has moved less than 0.5 m along the
     # track for this much simulated time (a PB that never launches); None: never.
     no_progress_s: float | None = NO_PROGRESS_S

@@ -20,9 +20,15 @@ class RecordConfig(Route):
     """One headless recording."""
 
     driver: str  # driver name (letters, digits, _ . -): the session's folder
-    autodrive: str  # PRESET[:key=value,...] or persona:NAME[:key=value,...]
+    # PRESET or PRESET:key=value,... with PRESET standard|style-a|style-b and keys accel,
+    # decel, jerk, curve_ay, noise, ... e.g. style-b:accel=1.4,decel=2.5; or a keyboard
+    # persona persona:NAME[:key=value,...] with NAME calm|sporty, e.g.
+    # persona:calm:throttle_duty=0.3 (docs/personas.md)
+    autodrive: str
     sessions_dir: Path = Path("sessions")  # the session is written under sessions_dir/driver
-    dart_sigma: float = 0.0  # DART steering disturbance (fraction of full lock); labels clean
+    # DART: correlated steering disturbance (fraction of full lock, e.g. 0.05); the recorded
+    # label stays the clean command
+    dart_sigma: float = 0.0
 
 
 @dataclass(frozen=True)

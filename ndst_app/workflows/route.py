@@ -19,15 +19,23 @@ __all__ = ["Route", "record_route"]
 class Route:
     """The track, the stop rule, the target speeds and the start of one headless drive."""
 
+    # The comments are `ndst-app record` and `drive`'s help (ndst_app/cliflags.py).
     track: str  # bundled track name or path to a track file
-    duration_s: float | None = None  # stop after this much simulated time
-    laps: int | None = None  # stop after this many laps (closed tracks)
-    distance_m: float | None = None  # stop after this distance along the track
-    target_speed_mps: float | None = None  # one set speed; None: the profile or the track's
-    target_profile: str | None = None  # random[:SEED] or guided[:SEED]
-    start_station_m: float = 0.0  # where the car starts
-    start_speed_mps: float = 0.0  # its speed there
-    seed: int = 0  # the driver's noise seed (the injected noise's too)
+    # The drive ends at the first limit it reaches; the CLI asks for exactly one.
+    duration_s: float | None = None  # seconds of simulated time to drive
+    laps: int | None = None  # laps to drive (closed tracks only)
+    distance_m: float | None = None  # metres to drive along the track
+    # one constant target speed, m/s (default: the track's speed zones, else 20)
+    target_speed_mps: float | None = None
+    # random[:SEED]: targets of 12-30 m/s in 200-450 m zones (a fifth: 2-4 km at 28-34 m/s),
+    # with stops and launches; guided[:SEED]: the guided take's programme laid over the track
+    # (fast stretches before the long straights, stops on straights, zones of 12-25 m/s)
+    target_profile: str | None = None
+    # where the car starts, metres along the track (a closed track's stations wrap: -50 is
+    # 50 m before the line; an open track's are clipped to it)
+    start_station_m: float = 0.0
+    start_speed_mps: float = 0.0  # the car's speed at the start, m/s
+    seed: int = 0  # seed of the driver's noise (and of the injected steering noise)
 
 
 def record_route(
