@@ -88,7 +88,8 @@ class SessionMeta:
         if not isinstance(d, Mapping):
             raise fail(f"expected a JSON object, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
-        unknown = sorted(str(k) for k in d if k not in known)
+        # repr: a key may hold a newline or be a page long, and the error is one short line.
+        unknown = sorted(short_repr(str(k)) for k in d if k not in known)
         if unknown:
             raise fail(f"unknown key(s) {', '.join(unknown)}")
         optional = {"excluded", "excluded_all", "extra"}
