@@ -171,7 +171,7 @@ def route_flags(p: argparse.ArgumentParser, cls: type) -> None:
     add_config_flags(p, cls, skip=route | FOLDERS | NOT_FLAGS.keys(), **style)
     add_config_flags(p.add_mutually_exclusive_group(required=True), Route, only=LIMITS, **style)
     add_config_flags(p.add_mutually_exclusive_group(), Route, only=TARGETS, **style)
-    add_config_flags(p, Route, skip=("track", *LIMITS, *TARGETS), **style)
+    add_config_flags(p, Route, skip={"track", *LIMITS, *TARGETS, *NOT_FLAGS}, **style)
     # Both folders on both commands, so that one `--sessions-dir X --models-dir Y` fits all.
     dirs(p)
 
