@@ -153,6 +153,27 @@ def test_browser_messages_are_validated():
             parse_browser_input(bad)
 
 
+@pytest.mark.parametrize(
+    "hostile",
+    [
+        "[" * 200_000,  # deep nesting: refused by length before the parser recurses
+        "[" * 3000 + "]" * 3000,  # nesting under the length limit still is not an object
+        '{"seq": ' + "9" * 400 + "}",  # an integer no float holds
+        '{"seq": 1, "gp": [' + "9" * 400 + ", 0, 0]}",
+        '{"seq": ' + "9" * 5000 + "}",  # past Python's int digit limit
+        json.dumps({"seq": 1, "keys": ["KeyW"] * 1000}),
+        json.dumps({"seq": 1, "ev_ms": 1e308 * 10}),  # Infinity in JSON text
+        '{"seq": NaN}',
+    ],
+)
+def test_hostile_messages_are_rejected_not_raised_into_viser(hostile):
+    with pytest.raises(ValueError):
+        parse_browser_input(hostile)
+    hub = InputHub(timeout_s=0.35, clock=Clock())
+    hub.update(1, hostile)  # what viser's callback calls: counted, never raised
+    assert hub.rejected == 1
+
+
 def test_hub_reads_only_the_controller_and_goes_silent():
     clock = Clock()
     hub = InputHub(timeout_s=0.35, clock=clock)

@@ -108,32 +108,50 @@ class BrowserInput:
         return keys_from_codes(self.codes)
 
 
+# The page's messages are about 200 characters; anything far longer is not from it, and is
+# refused before parsing (deep nesting would otherwise reach the JSON parser's recursion).
+MAX_MESSAGE_CHARS = 4096
+MAX_KEYS = 64  # keys held at once in one message
+
+
+def _finite(v: object) -> bool:
+    """A JSON number a float holds (a 400-digit integer does not: OverflowError)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
 def parse_browser_input(text: str) -> BrowserInput:
     """Validate a message; ValueError for anything a well-behaved page would not send."""
+    if not isinstance(text, str) or len(text) > MAX_MESSAGE_CHARS:
+        raise ValueError(f"input message must be a string of at most {MAX_MESSAGE_CHARS} chars")
     try:
         d = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"input message is not JSON: {e}") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, int digit limit, nesting
+        raise ValueError(f"input message is not JSON: {type(e).__name__}") from None
     if not isinstance(d, dict):
         raise ValueError("input message must be a JSON object")
 
     def number(key: str, default: float = 0.0) -> float:
         v = d.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        if not _finite(v):
             raise ValueError(f"input message: {key} must be a finite number")
         return float(v)
 
     codes = d.get("keys", [])
-    if not isinstance(codes, list) or not all(isinstance(c, str) for c in codes):
-        raise ValueError("input message: keys must be a list of strings")
+    if (
+        not isinstance(codes, list)
+        or len(codes) > MAX_KEYS
+        or not all(isinstance(c, str) for c in codes)
+    ):
+        raise ValueError(f"input message: keys must be a list of at most {MAX_KEYS} strings")
     gp = d.get("gp")
     gamepad = None
     if gp is not None:
-        if (
-            not isinstance(gp, list)
-            or len(gp) != 3
-            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in gp)
-        ):
+        if not isinstance(gp, list) or len(gp) != 3 or not all(_finite(v) for v in gp):
             raise ValueError("input message: gp must be null or three numbers")
         gamepad = (float(gp[0]), float(gp[1]), float(gp[2]))
     return BrowserInput(
