@@ -16,6 +16,20 @@ import pytest
 from browser_support import NO_CHROMIUM, chromium_path
 
 
+def serve_argv(tmp_path: Path) -> list[str]:
+    """`ndst-app serve`'s arguments for a test: a free port, no browser, folders in tmp_path."""
+    return [
+        "serve",
+        "--port",
+        "0",
+        "--no-browser",
+        "--sessions-dir",
+        str(tmp_path / "sessions"),
+        "--models-dir",
+        str(tmp_path / "models"),
+    ]
+
+
 def untrained_baseline(models_dir: Path, seed: int = 0) -> Path:
     """An untrained BDM saved as `models_dir/baseline`: enough for every code path that needs a
     baseline, and it takes a second instead of a training run."""

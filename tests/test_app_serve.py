@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from conftest import serve_argv
 
 from ndst_app.app.server import config_from_args
 from ndst_app.app.settings import AppConfig
@@ -24,19 +25,7 @@ def _serve(tmp_path: Path) -> Iterator[subprocess.Popen]:
     """`ndst-app serve` in a child process, killed at the end if it is still running."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "ndst_app.cli",
-            "serve",
-            "--port",
-            "0",
-            "--no-browser",
-            "--sessions-dir",
-            str(tmp_path / "sessions"),
-            "--models-dir",
-            str(tmp_path / "models"),
-        ],
+        [sys.executable, "-m", "ndst_app.cli", *serve_argv(tmp_path)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

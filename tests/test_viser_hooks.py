@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import viser
+from conftest import serve_argv
 
 from ndst_app.app import viser_hooks
 from ndst_app.app.viser_hooks import TESTED_VISER, ViserMismatch, check_viser_version
@@ -82,18 +83,7 @@ def test_serve_stops_with_the_line_instead_of_a_traceback(monkeypatch, tmp_path,
     from ndst_app.cli import main
 
     fake_viser_version(monkeypatch, "9.0.0")
-    code = main(
-        [
-            "serve",
-            "--port",
-            "0",
-            "--no-browser",
-            "--sessions-dir",
-            str(tmp_path / "sessions"),
-            "--models-dir",
-            str(tmp_path / "models"),
-        ]
-    )
+    code = main(serve_argv(tmp_path))
     err = capsys.readouterr().err
     assert code == 2
     assert err.splitlines() == [
