@@ -8,11 +8,11 @@ which `cli.main` prints before exiting with code 2.
 from __future__ import annotations
 
 import argparse
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ndst_app.cliflags import finite_float
 from ndst_app.helptext import fill_paragraphs as _text
 from ndst_app.interop import EXPORT_FORMATS, IMPORT_FORMATS, InteropError, check_format
 
@@ -41,14 +41,7 @@ def port_type(lowest: int = 1) -> Callable[[str], int]:
 _port = port_type(1)
 
 
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got '{text}'") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds, got {text}")
-    return v
+_seconds = finite_float  # a time in seconds: any finite number (t_s may start below 0)
 
 
 # Unix seconds up to the year 2286: there a float still resolves microseconds, so the rows'
