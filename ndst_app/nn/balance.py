@@ -29,8 +29,7 @@ def row_repeats(
     out = np.ones(len(rows), dtype=np.int64)
     if strength == 0 or len(rows) == 0:
         return out
-    ids, inverse, counts = np.unique(bands[rows], return_inverse=True, return_counts=True)
-    del ids
+    _, inverse, counts = np.unique(bands[rows], return_inverse=True, return_counts=True)
     factor = (counts.max() / counts) ** strength
     factor[counts < MIN_GROUP_ROWS] = 1.0
     repeat = np.clip(np.rint(factor), 1, max_repeat).astype(np.int64)

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ndst_app.nn.balance import row_repeats
+from ndst_app.nn.balance import balanced_rows, row_repeats
 from ndst_app.nn.bdm import BDM
 from ndst_app.nn.checkpoint import load_pb, save_model
 from ndst_app.nn.fit import (
@@ -343,8 +343,9 @@ def train_pb(
     if head_refit and result["model_path"] and not result["stopped"]:
         refit_start = time.perf_counter()
         # Weighted like training: a row repeated k times is a k-fold least-squares weight.
-        weights = row_weights(train_idx)
-        refit_rows = train_idx if weights is None else np.repeat(train_idx, weights.astype(int))
+        refit_rows = train_idx
+        if bands is not None and balance_strength > 0:
+            refit_rows = balanced_rows(bands, train_idx, balance_strength)
         result["head_refit"] = refit_pb_head(out_dir, batch, refit_rows, val_idx, cfg)
         stages["head_refit_s"] = time.perf_counter() - refit_start
     # Seconds per stage of the whole call (the run's own result keeps its own figures).
