@@ -83,6 +83,32 @@ def test_a_driver_who_slows_for_curves_as_such_is_held_to_it_in_curves_the_take_
     assert DriverEnvelope.from_dict(env.to_dict()) == env
 
 
+def test_the_curve_ratio_is_each_curves_slowest_point_not_its_exit_or_a_new_target():
+    # Three 200 m curves taken at 12 of a 15 m/s target (0.8; 0.72 m/s^2, grip is not why),
+    # each left speeding up while still in the curve; then a curve entered 2 s after the
+    # target fell from 25 to 15, at 20 m/s and still braking when it ends.
+    hz = 20
+    lap_v, lap_t, lap_k, lap_ax = [], [], [], []
+
+    def part(seconds, v0, v1, target, k):
+        n = int(seconds * hz)
+        lap_v.append(np.linspace(v0, v1, n))
+        lap_t.append(np.full(n, target))
+        lap_k.append(np.full(n, k))
+        lap_ax.append(np.full(n, (v1 - v0) / seconds))
+
+    for _ in range(3):
+        part(10, 15, 12, 15, 0.0)  # braking for the curve on the straight
+        part(8, 12, 12, 15, 0.005)
+        part(3, 12, 15, 15, 0.005)  # the exit: already at the target in the curve
+    part(10, 25, 25, 25, 0.0)
+    part(2, 25, 22, 15, 0.0)
+    part(4, 22, 19, 15, 0.005)
+    v, t, k, ax = (np.concatenate(x) for x in (lap_v, lap_t, lap_k, lap_ax))
+    env = DriverEnvelope.measure(v, t, ax, v * v * k, k)
+    assert env.curve_ratio == pytest.approx(0.8)
+
+
 def make_driver(bdm, pb, env, **guard):
     return NeuralDriver(FakePolicy(bdm, pb), envelope=env, guard=GuardConfig(**guard))
 

@@ -61,8 +61,14 @@ class EnvelopeConfig:
     curve_quantile: float = 0.98  # the lateral acceleration accepted in a band: this quantile
     ratio_min_curvature_per_m: float = 0.001  # the curve ratio applies to radii under 1 km
     ratio_grip_share: float = 0.8  # rows under this share of the lateral limit measure the ratio
-    ratio_quantile: float = 0.99  # the driver's curve ratio: this quantile of speed / target
+    # The driver's curve ratio: this quantile, over the curves they took, of the slowest speed /
+    # target in each (a curve's slowest point is the speed they chose for it).
+    ratio_quantile: float = 0.9
     min_ratio_target_mps: float = 5.0  # rows with a lower target say nothing about the ratio
+    # A curve measures the ratio only after the target has been steady this long: a target that
+    # just changed leaves the car at a speed chosen for the old one.
+    ratio_settle_s: float = 5.0
+    ratio_min_curve_s: float = 1.0  # a curve (steady, grip not binding) must last this long
 
 
 @dataclass(frozen=True)
@@ -116,16 +122,7 @@ class DriverEnvelope:
             enough = np.count_nonzero(sel) >= cfg.min_seconds_per_band * cfg.control_hz
             road_ay = v[sel] ** 2 * k[sel]
             accepted.append(float(np.quantile(road_ay, cfg.curve_quantile)) if enough else None)
-        # The curve ratio: in curves where grip did not bind (well under their lateral limit).
-        curved = fast & np.isfinite(k) & (k >= cfg.ratio_min_curvature_per_m)
-        free = (
-            curved
-            & (target >= cfg.min_ratio_target_mps)
-            & (v * v * k < cfg.ratio_grip_share * max(ay_max, 0.5))
-        )
-        ratio = None
-        if np.count_nonzero(free) >= cfg.min_seconds_per_band * cfg.control_hz:
-            ratio = float(np.quantile(v[free] / target[free], cfg.ratio_quantile))
+        ratio = _curve_ratio(v, target, ax, k, fast & np.isfinite(k), ay_max, cfg)
         return cls(
             max_speed_mps=float(np.max(v[ok])),
             overshoot_mps=max(0.0, overshoot),
@@ -224,6 +221,52 @@ class DriverEnvelope:
                 else "curve ratio not measured"
             )
         )
+
+
+def _curve_ratio(
+    v: np.ndarray,
+    target: np.ndarray,
+    ax: np.ndarray,
+    k: np.ndarray,
+    usable: np.ndarray,
+    ay_max: float,
+    cfg: EnvelopeConfig,
+) -> float | None:
+    """The share of the target the driver keeps in curves where grip did not limit them.
+
+    Measured per curve, at its slowest point: every row of a curve counted instead puts its
+    exit in (the driver already speeding up for the straight) and the curves entered just
+    after the target fell (still braking for the new one), and read 1.0-1.3 for drivers who
+    slow to 0.75-0.85 of the target. A curve whose slowest point is its last row, with the
+    car still braking, ended before the driver reached their speed for it and is left out.
+    """
+    hz = cfg.control_hz
+    window = int(round(cfg.ratio_settle_s * hz))
+    steady = _recent_max(target, window) + _recent_max(-target, window) <= 0.5
+    free = (
+        usable
+        & np.isfinite(target)
+        & (k >= cfg.ratio_min_curvature_per_m)
+        & (target >= cfg.min_ratio_target_mps)
+        & steady
+        & (v * v * k < cfg.ratio_grip_share * max(ay_max, 0.5))
+    )
+    rows = np.flatnonzero(free)
+    if rows.size < cfg.min_seconds_per_band * hz:
+        return None
+    cuts = np.flatnonzero(np.diff(rows) > 1) + 1
+    slowest = []
+    for run in np.split(rows, cuts):
+        if run.size < cfg.ratio_min_curve_s * hz:
+            continue
+        ratio = v[run] / target[run]
+        i = int(np.argmin(ratio))
+        still_braking = i == run.size - 1 and np.isfinite(ax[run[i]]) and ax[run[i]] < -0.3
+        if not still_braking:
+            slowest.append(float(ratio[i]))
+    if not slowest:
+        return None
+    return float(np.quantile(slowest, cfg.ratio_quantile))
 
 
 def _recent_max(x: np.ndarray, window: int) -> np.ndarray:
