@@ -19,7 +19,7 @@ import numpy as np
 from ndst_app.analysis.coverage import coverage_of_sessions
 from ndst_app.analysis.metrics import load_session_track
 from ndst_app.analysis.row_balance import band_ids
-from ndst_app.analysis.training_rows import training_rows
+from ndst_app.analysis.training_rows import IntentConfig, TrainingRows, training_rows
 from ndst_app.data.session import Session, SessionError
 from ndst_app.data.training_set import training_sessions  # the rule the app's list shows too
 from ndst_app.drivers.envelope import DriverEnvelope
@@ -122,17 +122,32 @@ def apply_training_rows(
     if not cfg.envelope:
         return None, waits
 
+    return measured_envelope(sessions, parts, picks), waits
+
+
+def measured_envelope(
+    sessions: Sequence[Session],
+    parts: Sequence[TrainingRows] | None = None,
+    picks: Sequence[np.ndarray] | None = None,
+) -> DriverEnvelope:
+    """The driver's envelope from the usable rows of their sessions, as the recorded columns
+    say (the applied speeds and targets, not the training labels)."""
+    parts = parts if parts is not None else [training_rows(s, IntentConfig()) for s in sessions]
+    picks = picks if picks is not None else [usable_rows(s) for s in sessions]
+
+    def cat(values: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(values) if values else np.empty(0)
+
     def col(name: str) -> np.ndarray:
         return cat([s.column(name)[r] for s, r in zip(sessions, picks, strict=True)])
 
-    envelope = DriverEnvelope.measure(
+    return DriverEnvelope.measure(
         col("speed_mps"),
         col("target_speed_mps"),
         col("ax_mps2"),
         col("ay_mps2"),
         cat([p.curvature_per_m[r] for p, r in zip(parts, picks, strict=True)]),
     )
-    return envelope, waits
 
 
 def personalize(

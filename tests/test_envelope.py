@@ -38,7 +38,7 @@ def test_envelope_measures_top_speed_overshoot_and_curve_speeds():
     # Never driven: the speed at which their own lateral limit would be reached.
     bound = env.curve_speed_mps(np.array([0.0018]), 20.0)[0]
     assert bound == pytest.approx(np.sqrt(1.44 / 0.0018) * 1.03)
-    assert env.target_speed_mps(20.0) == pytest.approx(20.5)
+    assert env.target_speed_mps(20.0) == pytest.approx(20.25)
     assert env.curve_ratio is None  # every curve row was at their lateral limit
 
 

@@ -49,7 +49,9 @@ class EnvelopeConfig:
     min_seconds_per_band: float = 4.0  # a band driven for less is not measured (lateral bound)
     control_hz: float = 20.0  # rows per second of the arrays it is measured from
     speed_margin_frac: float = 0.03  # room above the driver's top and curve speeds
-    target_margin_mps: float = 0.5  # room above the target plus the driver's overshoot
+    # Room above the target plus the driver's overshoot: the throttle is cut 0.5 m/s past the
+    # bound (drivers/neural.py), so a driver who kept to the target is kept within 1 m/s of it.
+    target_margin_mps: float = 0.25
     overshoot_quantile: float = 0.99  # the driver's overshoot: this quantile of speed - target
     # Rows this soon after the target dropped say how the driver slows, not how far above a
     # target they drive: everyone is above a target that just fell from 30 to 15.
