@@ -63,8 +63,8 @@ class EnvelopeConfig:
     curve_quantile: float = 0.98  # the lateral acceleration accepted in a band: this quantile
     ratio_min_curvature_per_m: float = 0.001  # the curve ratio applies to radii under 1 km
     ratio_grip_share: float = 0.8  # rows under this share of the lateral limit measure the ratio
-    # The driver's curve ratio: this quantile, over the curves they took, of the slowest speed /
-    # target in each (a curve's slowest point is the speed they chose for it).
+    # The driver's curve ratio: this quantile, over the curves they took, of the median speed /
+    # target in each.
     ratio_quantile: float = 0.9
     min_ratio_target_mps: float = 5.0  # rows with a lower target say nothing about the ratio
     # A curve measures the ratio only after the target has been steady this long: a target that
@@ -236,11 +236,12 @@ def _curve_ratio(
 ) -> float | None:
     """The share of the target the driver keeps in curves where grip did not limit them.
 
-    Measured per curve, at its slowest point: every row of a curve counted instead puts its
-    exit in (the driver already speeding up for the straight) and the curves entered just
-    after the target fell (still braking for the new one), and read 1.0-1.3 for drivers who
-    slow to 0.75-0.85 of the target. A curve whose slowest point is its last row, with the
-    car still braking, ended before the driver reached their speed for it and is left out.
+    Only rows whose target has been steady for `ratio_settle_s` count: a guided take changes
+    its target where a curve begins, and a curve entered at the speed chosen for the old
+    target read 1.0-1.3 for drivers who slow to 0.75-0.85 of it. Per curve its median, so
+    that a keyboard driver's saw-tooth speed counts at its middle, not its peaks or dips; a
+    curve whose slowest point is its last row, the car still braking, ended before the driver
+    reached their speed for it and is left out.
     """
     hz = cfg.control_hz
     window = int(round(cfg.ratio_settle_s * hz))
@@ -257,18 +258,18 @@ def _curve_ratio(
     if rows.size < cfg.min_seconds_per_band * hz:
         return None
     cuts = np.flatnonzero(np.diff(rows) > 1) + 1
-    slowest = []
+    per_curve = []
     for run in np.split(rows, cuts):
         if run.size < cfg.ratio_min_curve_s * hz:
             continue
         ratio = v[run] / target[run]
-        i = int(np.argmin(ratio))
-        still_braking = i == run.size - 1 and np.isfinite(ax[run[i]]) and ax[run[i]] < -0.3
+        last = run[-1]
+        still_braking = ratio[-1] <= ratio.min() and np.isfinite(ax[last]) and ax[last] < -0.3
         if not still_braking:
-            slowest.append(float(ratio[i]))
-    if not slowest:
+            per_curve.append(float(np.median(ratio)))
+    if not per_curve:
         return None
-    return float(np.quantile(slowest, cfg.ratio_quantile))
+    return float(np.quantile(per_curve, cfg.ratio_quantile))
 
 
 def _recent_max(x: np.ndarray, window: int) -> np.ndarray:
