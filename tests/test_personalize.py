@@ -352,3 +352,38 @@ def test_an_interrupted_run_leaves_no_model_and_the_previous_one_stays_the_newes
     out = Path(r["model_dir"])
     assert sorted(p.name for p in out.iterdir()) == ["card.json", "model.pt"]
     assert personal_dir(models, parse_policy("personal:alice")) == out
+
+
+def test_remeasure_envelope_copies_a_pb_with_the_envelope_measured_again(world_dirs, tmp_path):
+    import importlib.util
+
+    from ndst_app.personalize import measured_envelope
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(
+        "remeasure", root / "scripts/remeasure_envelope.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    models, sessions = world_dirs
+    result = personalize("alice", sessions, models, PersonalizeConfig(epochs=1), log=lambda m: None)
+    src = Path(result["model_dir"])
+    before = (src / "card.json").read_text()
+    out = tmp_path / "models"
+    assert script.main(["--sessions-dir", str(sessions), "--out-models", str(out), str(src)]) == 0
+    copy = out / "personal" / "alice" / src.name
+    card = json.loads((copy / "card.json").read_text())
+    chosen, _ = training_sessions(sessions, "alice")
+    assert card["envelope"] == json.loads(json.dumps(measured_envelope(chosen).to_dict()))
+    assert card["envelope_remeasured"]["previous"] == json.loads(before)["envelope"]
+    assert (src / "card.json").read_text() == before  # the source is not changed
+    assert file_sha256(copy / "model.pt") == file_sha256(src / "model.pt")
+    assert (out / "baseline").resolve() == (models / "baseline").resolve()
+    # A second copy into the same folder, or a PB whose takes are elsewhere: one error line.
+    assert script.main(["--sessions-dir", str(sessions), "--out-models", str(out), str(src)]) == 1
+    empty = tmp_path / "no-sessions"
+    empty.mkdir()
+    assert (
+        script.main(["--sessions-dir", str(empty), "--out-models", str(tmp_path / "m2"), str(src)])
+        == 1
+    )
