@@ -51,8 +51,14 @@ def remeasure(pb_dir: Path, sessions_dir: Path, out_models: Path) -> Path:
     card["envelope"] = envelope.to_dict()
     write_json(tmp / "card.json", card)
     tmp.rename(dst)
-    print(f"{dst}: {envelope.describe()}")
+    before = card["envelope_remeasured"]["previous"].get("curve_ratio")
+    ratios = f"curve ratio {_ratio(before)} -> {_ratio(envelope.curve_ratio)}"
+    print(f"{dst}: {ratios}; {envelope.describe()}")
     return dst
+
+
+def _ratio(value: float | None) -> str:
+    return "not measured" if value is None else f"{value:.3f}"
 
 
 def main(argv: list[str] | None = None) -> int:
