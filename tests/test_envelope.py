@@ -176,6 +176,35 @@ def test_a_pb_that_holds_the_car_at_a_standstill_is_overruled_by_a_bdm_that_woul
     assert u.throttle == pytest.approx(0.12) and d.last["guard"] == 0.0
 
 
+def test_with_an_envelope_a_pb_creeping_far_under_the_target_is_overruled_too():
+    env = cruising_driver(top_mps=30.0)  # never above a target; top speed 30 m/s
+    creep = replace(OBS, speed_mps=4.0, target_speed_mps=20.0)
+    d = make_driver([0.0, 0.4, 0.02], [0.0, -0.1, 0.06], env)
+    for _ in range(25):
+        u = d.act(creep)
+    assert u.throttle == pytest.approx(0.4) and "launch" in rules_of(d.last["guard"])
+    # At half the target it is no creep: the PB may coast or brake as its driver did.
+    d = make_driver([0.0, 0.4, 0.02], [0.0, -0.1, 0.06], env)
+    for _ in range(25):
+        u = d.act(replace(creep, speed_mps=10.5))
+    assert u.throttle == 0.0 and d.last["guard"] == 0.0
+    # Where the envelope asks for less (a curve ahead), half of that bound is the line.
+    d = make_driver([0.0, 0.4, 0.02], [0.0, -0.1, 0.06], env)
+    d.track = load_track("circuit-test")
+    k = np.abs(d.track.curvature_at(np.arange(0.0, d.track.length_m, 5.0)))
+    apex = float(np.argmax(k) * 5.0)
+    bound, rule = d.envelope_speed(replace(creep, station_m=apex))
+    assert rule == "curve_speed" and bound < 20.0
+    for _ in range(25):
+        d.act(replace(creep, station_m=apex, speed_mps=0.6 * bound))
+    assert "launch" not in rules_of(d.last["guard"])
+    # The paper's PB (no envelope) keeps the standstill rule only.
+    d = make_driver([0.0, 0.4, 0.02], [0.0, -0.1, 0.06], None)
+    for _ in range(25):
+        u = d.act(creep)
+    assert d.last["guard"] == 0.0
+
+
 def test_metrics_count_each_rule_from_the_guard_mask():
     masks = np.array([0, 1 << 4, (1 << 4) | (1 << 6), 0, 1 << 6], float)
     counts = rule_counts(masks)

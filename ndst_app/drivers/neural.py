@@ -25,7 +25,10 @@ car inside what its driver or the BDM would do:
 - launch: below `launch_below_mps` with a target above zero, a PB that has not asked to go
   for `launch_after_s` may not hold the car where the BDM would move off, until the car is
   past that speed (a take that taught "brake" or a creep there never strands the car; a PB
-  that launches gently is left alone).
+  that launches gently is left alone). With an envelope the same holds below `launch_share`
+  of the lower of the target and the envelope's bound: a PB once braked to 1.5 m/s and crept
+  on for 700 m of an open road under a 20 m/s target, the rule lifting it past 2 m/s each
+  time; no driver showed it that, and the bound already says where a curve asks for less.
 Every step where a rule changed the PB's output counts as one intervention, and each rule's
 steps are counted by name (`GUARD_RULES`); the per-step `guard` value is the bit mask of the
 rules that acted (bit i = GUARD_RULES[i]).
@@ -101,6 +104,9 @@ class GuardConfig:
     launch_min_target_mps: float = 1.0  # targets below this are a stop: the car may stand
     launch_below_mps: float = 2.0  # slower than this the car has not launched yet
     launch_pedal: float = 0.05  # a PB asking less throttle - brake than this is not launching
+    # With an envelope: slower than this share of min(target, envelope bound) is not launched
+    # either (0: only `launch_below_mps`).
+    launch_share: float = 0.5
 
 
 class NeuralDriver:
@@ -172,8 +178,15 @@ class NeuralDriver:
             )
         return min(bounds)
 
-    def guarded(self, bdm: np.ndarray, pb: np.ndarray, obs: Observation) -> tuple[np.ndarray, int]:
-        """The PB's action bounded by the guard, and the bit mask of the rules that changed it."""
+    def guarded(
+        self,
+        bdm: np.ndarray,
+        pb: np.ndarray,
+        obs: Observation,
+        envelope_bound: tuple[float, str] | None = None,
+    ) -> tuple[np.ndarray, int]:
+        """The PB's action bounded by the guard, and the bit mask of the rules that changed it
+        (`envelope_bound`: `envelope_speed(obs)` when the caller has it already)."""
         g = self.guard
         out = pb.astype(float).copy()
         mask = 0
@@ -204,7 +217,7 @@ class NeuralDriver:
             out[1] = min(out[1], bdm[1])
             out[2] = max(out[2], bdm[2])
             note("lateral_accel", before)
-        bound, rule = self.envelope_speed(obs)
+        bound, rule = envelope_bound if envelope_bound is not None else self.envelope_speed(obs)
         excess = obs.speed_mps - bound
         if excess > -g.approach_band_mps:
             before = out.copy()
@@ -252,15 +265,20 @@ class NeuralDriver:
         mask = 0
         action = bdm
         g = self.guard
+        envelope_bound = self.envelope_speed(obs) if pb is not None else (math.inf, "")
+        launched_mps = g.launch_below_mps
+        if math.isfinite(envelope_bound[0]):
+            allowed = min(envelope_bound[0], obs.target_speed_mps)
+            launched_mps = max(launched_mps, g.launch_share * allowed)
         stuck = (
             pb is not None
-            and obs.speed_mps < g.launch_below_mps
+            and obs.speed_mps < launched_mps
             and obs.target_speed_mps >= g.launch_min_target_mps
             and pb[1] - pb[2] < g.launch_pedal
         )
         self._stuck_s = self._stuck_s + self.dt_s if stuck else 0.0
         if pb is not None and self.pb_weight > 0.0:
-            safe_pb, mask = self.guarded(bdm, pb, obs)
+            safe_pb, mask = self.guarded(bdm, pb, obs, envelope_bound)
             action = (1.0 - self.pb_weight) * bdm + self.pb_weight * safe_pb
             self.interventions += int(mask != 0)
             for rule in rules_of(mask):
