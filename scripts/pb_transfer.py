@@ -13,7 +13,8 @@ Usage: python scripts/pb_transfer.py --model models/personal/<driver>/<id>
        changes first, then measure that PB)
 Prints, per session, the mean absolute error of the signed pedal (throttle - brake) and of
 the steering for the PB and for the BDM, the PB's mean pedal against the driver's, and the
-mean pedals per situation (speed error x the sharpest curve in the look-ahead input).
+mean pedals per situation (speed error x the sharpest curve in the look-ahead input) and, more
+than 5 m/s under the target, per speed band (`by_speed`: where a launch shows its pedal).
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ def evaluate(model_dir: Path, session_dir: Path) -> dict[str, float]:
     ahead_max = ahead.max(axis=1) if ahead is not None else np.zeros(len(pedal))
     return {
         "by_situation": by_situation(target - speeds, ahead_max, pedal, pb_pedal, bdm_pedal),
+        "by_speed": by_speed(speeds, target - speeds, pedal, pb_pedal),
         "rows": int(len(pedal)),
         "pb_pedal_mae": float(np.mean(np.abs(pb_pedal - pedal))),
         "bdm_pedal_mae": float(np.mean(np.abs(bdm_pedal - pedal))),
@@ -115,6 +117,36 @@ def by_situation(
                     }
                 )
     return cells
+
+
+SPEED_EDGES = (2.0, 6.0, 12.0, 18.0, 24.0, 28.0)
+FAR_UNDER_MPS = 5.0  # more than this under the target: accelerating if the road allows
+
+
+def by_speed(
+    speeds: np.ndarray,
+    speed_error: np.ndarray,
+    pedal: np.ndarray,
+    pb_pedal: np.ndarray,
+    min_rows: int = 10,
+) -> list[dict[str, float]]:
+    """The driver's and the PB's mean pedal per speed band, more than `FAR_UNDER_MPS` under
+    the target: a launch, where a driver who holds the throttle shows it at every speed."""
+    band = np.digitize(speeds, SPEED_EDGES)
+    lo, hi = (0.0, *SPEED_EDGES), (*SPEED_EDGES, np.inf)
+    out = []
+    for i in range(len(SPEED_EDGES) + 1):
+        m = (band == i) & (speed_error > FAR_UNDER_MPS)
+        if np.count_nonzero(m) >= min_rows:
+            out.append(
+                {
+                    "speed_mps": [float(lo[i]), float(hi[i])],
+                    "rows": int(np.count_nonzero(m)),
+                    "driver_pedal": float(pedal[m].mean()),
+                    "pb_pedal": float(pb_pedal[m].mean()),
+                }
+            )
+    return out
 
 
 def main() -> None:
