@@ -53,10 +53,29 @@ def _pb_scale(bdm_scale: ActionScale, longitudinal: float) -> ActionScale:
     )
 
 
+def lookahead_config(
+    cfg: PersonalizeConfig, envelope: DriverEnvelope | None
+) -> LookaheadConfig | None:
+    """The PB's look-ahead input as this recipe asks (None: no look-ahead)."""
+    if not cfg.lookahead:
+        return None
+    if cfg.lookahead_braking_frac <= 0 or envelope is None:
+        return LookaheadConfig()
+    # Not below 1 m/s^2, the envelope's own floor for planned braking: a take with hardly any
+    # braking must not blind the input to every curve.
+    decel = max(1.0, cfg.lookahead_braking_frac * envelope.decel_mps2)
+    return LookaheadConfig(braking_decel_mps2=round(decel, 3))
+
+
 def lookahead_inputs(
-    sessions: Sequence[Session], rows: Sequence[int], stations_m: np.ndarray, cfg: LookaheadConfig
+    sessions: Sequence[Session],
+    rows: Sequence[int],
+    stations_m: np.ndarray,
+    cfg: LookaheadConfig,
+    speeds_mps: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The look-ahead input of every training row, from each session's track and stations.
+    """The look-ahead input of every training row, from each session's track, stations and
+    (when the config reads only the road within braking) speeds.
 
     `rows[i]` consecutive rows of `stations_m` belong to `sessions[i]` (DriveArrays order).
     A session whose track does not load is an error: its rows would have no road ahead.
@@ -71,7 +90,10 @@ def lookahead_inputs(
                 "load, so the look-ahead input cannot be computed (personalize without it)"
             )
         if n:
-            out[start : start + n] = curvature_lookahead(track, stations_m[start : start + n], cfg)
+            speeds = None if speeds_mps is None else speeds_mps[start : start + n]
+            out[start : start + n] = curvature_lookahead(
+                track, stations_m[start : start + n], cfg, speeds
+            )
         start += n
     return out
 
@@ -250,11 +272,15 @@ def _personalize(
         torch.set_num_threads(previous_threads)
     del arrays.images  # 40 KB a frame; the features are all the PB needs from here on
     stage("features_s")
-    ahead_cfg = LookaheadConfig() if cfg.lookahead else None
+    ahead_cfg = lookahead_config(cfg, envelope)
     ahead = None
     if ahead_cfg is not None:
-        ahead = lookahead_inputs(sessions, arrays.session_rows, arrays.stations_m, ahead_cfg)
+        ahead = lookahead_inputs(
+            sessions, arrays.session_rows, arrays.stations_m, ahead_cfg, arrays.speeds_mps
+        )
         log(f"look-ahead input: {ahead_cfg.size} bins of {ahead_cfg.bin_m:g} m (an option)")
+        if ahead_cfg.braking_decel_mps2 > 0:
+            log(f"  read within braking at {ahead_cfg.braking_decel_mps2:.2f} m/s^2")
     bands = None
     if cfg.balance_strength > 0:
         bands = situation_bands(sessions, arrays, ahead, ahead_cfg)

@@ -61,6 +61,11 @@ class PersonalizeConfig:
     # Not the authors' (0 = their PB): dropout on the PB's road path in training (nn/pb.py),
     # so that what it learns from one road's pictures carries to roads it never saw.
     road_dropout: float = 0.0
+    # Not the authors' (0 = the look-ahead reads its whole 400 m): the look-ahead reads only
+    # the road within the driver's braking distance, planned at this share of their firm
+    # deceleration (the envelope's; sim/lookahead.py says why). Needs the look-ahead and the
+    # envelope.
+    lookahead_braking_frac: float = 0.0
 
     def __post_init__(self) -> None:
         # One check for every caller: the CLI, reproduce, the app and scripts.
@@ -79,6 +84,12 @@ class PersonalizeConfig:
             raise ValueError(f"balance_strength must be in [0, 1], got {self.balance_strength}")
         if not 0 <= self.road_dropout < 1:
             raise ValueError(f"road_dropout must be in [0, 1), got {self.road_dropout}")
+        if not 0 <= self.lookahead_braking_frac <= 1:
+            raise ValueError(
+                f"lookahead_braking_frac must be in [0, 1], got {self.lookahead_braking_frac}"
+            )
+        if self.lookahead_braking_frac > 0 and not (self.lookahead and self.envelope):
+            raise ValueError("lookahead_braking_frac needs the look-ahead and the envelope on")
         if not self.pedal_window_s >= 0:
             raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
 
@@ -95,6 +106,7 @@ class PersonalizeConfig:
                 "envelope": False,
                 "balance_strength": 0.0,
                 "road_dropout": 0.0,
+                "lookahead_braking_frac": 0.0,
                 **changes,
             }
         )

@@ -52,7 +52,9 @@ def evaluate(model_dir: Path, session_dir: Path) -> dict[str, float]:
     ahead = None
     if card.get("lookahead"):
         cfg = LookaheadConfig.from_dict(card["lookahead"])
-        ahead = lookahead_inputs([session], arrays.session_rows, arrays.stations_m, cfg)
+        ahead = lookahead_inputs(
+            [session], arrays.session_rows, arrays.stations_m, cfg, arrays.speeds_mps
+        )
     speeds = arrays.speeds_mps.astype(np.float32)
     with torch.inference_mode():
         out = pb(

@@ -51,3 +51,27 @@ def test_config_round_trip_and_errors():
         LookaheadConfig(bin_m=500.0)
     with pytest.raises(ValueError, match="finite"):
         LookaheadConfig(step_m=0.0)
+
+
+def test_read_within_braking_hides_curves_the_driver_need_not_brake_for_yet():
+    track = load_track("ndst-train")  # the arc begins 1000 m in
+    cfg = LookaheadConfig(braking_decel_mps2=2.0)
+    whole = curvature_lookahead(track, 990.0, LookaheadConfig())[0]
+    # At 10 m/s braking takes 25 m: bins beginning within 25 + 50 m are read, the rest is 0.
+    slow = curvature_lookahead(track, 990.0, cfg, 10.0)[0]
+    assert slow[:2] == pytest.approx(whole[:2]) and not slow[2:].any()
+    # At 30 m/s braking takes 225 m: bins beginning within 275 m (0-250 m) are read.
+    fast = curvature_lookahead(track, [990.0, 990.0], cfg, [30.0, 0.0])
+    assert fast[0, :6] == pytest.approx(whole[:6]) and not fast[0, 6:].any()
+    assert fast[1, :2] == pytest.approx(whole[:2]) and not fast[1, 2:].any()
+    with pytest.raises(ValueError, match="give the speed"):
+        curvature_lookahead(track, 990.0, cfg)
+
+
+def test_cards_from_before_the_braking_fields_read_the_whole_horizon():
+    old = {k: v for k, v in LookaheadConfig().to_dict().items() if not k.startswith("braking")}
+    assert LookaheadConfig.from_dict(old) == LookaheadConfig()
+    cfg = LookaheadConfig(braking_decel_mps2=1.5)
+    assert LookaheadConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="braking"):
+        LookaheadConfig(braking_decel_mps2=-1.0)

@@ -150,6 +150,16 @@ def test_a_lookahead_pb_gets_the_road_ahead_of_the_car():
     got = policy.seen_lookahead[-1]
     np.testing.assert_array_equal(got, curvature_lookahead(track, 2100.0, cfg)[0])
     assert got[:5].max() == 0.0 and got[6:].min() > 0.0
+    # Read within braking: the driver passes the car's speed (10 m/s: the arc is too far).
+    braking = LookaheadConfig(braking_decel_mps2=2.0)
+    d = NeuralDriver(policy, lookahead=braking, track=track)
+    d.act(replace(obs, speed_mps=10.0))
+    assert not policy.seen_lookahead[-1].any()
+    d.act(replace(obs, speed_mps=30.0))
+    np.testing.assert_array_equal(
+        policy.seen_lookahead[-1], curvature_lookahead(track, 2100.0, braking, 30.0)[0]
+    )
+    assert policy.seen_lookahead[-1][5] > 0.0
     # The paper's PB gets no look-ahead, whatever the driver was given.
     plain = FakePolicy([0.0, 0.3, 0.0], [0.0, 0.3, 0.0])
     NeuralDriver(plain, lookahead=cfg, track=track).act(obs)

@@ -297,6 +297,24 @@ def test_the_lookahead_option_is_computed_stored_and_driven(world_dirs, tmp_path
         lookahead_inputs([lost], [3], np.zeros(3), LookaheadConfig())
 
 
+def test_the_look_ahead_read_within_braking_is_measured_stored_and_driven(world_dirs):
+    from ndst_app.policies import lookahead_of
+    from ndst_app.sim.lookahead import LookaheadConfig
+
+    models, sessions = world_dirs
+    cfg = PersonalizeConfig(epochs=1, lookahead_braking_frac=0.5)
+    result = personalize("alice", sessions, models, cfg, log=lambda m: None)
+    _, card = load_pb(result["model_dir"])
+    decel = max(1.0, 0.5 * card["envelope"]["decel_mps2"])
+    ahead = LookaheadConfig.from_dict(card["lookahead"])
+    assert ahead.braking_decel_mps2 == pytest.approx(decel, abs=1e-3)
+    assert card["personalize_config"]["lookahead_braking_frac"] == 0.5
+    # The drive reads the same config back from the card.
+    assert lookahead_of({"pb": card, "pb_dir": result["model_dir"]}) == ahead
+    with pytest.raises(ValueError, match="needs the look-ahead and the envelope"):
+        PersonalizeConfig(lookahead_braking_frac=0.5, envelope=False)
+
+
 def test_the_default_recipe_and_the_papers_method_from_the_cli(world_dirs, capsys):
     models, sessions = world_dirs
     common = ["--driver", "alice", "--epochs", "1", "--threads", "1"]

@@ -232,7 +232,7 @@ class NeuralDriver:
         if self.lookahead is not None:
             if self.track is None:
                 raise ValueError("this PB reads the road ahead: the driver needs the track")
-            ahead = curvature_lookahead(self.track, obs.station_m, self.lookahead)[0]
+            ahead = curvature_lookahead(self.track, obs.station_m, self.lookahead, obs.speed_mps)[0]
         return as_stored(obs.image), ahead
 
     def act(self, obs: Observation) -> Control:
