@@ -22,7 +22,8 @@ from ndst_app.data.session import list_sessions
 from ndst_app.drivers.persona import PERSONAS, PersonaKeys
 from ndst_app.nn.checkpoint import load_pb
 
-pytestmark = pytest.mark.slow
+# About ten minutes on 2 idle cores, more on a loaded machine: past the default 600 s.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "baseline"
 CID = 21

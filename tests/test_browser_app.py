@@ -96,10 +96,15 @@ def test_a_guided_take_shows_the_next_change_on_the_hud(env):
         m = re.fullmatch(r"next: (\d+) m/s in (\d+) m", line.inner_text().strip())
         return (int(m[1]), int(m[2])) if m else None
 
-    wait_until(lambda: shown() is not None, what="the next change on the HUD")
-    value, first_m = shown()
-    nxt = app.loop.target.upcoming(app.loop.obs[0].progress_m)
-    assert abs(value - nxt.next_mps) <= 0.5 and first_m > 0
+    def agrees() -> bool:
+        # The HUD may still show the last take's line for a frame or two after Record reset
+        # the car and the programme: wait for it to show this programme's next change.
+        now = shown()
+        nxt = app.loop.target.upcoming(app.loop.obs[0].progress_m)
+        return now is not None and abs(now[0] - nxt.next_mps) <= 0.5 and now[1] > 0
+
+    wait_until(agrees, what="the programme's next change on the HUD")
+    _, first_m = shown()
     page.keyboard.down("KeyW")
     try:
         # Driving towards it, the HUD counts the distance down.
