@@ -176,6 +176,23 @@ def test_a_pb_that_holds_the_car_at_a_standstill_is_overruled_by_a_bdm_that_woul
     assert u.throttle == pytest.approx(0.12) and d.last["guard"] == 0.0
 
 
+def test_a_pb_asking_a_throttle_too_small_to_roll_is_no_launch():
+    # Throttle 0.026 and brake -0.027 (a "pedal" of 0.053 if the negative brake counted).
+    standing = replace(OBS, speed_mps=0.0, target_speed_mps=20.0)
+    d = make_driver([0.0, 0.406, 0.025], [0.0, 0.026, -0.027], None)
+    for _ in range(25):
+        u = d.act(standing)
+    assert u.throttle == pytest.approx(0.406) and "launch" in rules_of(d.last["guard"])
+    # Above launch_pedal but the car does not roll: after launch_still_s the rule acts too.
+    d = make_driver([0.0, 0.406, 0.025], [0.0, 0.07, 0.0], None)
+    for _ in range(int(3.0 / 0.05)):
+        u = d.act(standing)
+    assert u.throttle == pytest.approx(0.07)
+    for _ in range(25):
+        u = d.act(standing)
+    assert u.throttle == pytest.approx(0.406) and "launch" in rules_of(d.last["guard"])
+
+
 def test_with_an_envelope_a_pb_creeping_far_under_the_target_is_overruled_too():
     env = cruising_driver(top_mps=30.0)  # never above a target; top speed 30 m/s
     creep = replace(OBS, speed_mps=4.0, target_speed_mps=20.0)

@@ -104,6 +104,7 @@ class GuardConfig:
     launch_min_target_mps: float = 1.0  # targets below this are a stop: the car may stand
     launch_below_mps: float = 2.0  # slower than this the car has not launched yet
     launch_pedal: float = 0.05  # a PB asking less throttle - brake than this is not launching
+    launch_still_s: float = 3.0  # under 0.3 m/s this long with a target > 0: not launching
     # With an envelope: slower than this share of min(target, envelope bound) is not launched
     # either (0: only `launch_below_mps`).
     launch_share: float = 0.5
@@ -156,6 +157,7 @@ class NeuralDriver:
         self.interventions = 0
         self.rule_counts = dict.fromkeys(GUARD_RULES, 0)
         self._stuck_s = 0.0
+        self._still_s = 0.0
         self.last: dict[str, float] = {}
 
     def envelope_speed(self, obs: Observation) -> tuple[float, str]:
@@ -270,12 +272,17 @@ class NeuralDriver:
         if math.isfinite(envelope_bound[0]):
             allowed = min(envelope_bound[0], obs.target_speed_mps)
             launched_mps = max(launched_mps, g.launch_share * allowed)
-        stuck = (
+        waiting = (
             pb is not None
             and obs.speed_mps < launched_mps
             and obs.target_speed_mps >= g.launch_min_target_mps
-            and pb[1] - pb[2] < g.launch_pedal
         )
+        self._still_s = self._still_s + self.dt_s if waiting and obs.speed_mps < 0.3 else 0.0
+        # The pedals as applied (a negative brake is no brake): a PB once asked throttle 0.026
+        # and brake -0.027, "0.053 of pedal", and the car stood for 60 s. A car that has not
+        # rolled for `launch_still_s` is not launching, whatever its PB asks.
+        pedal = max(float(pb[1]), 0.0) - max(float(pb[2]), 0.0) if pb is not None else 0.0
+        stuck = waiting and (pedal < g.launch_pedal or self._still_s >= g.launch_still_s)
         self._stuck_s = self._stuck_s + self.dt_s if stuck else 0.0
         if pb is not None and self.pb_weight > 0.0:
             safe_pb, mask = self.guarded(bdm, pb, obs, envelope_bound)
