@@ -238,7 +238,8 @@ def _curve_ratio(
 
     Only rows whose target has been steady for `ratio_settle_s` count: a guided take changes
     its target where a curve begins, and a curve entered at the speed chosen for the old
-    target read 1.0-1.3 for drivers who slow to 0.75-0.85 of it. Per curve its median, so
+    target says nothing about the new one (counted, it made the ratio read about 1 for drivers
+    who slow well below the target; docs/personalization.md). Per curve its median, so
     that a keyboard driver's saw-tooth speed counts at its middle, not its peaks or dips; a
     curve whose slowest point is its last row, the car still braking, ended before the driver
     reached their speed for it and is left out.
