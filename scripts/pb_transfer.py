@@ -106,19 +106,21 @@ def by_situation(
     cells = []
     for i in range(len(ERROR_EDGES) + 1):
         for j in range(len(AHEAD_EDGES) + 1):
-            m = (e == i) & (a == j)
-            if np.count_nonzero(m) >= min_rows:
-                cells.append(
-                    {
-                        "speed_error_mps": [float(lo_e[i]), float(hi_e[i])],
-                        "ahead": [float(lo_a[j]), float(hi_a[j])],
-                        "rows": int(np.count_nonzero(m)),
-                        "driver_pedal": float(pedal[m].mean()),
-                        "pb_pedal": float(pb_pedal[m].mean()),
-                        "bdm_pedal": float(bdm_pedal[m].mean()),
-                    }
-                )
+            keys = {"speed_error_mps": [lo_e[i], hi_e[i]], "ahead": [lo_a[j], hi_a[j]]}
+            pedals = {"driver_pedal": pedal, "pb_pedal": pb_pedal, "bdm_pedal": bdm_pedal}
+            cells += _cell((e == i) & (a == j), min_rows, keys, pedals)
     return cells
+
+
+def _cell(
+    m: np.ndarray, min_rows: int, keys: dict[str, list[float]], pedals: dict[str, np.ndarray]
+) -> list[dict]:
+    """One table cell (the rows in `m`: its mean pedals), or none when it has too few rows."""
+    n = int(np.count_nonzero(m))
+    if n < min_rows:
+        return []
+    cell: dict = {k: [float(x) for x in v] for k, v in keys.items()}
+    return [{**cell, "rows": n, **{k: float(v[m].mean()) for k, v in pedals.items()}}]
 
 
 SPEED_EDGES = (2.0, 6.0, 12.0, 18.0, 24.0, 28.0)
@@ -139,15 +141,8 @@ def by_speed(
     out = []
     for i in range(len(SPEED_EDGES) + 1):
         m = (band == i) & (speed_error > FAR_UNDER_MPS)
-        if np.count_nonzero(m) >= min_rows:
-            out.append(
-                {
-                    "speed_mps": [float(lo[i]), float(hi[i])],
-                    "rows": int(np.count_nonzero(m)),
-                    "driver_pedal": float(pedal[m].mean()),
-                    "pb_pedal": float(pb_pedal[m].mean()),
-                }
-            )
+        pedals = {"driver_pedal": pedal, "pb_pedal": pb_pedal}
+        out += _cell(m, min_rows, {"speed_mps": [lo[i], hi[i]]}, pedals)
     return out
 
 

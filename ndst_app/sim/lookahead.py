@@ -58,13 +58,14 @@ class LookaheadConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> LookaheadConfig:
-        # Cards written before the braking fields existed read every bin, as they were trained.
-        optional = {"braking_decel_mps2": 0.0, "braking_margin_m": 50.0}
+        # Cards written before the braking fields existed read every bin, as they were trained:
+        # those fields may be missing and take their defaults.
+        defaults = asdict(cls())
         try:
             return cls(
                 **{
-                    k: float(d.get(k, optional.get(k)) if k in optional else d[k])
-                    for k in asdict(cls())
+                    k: float(d[k] if k in d or not k.startswith("braking") else default)
+                    for k, default in defaults.items()
                 }
             )
         except (KeyError, TypeError, ValueError) as e:
