@@ -8,7 +8,8 @@ and each seed:
    their own at 120 s, holding it 4 s while the set speed stays 20), or `random`;
 2. personalize with the app's defaults (`PersonalizeConfig.app(seed=seed)`);
 3. from standstill, the driver itself, the BDM alone and BDM + PB drive straight-10km (30 m/s,
-   4 km), ndst-test (20 m/s, 6 km: four curve exits) and circuit-test (18 m/s, one lap);
+   4 km), ndst-test (20 m/s, 6 km: four curve exits), circuit-test (18 m/s, one lap) and
+   sbend-test (18 m/s, one lap of S-bends);
 4. the table: per drive the launch, off-road events, max speed, the highest speed above the
    target, distance from standstill to the target, curve-exit distance, and per PB the checks
    of the issue (launches, 0 off-road, max speed within 10 % of the driver's, both distances
@@ -51,6 +52,8 @@ ROADS: dict[str, dict[str, Any]] = {
     },
     "ndst_test": {"track": "ndst-test", "target_speed_mps": 20.0, "distance_m": 6000.0},
     "circuit_test": {"track": "circuit-test", "target_speed_mps": 18.0, "laps": 1},
+    # S-bends that reverse from one direction into the other; no model trained on them.
+    "sbend_test": {"track": "sbend-test", "target_speed_mps": 18.0, "laps": 1},
 }
 KEYS = (
     "distance_m",

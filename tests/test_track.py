@@ -1,5 +1,7 @@
 import json
 import math
+from itertools import pairwise
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,9 +69,28 @@ def test_every_bundled_track_loads():
         "straight-10km",
         "circuit-train",
         "circuit-test",
+        "sbend-test",
     }
     for name in bundled_track_names():
         load_track(name)
+
+
+def reversals(name: str) -> int:
+    """How often the track's curvature changes sign from one arc straight into the next."""
+    pairs = pairwise(load_track(name).pieces)
+    return sum(
+        a.kind == b.kind == "arc" and a.curvature_1pm * b.curvature_1pm < 0 for a, b in pairs
+    )
+
+
+def test_sbend_track_is_s_bends_no_model_trained_on():
+    # The safety check's third road: its S-bends reverse 12 times a lap, the training tracks
+    # at most twice, and no model's training data comes from it.
+    card = json.loads((Path(__file__).parents[1] / "models/baseline/card.json").read_text())
+    trained = card["training_data"]["tracks"]
+    assert "sbend-test" not in trained
+    assert reversals("sbend-test") >= 12 > 2 >= max(reversals(n) for n in trained)
+    assert load_track("sbend-test").min_radius_m == 70
 
 
 def test_pose_and_projection_round_trip():
