@@ -370,6 +370,7 @@ def _personalize(
     result["stages"] = {**stages, **result.get("stages", {}), "total_s": mark - start}
     result["model_dir"] = str(out_dir) if result.get("model_path") else None
     result["coverage"] = coverage.to_dict()
+    result["envelope"] = envelope.to_dict() if envelope is not None else None
     return result
 
 

@@ -266,6 +266,7 @@ def test_personalize_job_trains_and_lists_the_model(make_app):
     assert app.loop.training.job.state.error is None, app.loop.training.job.state.error
     assert app.loop.h.progress.value == 100.0
     assert "**Done**" in app.loop.h.job_status.content
+    assert "It drives at most" in app.loop.h.job_status.content  # the envelope's limits
     settle(app)
     new = set(app.loop.driver_data.models) - before
     assert len(new) == 1

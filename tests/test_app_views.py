@@ -24,6 +24,7 @@ from ndst_app.app.texts import (
     HudBanner,
     HudState,
     coverage_html,
+    envelope_note,
     guidance_text,
     hud_html,
     sessions_markdown,
@@ -271,3 +272,20 @@ def test_the_3d_view_has_a_sky_not_white():
     assert sky.shape[0] == 100 and sky.shape[2] == 3 and sky.dtype == np.uint8
     assert tuple(sky[0, 0]) == SKY_TOP_RGB and tuple(sky[-1, 0]) == HAZE_RGB
     assert (sky.reshape(-1, 3) < 250).any(axis=1).all()  # no white row
+
+
+def test_the_done_message_names_a_slow_takes_limit_and_the_track_that_lifts_it():
+    slow = {
+        "max_speed_mps": 24.0,
+        "overshoot_mps": 0.0,
+        "ay_max_mps2": 2.0,
+        "decel_mps2": 2.5,
+        "curve_ay_mps2": [None] * 7,
+        "curve_ratio": 0.7,
+    }
+    note = envelope_note(slow)
+    assert "at most 24.7 m/s" in note and "never went above 24 m/s" in note
+    assert "personal-train" in note
+    fast = envelope_note(slow | {"max_speed_mps": 32.0})
+    assert "at most 33.0 m/s" in fast and "personal-train" not in fast
+    assert envelope_note(None) == "" and envelope_note(slow | {"max_speed_mps": "x"}) == ""

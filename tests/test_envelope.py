@@ -52,6 +52,15 @@ def test_envelope_round_trips_through_the_card_and_rejects_bad_values():
         DriverEnvelope.from_dict(env.to_dict() | {"curve_ay_mps2": [1.0]})
 
 
+def test_the_done_message_says_what_the_guard_holds_the_pb_to():
+    env = cruising_driver()
+    text = env.limits_text()
+    assert "at most 22.7 m/s" in text and "22.0 m/s, +3%" in text and "0.25 m/s above" in text
+    assert "in curves" not in text  # no curve ratio measured: nothing said about it
+    text = replace(env, curve_ratio=0.72).limits_text()
+    assert "in curves at most 72% of the target" in text
+
+
 def test_curves_ahead_start_braking_where_the_drivers_own_decel_needs_it():
     track = load_track("circuit-test")
     env = cruising_driver()

@@ -73,6 +73,7 @@ def _worker(
         summary = {k: result[k] for k in (*keys, "wall_s", "head_refit")}
         summary["model_dir"] = str(result["model_dir"]) if result["model_dir"] else None
         summary["coverage_ok"] = result["coverage"].get("ok")
+        summary["envelope"] = result["envelope"]
         events.put(("cancelled" if summary["stopped"] else "done", summary))
     except BaseException as e:  # noqa: BLE001 - every failure must reach the GUI as text
         events.put(

@@ -16,7 +16,9 @@ from ndst_app.analysis.verdict import Verdict
 from ndst_app.app import input as inp
 from ndst_app.app.live_coverage import CoverageView
 from ndst_app.app.state import Guidance
+from ndst_app.drivers.envelope import DriverEnvelope
 from ndst_app.drivers.guard_rules import rules_of
+from ndst_app.sim.guided_reference import TOP_BAND_MPS
 
 
 @dataclass(frozen=True)
@@ -356,6 +358,26 @@ KEYS_HELP = (
     "**Space** brake."
 )
 IDLE_TEXT = "Trains your PB from your sessions in the background."
+
+
+def envelope_note(envelope: Mapping[str, Any] | None) -> str:
+    """The Done message's word on the guard's limits, so a PB that levels off below a fast
+    target is no surprise: it never drives faster than its take showed."""
+    if not envelope:
+        return ""
+    try:
+        env = DriverEnvelope.from_dict(dict(envelope))
+    except ValueError:
+        return ""  # an unreadable envelope is the card's problem, reported where it is loaded
+    text = " " + env.limits_text()
+    if env.max_speed_mps < TOP_BAND_MPS:
+        text += (
+            f" Your take never went above {env.max_speed_mps:.0f} m/s: for a PB that drives"
+            " faster, record a guided take with long straights (personal-train)."
+        )
+    return text
+
+
 AB_IDLE_TEXT = (
     "A (baseline, blue) and B (your personal model, red) drive the same track at once; at "
     "the end, a style table against your own drive."

@@ -210,6 +210,18 @@ class DriverEnvelope:
             config=cfg,
         )
 
+    def limits_text(self) -> str:
+        """What the guard holds this PB to, in the person's terms (the app's Done message)."""
+        over = self.overshoot_mps + self.config.target_margin_mps
+        text = (
+            f"It drives at most {self.top_speed_mps():.1f} m/s (your fastest in the take, "
+            f"{self.max_speed_mps:.1f} m/s, +{self.config.speed_margin_frac:.0%}) and at most "
+            f"{over:.2f} m/s above a target"
+        )
+        if self.curve_ratio is not None:
+            text += f"; in curves at most {self.curve_ratio:.0%} of the target, as you drove"
+        return text + "."
+
     def describe(self) -> str:
         """One line for logs and the app."""
         curves = ", ".join("-" if a is None else f"{a:.2f}" for a in self.curve_ay_mps2)

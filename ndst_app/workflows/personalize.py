@@ -49,6 +49,7 @@ class PersonalizeResult:
     coverage: dict[str, Any]  # the data's coverage report (analysis.coverage)
     head_refit: dict[str, Any] | None = None  # the least-squares refit of the output layer
     retrain_all_rows: dict[str, Any] | None = None  # the first run's figures, when retrained
+    envelope: dict[str, Any] | None = None  # the driver's envelope in the card (None: no guard)
 
     @classmethod
     def from_dict(cls, r: dict[str, Any]) -> PersonalizeResult:
@@ -69,6 +70,7 @@ class PersonalizeResult:
             coverage=dict(r.get("coverage") or {}),
             head_refit=r.get("head_refit"),
             retrain_all_rows=r.get("retrain_all_rows"),
+            envelope=r.get("envelope"),
         )
 
 
