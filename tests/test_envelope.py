@@ -185,6 +185,27 @@ def test_a_pb_that_holds_the_car_at_a_standstill_is_overruled_by_a_bdm_that_woul
     assert u.throttle == pytest.approx(0.12) and d.last["guard"] == 0.0
 
 
+def test_with_the_pb_off_the_envelope_is_not_read_and_switching_on_mid_stop_still_launches():
+    env = cruising_driver(top_mps=30.0)
+    d = make_driver([0.0, 0.4, 0.02], [0.0, 0.0, 0.38], env)
+    reads = []
+    d.envelope_speed = lambda obs: reads.append(obs) or (30.9, "top_speed")
+    d.set_pb(False)
+    standing = replace(OBS, speed_mps=0.0, target_speed_mps=20.0)
+    for _ in range(20):  # the weight fades out in 0.5 s (10 steps)
+        d.act(standing)
+    faded = len(reads)
+    for _ in range(20):  # then nothing reads the envelope
+        u = d.act(standing)
+    assert faded <= 11 and len(reads) == faded
+    assert u.throttle == pytest.approx(0.4) and d.last["guard"] == 0.0
+    d.set_pb(True)  # at a standstill: the launch clock starts again, and the rule acts
+    for _ in range(30):
+        u = d.act(standing)
+    assert len(reads) == faded + 30 and u.throttle == pytest.approx(0.4)
+    assert "launch" in rules_of(d.last["guard"])
+
+
 def test_a_pb_asking_a_throttle_too_small_to_roll_is_no_launch():
     # Throttle 0.026 and brake -0.027 (a "pedal" of 0.053 if the negative brake counted).
     standing = replace(OBS, speed_mps=0.0, target_speed_mps=20.0)

@@ -267,13 +267,16 @@ class NeuralDriver:
         mask = 0
         action = bdm
         g = self.guard
-        envelope_bound = self.envelope_speed(obs) if pb is not None else (math.inf, "")
+        # With the PB off and faded out no rule can act: the envelope is not read (one
+        # curves-ahead scan a step), and the launch clock restarts when it is switched on.
+        active = pb is not None and (self.pb_enabled or self.pb_weight > 0.0)
+        envelope_bound = self.envelope_speed(obs) if active else (math.inf, "")
         launched_mps = g.launch_below_mps
         if math.isfinite(envelope_bound[0]):
             allowed = min(envelope_bound[0], obs.target_speed_mps)
             launched_mps = max(launched_mps, g.launch_share * allowed)
         waiting = (
-            pb is not None
+            active
             and obs.speed_mps < launched_mps
             and obs.target_speed_mps >= g.launch_min_target_mps
         )
