@@ -153,7 +153,8 @@ def measured_envelope(
     picks: Sequence[np.ndarray] | None = None,
 ) -> DriverEnvelope:
     """The driver's envelope from the usable rows of their sessions, as the recorded columns
-    say (the applied speeds and targets, not the training labels)."""
+    say (the applied speeds and targets, not the training labels); the taught ranges from the
+    targets the PB trains on."""
     parts = parts if parts is not None else [training_rows(s, IntentConfig()) for s in sessions]
     picks = picks if picks is not None else [usable_rows(s) for s in sessions]
 
@@ -169,6 +170,7 @@ def measured_envelope(
         col("ax_mps2"),
         col("ay_mps2"),
         cat([p.curvature_per_m[r] for p, r in zip(parts, picks, strict=True)]),
+        taught_target_mps=cat([p.target_mps[r] for p, r in zip(parts, picks, strict=True)]),
     )
 
 

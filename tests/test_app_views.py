@@ -288,4 +288,6 @@ def test_the_done_message_names_a_slow_takes_limit_and_the_track_that_lifts_it()
     assert "personal-train" in note
     fast = envelope_note(slow | {"max_speed_mps": 32.0})
     assert "at most 33.0 m/s" in fast and "personal-train" not in fast
+    free = envelope_note(slow | {"taught_target_mps": [0.0, 20.0]})
+    assert "A target above 20 m/s reads as 20 m/s" in free
     assert envelope_note(None) == "" and envelope_note(slow | {"max_speed_mps": "x"}) == ""

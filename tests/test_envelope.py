@@ -61,6 +61,46 @@ def test_the_done_message_says_what_the_guard_holds_the_pb_to():
     assert "in curves at most 72% of the target" in text
 
 
+def free_take_envelope() -> DriverEnvelope:
+    """A free take: the set speed stays 20 m/s; the own stop trains with target 0."""
+    speed = np.concatenate([np.linspace(0.0, 20.0, 400), np.full(1600, 19.5), np.zeros(100)])
+    recorded = np.full(len(speed), 20.0)
+    taught = recorded.copy()
+    taught[-100:] = 0.0
+    zeros = np.zeros(len(speed))
+    return DriverEnvelope.measure(speed, recorded, zeros, zeros, zeros, taught_target_mps=taught)
+
+
+def test_a_target_the_take_never_taught_reads_as_the_nearest_it_did():
+    env = free_take_envelope()
+    assert env.taught_target_mps == (0.0, 20.0)
+    assert env.taught_error_mps == pytest.approx((0.0, 20.0))
+    # Cruising under a target of 30: the PB is asked as at the take's 20.
+    assert env.pb_target_mps(19.5, 30.0) == pytest.approx(20.0)
+    # From standstill too; a target it knew stands.
+    assert env.pb_target_mps(0.0, 30.0) == pytest.approx(20.0)
+    assert env.pb_target_mps(10.0, 15.0) == pytest.approx(15.0)
+    # Past the target by more than it ever was: as far past as it was taught (0 here).
+    assert env.pb_target_mps(19.0, 18.0) == pytest.approx(19.0)
+    # The driver gets the clamped target, the guard keeps the real one.
+    d = make_driver([0.0, 0.3, 0.0], [0.0, 0.8, 0.0], env)
+    d.act(replace(OBS, speed_mps=19.5, target_speed_mps=30.0))
+    assert d.policy.seen_target == pytest.approx(20.0)
+    d = make_driver([0.0, 0.3, 0.0], [0.0, 0.8, 0.0], env, use_envelope=False)
+    d.act(replace(OBS, speed_mps=19.5, target_speed_mps=30.0))
+    assert d.policy.seen_target == 30.0
+
+
+def test_taught_ranges_round_trip_and_an_old_card_reads_targets_as_they_are():
+    env = free_take_envelope()
+    assert DriverEnvelope.from_dict(env.to_dict()) == env
+    old = {k: v for k, v in env.to_dict().items() if not k.startswith("taught")}
+    assert DriverEnvelope.from_dict(old).pb_target_mps(19.5, 30.0) == 30.0
+    for bad in ([20.0], [20.0, 0.0], [0.0, float("inf")], "0-20"):
+        with pytest.raises(ValueError, match="taught_target_mps"):
+            DriverEnvelope.from_dict(env.to_dict() | {"taught_target_mps": bad})
+
+
 def test_curves_ahead_start_braking_where_the_drivers_own_decel_needs_it():
     track = load_track("circuit-test")
     env = cruising_driver()

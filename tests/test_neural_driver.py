@@ -44,6 +44,7 @@ class FakePolicy:
 
     def predict_frame(self, image, speed, target, lookahead=None):
         self.seen_lookahead.append(lookahead)
+        self.seen_target = target
         self.seen_image = image
         pb = None if self.pb_action is None else np.array(self.pb_action, float)
         return self.bdm_action.copy(), pb

@@ -370,6 +370,12 @@ def envelope_note(envelope: Mapping[str, Any] | None) -> str:
     except ValueError:
         return ""  # an unreadable envelope is the card's problem, reported where it is loaded
     text = " " + env.limits_text()
+    taught = env.taught_target_mps
+    if taught is not None and taught[1] < TOP_BAND_MPS:
+        text += (
+            f" A target above {taught[1]:g} m/s reads as {taught[1]:g} m/s to it, the highest"
+            " your take had."
+        )
     if env.max_speed_mps < TOP_BAND_MPS:
         text += (
             f" Your take never went above {env.max_speed_mps:.0f} m/s: for a PB that drives"

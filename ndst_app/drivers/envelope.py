@@ -23,6 +23,11 @@ Three bounds, the lowest applies:
   driver's own braking, planned at `plan_decel_frac` of their firm deceleration, would have
   to start.
 
+The envelope also keeps the range of targets the PB was taught (`taught_target_mps`) and of
+target - speed (`taught_error_mps`): while driving, the PB reads a target beyond them as the
+nearest one it was taught (`pb_target_mps`). A free take at a set speed of 20 m/s teaches
+nothing about a target of 30; asked anyway, such a PB once crept along a straight at 7 m/s.
+
 Only numpy and the track: measured from arrays, so personalize, tests and scripts share it.
 """
 
@@ -85,6 +90,10 @@ class DriverEnvelope:
     # None = not driven (and always for the first band, straight road: the top speed bounds it)
     curve_ratio: float | None = None  # speed / target kept in curves; None = not measured
     config: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+    # (lowest, highest) target and target - speed among the PB's training rows, m/s; None: not
+    # measured (a card older than the field), the PB reads the target as it is.
+    taught_target_mps: tuple[float, float] | None = None
+    taught_error_mps: tuple[float, float] | None = None
 
     # -- measuring ------------------------------------------------------------------------------
     @classmethod
@@ -96,13 +105,18 @@ class DriverEnvelope:
         ay_mps2: np.ndarray,
         curvature_per_m: np.ndarray,
         cfg: EnvelopeConfig | None = None,
+        taught_target_mps: np.ndarray | None = None,
     ) -> DriverEnvelope:
-        """From row-aligned arrays of the training rows (|curvature| of the road at each row)."""
+        """From row-aligned arrays of the training rows (|curvature| of the road at each row;
+        `taught_target_mps`: the targets the PB trains on, when they differ from the recorded
+        ones, e.g. the driver's own stops at target 0)."""
         cfg = cfg or EnvelopeConfig()
         v = np.asarray(speed_mps, float)
         ok = np.isfinite(v)
         if not ok.any():
             raise ValueError("the driver's envelope needs at least one row with a speed")
+        taught = np.asarray(target_mps if taught_target_mps is None else taught_target_mps, float)
+        fed = ok & np.isfinite(taught)
         target = np.asarray(target_mps, float)
         settled = target >= _recent_max(target, int(cfg.overshoot_settle_s * cfg.control_hz)) - 0.5
         moving = ok & np.isfinite(target) & (target >= 1.0) & (v >= 1.0) & settled
@@ -133,6 +147,8 @@ class DriverEnvelope:
             curve_ay_mps2=tuple(accepted),
             curve_ratio=ratio,
             config=cfg,
+            taught_target_mps=_span(taught[fed]),
+            taught_error_mps=_span(taught[fed] - v[fed]),
         )
 
     # -- reading --------------------------------------------------------------------------------
@@ -152,6 +168,17 @@ class DriverEnvelope:
             curve = k >= cfg.ratio_min_curvature_per_m
             out[curve] = np.minimum(out[curve], ratio_bound)
         return out
+
+    def pb_target_mps(self, speed_mps: float, target_mps: float) -> float:
+        """The target the PB is given: within the targets, and target - speed within the
+        errors, it was taught (the target itself without those ranges)."""
+        target = target_mps
+        if self.taught_target_mps is not None:
+            target = min(max(target, self.taught_target_mps[0]), self.taught_target_mps[1])
+        if self.taught_error_mps is not None:
+            lo, hi = self.taught_error_mps
+            target = speed_mps + min(max(target - speed_mps, lo), hi)
+        return float(target)
 
     def top_speed_mps(self) -> float:
         return self.max_speed_mps * (1.0 + self.config.speed_margin_frac)
@@ -178,6 +205,8 @@ class DriverEnvelope:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["curve_ay_mps2"] = list(self.curve_ay_mps2)
+        for name in ("taught_target_mps", "taught_error_mps"):
+            d[name] = None if d[name] is None else list(d[name])
         d["config"]["curvature_edges_per_m"] = list(self.config.curvature_edges_per_m)
         return d
 
@@ -208,6 +237,8 @@ class DriverEnvelope:
             if d.get("curve_ratio") is None
             else _number(d.get("curve_ratio"), "curve_ratio"),
             config=cfg,
+            taught_target_mps=_pair(d.get("taught_target_mps"), "taught_target_mps"),
+            taught_error_mps=_pair(d.get("taught_error_mps"), "taught_error_mps"),
         )
 
     def limits_text(self) -> str:
@@ -298,6 +329,20 @@ def _number(v: Any, name: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
         raise ValueError(f"envelope.{name} must be a finite number >= 0, got {v!r}")
     return float(v)
+
+
+def _span(x: np.ndarray) -> tuple[float, float] | None:
+    return (float(np.min(x)), float(np.max(x))) if x.size else None
+
+
+def _pair(v: Any, name: str) -> tuple[float, float] | None:
+    if v is None:
+        return None
+    ok = isinstance(v, list) and len(v) == 2
+    ok = ok and all(not isinstance(x, bool) and isinstance(x, int | float) for x in v)
+    if not ok or not all(math.isfinite(x) for x in v) or v[0] > v[1]:
+        raise ValueError(f"envelope.{name} must be [lowest, highest] finite numbers, got {v!r}")
+    return float(v[0]), float(v[1])
 
 
 def _numbers(v: Any) -> list[float]:

@@ -250,9 +250,16 @@ class NeuralDriver:
             ahead = curvature_lookahead(self.track, obs.station_m, self.lookahead, obs.speed_mps)[0]
         return as_stored(obs.image), ahead
 
+    def pb_target_mps(self, obs: Observation) -> float:
+        """The target the PB reads: within what its take taught it (drivers/envelope.py), so a
+        target it never saw reads as the nearest it did. The guard keeps the real one."""
+        if self.envelope is None:
+            return obs.target_speed_mps
+        return self.envelope.pb_target_mps(obs.speed_mps, obs.target_speed_mps)
+
     def act(self, obs: Observation) -> Control:
         image, ahead = self.network_inputs(obs)
-        bdm, pb = self.policy.predict_frame(image, obs.speed_mps, obs.target_speed_mps, ahead)
+        bdm, pb = self.policy.predict_frame(image, obs.speed_mps, self.pb_target_mps(obs), ahead)
         return self.decide(obs, bdm, pb)
 
     def decide(self, obs: Observation, bdm: np.ndarray, pb: np.ndarray | None) -> Control:
@@ -328,7 +335,7 @@ def act_pair(
     bdm, pb = b.policy.predict_frames(
         np.stack([image_b, image_a]),
         [obs_b.speed_mps, obs_a.speed_mps],
-        [obs_b.target_speed_mps, obs_a.target_speed_mps],
+        [b.pb_target_mps(obs_b), obs_a.target_speed_mps],
         ahead,
     )
     return b.decide(obs_b, bdm[0], None if pb is None else pb[0]), a.decide(obs_a, bdm[1], None)
