@@ -1,7 +1,8 @@
 """The neural driver: the BDM alone, or BDM + PB, with post-processing and a safety guard.
 
 Order of operations each step:
-1. both networks predict from the camera frame, the speed and the target speed; the frame
+1. both networks predict from the camera frame, the speed and the target speed (for the PB,
+   the target within the range its take taught it, `DriverEnvelope.pb_target_mps`); the frame
    first goes through the sessions' JPEG round trip (`data.session.as_stored`), so the networks
    see it as they saw their training frames;
 2. the guard bounds the PB's output against the BDM's (below);
