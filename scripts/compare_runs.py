@@ -1,6 +1,7 @@
 """Compare runs of scripts/evaluate_personas.py: the issue's checks counted, and the measures.
 
 Usage: python scripts/compare_runs.py runs/a runs/b [...] [--names plain,new]
+       [--roads straight,ndst_test]
 Prints two markdown tables from each run's results.json: how many checks passed per kind
 (launches, on the road, max speed within 10 %, launch and curve-exit distance within 25 %,
 never more than 1 m/s above a target the driver respected), and per driver, road and measure
@@ -23,9 +24,9 @@ MEASURES = {
 }
 
 
-def checks_of(run: dict) -> list[dict]:
-    """Every PB drive's checks, judged again by evaluate_personas.checks (the same rule for
-    runs written before it changed)."""
+def checks_of(run: dict, roads: list[str] | None = None) -> list[dict]:
+    """Every PB drive's checks (on `roads` only, if given), judged again by
+    evaluate_personas.checks (the same rule for runs written before it changed)."""
     spec = importlib.util.spec_from_file_location(
         "evaluate_personas", Path(__file__).with_name("evaluate_personas.py")
     )
@@ -36,13 +37,15 @@ def checks_of(run: dict) -> list[dict]:
     for driver in run["drivers"]:
         for seed in run["seeds"]:
             for road in run["roads"]:
+                if roads is not None and road not in roads:
+                    continue
                 pb = drives.get(f"PB {driver} s{seed}|{road}")
                 if pb is not None:
                     out.append(module.checks(pb, drives[f"{driver}|{road}"], drives[f"BDM|{road}"]))
     return out
 
 
-def counts(run: dict) -> dict[str, tuple[int, int]]:
+def counts(run: dict, roads: list[str] | None = None) -> dict[str, tuple[int, int]]:
     """Per kind of check: (passed, tried)."""
     out: dict[str, list[int]] = {}
 
@@ -51,7 +54,7 @@ def counts(run: dict) -> dict[str, tuple[int, int]]:
         out[kind][0] += bool(ok)
         out[kind][1] += 1
 
-    for c in checks_of(run):
+    for c in checks_of(run, roads):
         add("launches", c["launches"])
         add("0 off-road", c["on_road"])
         add("max speed within 10 %", c["max_speed_ok"])
@@ -72,10 +75,12 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("runs", type=Path, nargs="+")
     ap.add_argument("--names", help="comma-separated column names (default: the folder names)")
+    ap.add_argument("--roads", help="count the checks on these roads only, comma-separated")
     args = ap.parse_args(argv)
+    roads = args.roads.split(",") if args.roads else None
     runs = [json.loads((r / "results.json").read_text()) for r in args.runs]
     names = args.names.split(",") if args.names else [r.name for r in args.runs]
-    table = [counts(r) for r in runs]
+    table = [counts(r, roads) for r in runs]
     kinds = list(dict.fromkeys(k for t in table for k in t))
     print("| check | " + " | ".join(names) + " |")
     print("|---" * (len(names) + 1) + "|")
