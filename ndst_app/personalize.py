@@ -358,6 +358,7 @@ def _personalize(
             bands=bands,
             balance_strength=cfg.balance_strength,
             road_dropout=cfg.road_dropout,
+            saturation=cfg.saturation,
         )
         publish_model(work, out_dir, result)
         if not result.get("model_path") and given_dir is None:

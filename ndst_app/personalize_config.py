@@ -9,7 +9,7 @@ start.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 if TYPE_CHECKING:
     from ndst_app.analysis.training_rows import IntentConfig
@@ -66,6 +66,10 @@ class PersonalizeConfig:
     # deceleration (the envelope's; sim/lookahead.py says why). Needs the look-ahead and the
     # envelope.
     lookahead_braking_frac: float = 0.0
+    # Not the authors' ("off" = their plain MSE): a PB prediction past the range the car
+    # applies costs nothing where its label sits at that bound (full throttle asked as 1.3 is
+    # full throttle; nn/fit.py). "full": at full pedal and full lock; "all": at zero pedal too.
+    saturation: Literal["off", "full", "all"] = "off"
 
     def __post_init__(self) -> None:
         # One check for every caller: the CLI, reproduce, the app and scripts.
@@ -90,6 +94,8 @@ class PersonalizeConfig:
             )
         if self.lookahead_braking_frac > 0 and not (self.lookahead and self.envelope):
             raise ValueError("lookahead_braking_frac needs the look-ahead and the envelope on")
+        if self.saturation not in ("off", "full", "all"):
+            raise ValueError(f"saturation must be off, full or all, got {self.saturation!r}")
         if not self.pedal_window_s >= 0:
             raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
 
@@ -107,6 +113,7 @@ class PersonalizeConfig:
                 "balance_strength": 0.0,
                 "road_dropout": 0.0,
                 "lookahead_braking_frac": 0.0,
+                "saturation": "off",
                 **changes,
             }
         )

@@ -86,6 +86,19 @@ def test_pb_replaces_the_bdm_when_on():
     assert d.interventions == 0 and d.last["guard"] == 0.0
 
 
+def test_a_pb_asking_past_the_pedal_range_blends_as_full_pedal():
+    # A saturation-aware PB may ask throttle 1.6 for "full"; halfway through the switch the
+    # blend is half of the BDM's and half of full throttle, not more.
+    d = NeuralDriver(FakePolicy([0.0, 0.2, 0.0], [1.4, 1.6, -0.3]), pb_enabled=False)
+    d.set_pb(True)
+    for _ in range(5):
+        u = d.act(OBS)
+    assert d.pb_weight == pytest.approx(0.5)
+    assert u.throttle == pytest.approx(0.5 * 0.2 + 0.5 * 1.0) and u.brake == 0.0
+    assert (d.last["pb_throttle"], d.last["pb_brake"]) == (1.0, 0.0)
+    assert abs(u.steering) <= 0.05 / 2 + 1e-9  # the steering bound holds on the clipped ask
+
+
 def test_pb_switch_is_rate_limited_both_ways():
     d = NeuralDriver(FakePolicy([0.0, 0.2, 0.0], [0.0, 0.8, 0.0]), pb_enabled=False)
     d.set_pb(True)

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch.nn import functional as F
 
 import ndst_app.nn
 from ndst_app.nn import (
@@ -33,6 +34,8 @@ from ndst_app.nn import (
     train_bdm,
     train_pb,
 )
+from ndst_app.nn.fit import action_loss
+from ndst_app.nn.train import action_bounds
 
 INPUT = InputConfig()
 SCALE = ActionScale()
@@ -338,6 +341,64 @@ def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
     card = load_pb(out)[1]
     assert card["head_refit"]["kept"] is True
     assert card["metrics"]["val_loss_after_head_refit"] == report["val_loss_after"]
+
+
+def test_the_saturation_aware_loss_leaves_a_prediction_past_its_labels_bound():
+    assert action_bounds(SCALE, "off") is None
+    low, high = action_bounds(SCALE, "all")
+    target = torch.tensor([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.9, 0.0]])
+    pred = torch.tensor([[0.0, 1.3, -0.2], [0.0, 0.8, 0.1], [0.0, 1.3, 0.0]], requires_grad=True)
+    loss = action_loss(pred, target, (low, high), "sum")
+    # Row 0 asks past both bounds its labels sit at; row 1 short of full; row 2 past a label
+    # that is not at the bound, which counts as in a plain MSE.
+    assert float(loss.detach()) == pytest.approx(0.2**2 + 0.1**2 + 0.4**2)
+    loss.backward()
+    assert pred.grad[0].tolist() == [0.0, 0.0, 0.0]
+    assert float(pred.grad[1, 1]) == pytest.approx(2 * -0.2)
+    plain = action_loss(pred, target, None, "sum")
+    assert float(plain) == pytest.approx(float(F.mse_loss(pred, target, reduction="sum")))
+    # Steering's bound is full lock in scaled units (x10).
+    assert low.tolist() == [-10.0, 0.0, 0.0] and high.tolist() == [10.0, 1.0, 1.0]
+    # "full" leaves zero pedal a plain label: row 0's brake of -0.2 counts again.
+    full = action_loss(pred, target, action_bounds(SCALE, "full"), "sum")
+    assert float(full.detach()) == pytest.approx(float(loss.detach()) + 0.2**2)
+
+
+@pytest.mark.slow
+def test_a_saturation_aware_head_refit_fits_the_applied_command(tmp_path):
+    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
+    data = _pb_dataset(bdm)
+    feats, bdm_actions, speeds, targets, raw, groups, _ = data
+    cfg = TrainConfig(epochs=3, patience_epochs=3, lr=1e-3, num_threads=1, resumable=False)
+    out = tmp_path / "pb"
+    result = train_pb(*data[:6], cfg, out, SCALE, "0" * 64, head_refit=False, saturation="all")
+    assert result["best_epoch"] >= 1
+    card = load_pb(out)[1]
+    assert card["metrics"]["loss"].endswith("saturated labels not pulled in")
+    bounds = action_bounds(SCALE, "all")
+    scaled = torch.from_numpy(SCALE.scale(raw).astype(np.float32))
+
+    def batch(idx, training):
+        inputs = (
+            torch.from_numpy(bdm_actions[idx]),
+            torch.from_numpy(feats[idx].astype(np.float32)),
+            torch.from_numpy(speeds[idx]),
+            torch.from_numpy(targets[idx] - speeds[idx]),
+        )
+        return inputs, scaled[idx]
+
+    idx = np.arange(len(speeds))
+    report = refit_pb_head(out, batch, idx, idx, cfg, bounds=bounds)
+    pb = load_pb(out)[0]
+    with torch.inference_mode():
+        after = pb(*batch(idx, False)[0]).double()
+    # The passes never raise the loss they fit (each solve minimises a bound on it that is
+    # tight at the previous solve), and the report is that loss.
+    assert report["kept"] and report["train_loss_after"] <= report["train_loss_before"]
+    by_hand = float(action_loss(after, scaled.double(), bounds, "mean"))
+    assert report["train_loss_after"] == pytest.approx(by_hand, rel=1e-4)
+    # The labels saturate (throttle = clip(0.1 x gap, 0, 1)): some predictions sit past 1.
+    assert float(after[:, 1].max()) > 1.0
 
 
 def test_chunk_split_takes_whole_chunks():

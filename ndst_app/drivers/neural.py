@@ -57,6 +57,10 @@ class PolicyError(ValueError):
     """The networks cannot drive (their output is not finite); the drive must end."""
 
 
+_ACTION_LOW = np.array([-1.0, 0.0, 0.0])  # steering, throttle, brake as the car applies them
+_ACTION_HIGH = np.array([1.0, 1.0, 1.0])
+
+
 @dataclass(frozen=True)
 class PostProcess:
     """The authors' run loop (as in the NDST paper), thresholds in this simulator's brake units.
@@ -269,6 +273,10 @@ class NeuralDriver:
             # NaN weights (a damaged model file) would otherwise drive as "no command".
             which = "BDM" if not np.all(np.isfinite(bdm)) else "PB"
             raise PolicyError(f"the {which}'s output is not a number: its model is damaged")
+        if pb is not None:
+            # A saturation-aware PB may ask past what the car applies (throttle 1.3 is full
+            # throttle, nn/fit.py); the guard and the blend work on applied commands.
+            pb = np.clip(pb, _ACTION_LOW, _ACTION_HIGH)
         step = self.guard.pb_switch_per_s * self.dt_s
         goal = 1.0 if self.pb_enabled else 0.0
         self.pb_weight += min(step, max(-step, goal - self.pb_weight))

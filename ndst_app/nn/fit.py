@@ -177,6 +177,9 @@ class Task:
     batch: Callable[[np.ndarray, bool], tuple[tuple[torch.Tensor, ...], torch.Tensor]]
     card: Callable[[dict[str, Any]], dict[str, Any]]  # metrics -> the card to save
     fingerprint: dict[str, Any]  # must match on resume: same data, same split
+    # Optional (low, high) scaled bounds per output channel, the range the car applies; a
+    # prediction past a bound costs nothing on a row whose label sits at it (`action_loss`).
+    bounds: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
 class Reporter:
@@ -196,6 +199,36 @@ class Reporter:
             self.fn(progress)
 
 
+SATURATED_TOL = 1e-3  # a label within this (scaled) of a bound sits at it
+
+
+def saturated_targets(
+    pred: torch.Tensor, target: torch.Tensor, bounds: tuple[torch.Tensor, torch.Tensor] | None
+) -> torch.Tensor:
+    """The targets with each saturated label replaced by the prediction where the prediction
+    is already past the bound: the car clips the command, so full throttle asked as 1.3 is
+    the same full throttle. Without it a held W (label 1.0) next to its release teaches
+    0.8-0.9 across the launch: a mean squared error pulls a bounded label inwards."""
+    if bounds is None:
+        return target
+    low, high = (b.to(dtype=pred.dtype) for b in bounds)
+    pred_d = pred.detach()
+    at_high = (target >= high - SATURATED_TOL) & (pred_d > high)
+    at_low = (target <= low + SATURATED_TOL) & (pred_d < low)
+    return torch.where(at_high | at_low, pred_d, target)
+
+
+def action_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
+    reduction: str = "mean",
+) -> torch.Tensor:
+    """MSE on scaled actions; with `bounds`, not counting a prediction past a bound its label
+    sits at (`saturated_targets`)."""
+    return F.mse_loss(pred, saturated_targets(pred, target, bounds), reduction=reduction)
+
+
 def _evaluate(task: Task, idx: np.ndarray, batch_size: int) -> float:
     task.model.eval()
     total = 0.0
@@ -203,7 +236,7 @@ def _evaluate(task: Task, idx: np.ndarray, batch_size: int) -> float:
         for start in range(0, len(idx), batch_size):
             with torch_threads(1):  # see _fit: gathering rows is the same on one thread
                 inputs, target = task.batch(idx[start : start + batch_size], False)
-            total += float(F.mse_loss(task.model(*inputs), target, reduction="sum"))
+            total += float(action_loss(task.model(*inputs), target, task.bounds, "sum"))
     return total / (len(idx) * 3)
 
 
@@ -343,7 +376,7 @@ def fit(
                     inputs, target = task.batch(
                         order[b * cfg.batch_size : (b + 1) * cfg.batch_size], True
                     )
-                loss = F.mse_loss(model(*inputs), target)
+                loss = action_loss(model(*inputs), target, task.bounds)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 with torch_threads(1):
@@ -385,7 +418,8 @@ def fit(
                     "best_val_loss": val_loss,
                     "best_epoch": epoch,
                     "train_loss": train_loss,
-                    "loss": "mse on scaled actions",
+                    "loss": "mse on scaled actions"
+                    + (", saturated labels not pulled in" if task.bounds is not None else ""),
                 }
                 if cfg.resumable:
                     save_model(out_dir, model, task.card(metrics))

@@ -27,6 +27,7 @@ from ndst_app.nn.fit import (
     chunk_split,
     fit,
     random_split,
+    saturated_targets,
     seeded_model,
     torch_threads,
 )
@@ -211,6 +212,7 @@ def train_pb(
     bands: np.ndarray | None = None,
     balance_strength: float = 0.0,
     road_dropout: float = 0.0,
+    saturation: str = "off",
 ) -> dict[str, Any]:
     """Train a PB on one driver's data and save the best to out_dir.
 
@@ -231,6 +233,9 @@ def train_pb(
     same number of rows per epoch), and the head refit weighs them alike; validation rows are
     never reweighted.
     road_dropout: an option, not the paper's (`PB`): dropout on the road path in training.
+    saturation: an option, not the paper's ("off"): a prediction past the range the car applies
+    costs nothing where its label sits at that bound (`action_bounds`, `nn.fit.action_loss`),
+    in training, validation and the head refit.
     """
     n = len(features)
     if features.ndim != 2:
@@ -256,6 +261,8 @@ def train_pb(
     if bands is not None:
         bands = np.asarray(bands)
         _check_len("bands", bands, n)
+
+    bounds = action_bounds(scale, saturation)
 
     def row_weights(rows: np.ndarray) -> np.ndarray | None:
         if bands is None or balance_strength == 0:
@@ -289,6 +296,7 @@ def train_pb(
             "balance_strength": balance_strength if bands is not None else 0.0,
             "road_dropout": road_dropout,
             "speed_mps_max": float(speeds.max()) if n else 0.0,
+            "saturation": saturation,
         }
         return Task(
             kind="PB",
@@ -307,7 +315,9 @@ def train_pb(
                 "lookahead_size": ahead_size,
                 "bdm_sha256": bdm_sha256,
                 "action_scale": scale.to_dict(),
+                "saturation": saturation,
             },
+            bounds=bounds,
         )
 
     result = fit(
@@ -346,11 +356,27 @@ def train_pb(
         refit_rows = train_idx
         if bands is not None and balance_strength > 0:
             refit_rows = balanced_rows(bands, train_idx, balance_strength)
-        result["head_refit"] = refit_pb_head(out_dir, batch, refit_rows, val_idx, cfg)
+        result["head_refit"] = refit_pb_head(
+            out_dir, batch, refit_rows, val_idx, cfg, bounds=bounds
+        )
         stages["head_refit_s"] = time.perf_counter() - refit_start
     # Seconds per stage of the whole call (the run's own result keeps its own figures).
     result["stages"] = stages
     return result
+
+
+def action_bounds(scale: ActionScale, saturation: str) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The bounds where a label saturates, in the scaled units the PB predicts, or None
+    ("off"). "full": full lock (steering +-1) and full pedal (throttle or brake 1); "all":
+    zero pedal as well, the whole range the car applies."""
+    if saturation == "off":
+        return None
+    if saturation not in ("full", "all"):
+        raise ValueError(f"saturation must be off, full or all, got {saturation!r}")
+    floor = 0.0 if saturation == "all" else -np.inf
+    low = scale.scale(np.array([-1.0, floor, floor], dtype=np.float32))
+    high = scale.scale(np.array([1.0, 1.0, 1.0], dtype=np.float32))
+    return torch.as_tensor(low), torch.as_tensor(high)
 
 
 def _hidden_and_targets(
@@ -373,6 +399,8 @@ def refit_pb_head(
     val_idx: np.ndarray,
     cfg: TrainConfig,
     ridge: float = 1e-6,
+    bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
+    passes: int = 5,
 ) -> dict[str, Any]:
     """Refit the saved PB's linear head by least squares on its dropout-off activations.
 
@@ -384,6 +412,9 @@ def refit_pb_head(
     It is kept only if the validation loss improves; the card records both losses.
     `ridge` is relative to the mean diagonal of the normal equations (the bias is not
     regularised). `batch(idx, training)` gives the PB's inputs and scaled targets.
+    With `bounds` (saturation-aware training) the fit and the losses leave out a prediction
+    past a bound its label sits at: `passes` least-squares solves, each on the targets with
+    those labels replaced by the previous solve's predictions (`nn.fit.saturated_targets`).
     """
     with torch_threads(cfg.num_threads):
         pb, card = load_pb(out_dir)
@@ -395,11 +426,19 @@ def refit_pb_head(
     gram = a.T @ a
     reg = np.eye(len(gram)) * ridge * float(np.mean(np.diag(gram)))
     reg[-1, -1] = 0.0
-    solution = np.linalg.solve(gram + reg, a.T @ y)
-    w1, b1 = solution[:-1], solution[-1]
+
+    def effective(pred: np.ndarray, yy: np.ndarray) -> np.ndarray:
+        return saturated_targets(torch.from_numpy(pred), torch.from_numpy(yy), bounds).numpy()
+
+    y_fit = effective(h @ w0 + b0, y)
+    for _ in range(passes if bounds is not None else 1):
+        solution = np.linalg.solve(gram + reg, a.T @ y_fit)
+        w1, b1 = solution[:-1], solution[-1]
+        y_fit = effective(h @ w1 + b1, y)
 
     def mse(hh: np.ndarray, yy: np.ndarray, w: np.ndarray, b: np.ndarray) -> float:
-        return float(np.mean((hh @ w + b - yy) ** 2))
+        pred = hh @ w + b
+        return float(np.mean((pred - effective(pred, yy)) ** 2))
 
     report: dict[str, Any] = {
         "train_loss_before": mse(h, y, w0, b0),
