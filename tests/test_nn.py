@@ -299,15 +299,15 @@ def test_train_pb_reports_seconds_per_stage_and_the_bench_flattens_them(tmp_path
     assert {f"personalize_2thread_{k}" for k in expected | {"decode_s", "total_s"}} <= set(figures)
 
 
-@pytest.mark.slow
-def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
+def _trained_without_refit(tmp_path: Path, **train_kwargs):
+    """A PB trained 3 epochs with no head refit, its folder, and the (inputs, scaled
+    targets) batches `refit_pb_head` reads."""
     bdm = _seeded(0, lambda: BDM(INPUT)).eval()
     data = _pb_dataset(bdm)
     feats, bdm_actions, speeds, targets, raw, groups, _ = data
     cfg = TrainConfig(epochs=3, patience_epochs=3, lr=1e-3, num_threads=1, resumable=False)
     out = tmp_path / "pb"
-    result = train_pb(*data[:6], cfg, out, SCALE, "0" * 64, head_refit=False)
-    assert "head_refit" not in result and "head_refit" not in load_pb(out)[1]
+    result = train_pb(*data[:6], cfg, out, SCALE, "0" * 64, head_refit=False, **train_kwargs)
     scaled = SCALE.scale(raw).astype(np.float32)
 
     def batch(idx, training):
@@ -319,12 +319,19 @@ def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
         )
         return inputs, torch.from_numpy(scaled[idx])
 
+    return result, out, cfg, batch, scaled, np.arange(len(speeds))
+
+
+@pytest.mark.slow
+def test_head_refit_removes_the_dropout_shift_and_is_recorded(tmp_path):
+    result, out, cfg, batch, scaled, idx = _trained_without_refit(tmp_path)
+    assert "head_refit" not in result and "head_refit" not in load_pb(out)[1]
+
     def outputs():
         pb = load_pb(out)[0]
         with torch.inference_mode():
             return pb(*batch(idx, False)[0]).numpy()
 
-    idx = np.arange(len(speeds))
     before = outputs()
     # Validating on the fitted samples: least squares cannot do worse there, so it is kept.
     report = refit_pb_head(out, batch, idx, idx, cfg)
@@ -366,28 +373,11 @@ def test_the_saturation_aware_loss_leaves_a_prediction_past_its_labels_bound():
 
 @pytest.mark.slow
 def test_a_saturation_aware_head_refit_fits_the_applied_command(tmp_path):
-    bdm = _seeded(0, lambda: BDM(INPUT)).eval()
-    data = _pb_dataset(bdm)
-    feats, bdm_actions, speeds, targets, raw, groups, _ = data
-    cfg = TrainConfig(epochs=3, patience_epochs=3, lr=1e-3, num_threads=1, resumable=False)
-    out = tmp_path / "pb"
-    result = train_pb(*data[:6], cfg, out, SCALE, "0" * 64, head_refit=False, saturation="all")
+    result, out, cfg, batch, scaled, idx = _trained_without_refit(tmp_path, saturation="all")
     assert result["best_epoch"] >= 1
     card = load_pb(out)[1]
     assert card["metrics"]["loss"].endswith("saturated labels not pulled in")
     bounds = action_bounds(SCALE, "all")
-    scaled = torch.from_numpy(SCALE.scale(raw).astype(np.float32))
-
-    def batch(idx, training):
-        inputs = (
-            torch.from_numpy(bdm_actions[idx]),
-            torch.from_numpy(feats[idx].astype(np.float32)),
-            torch.from_numpy(speeds[idx]),
-            torch.from_numpy(targets[idx] - speeds[idx]),
-        )
-        return inputs, scaled[idx]
-
-    idx = np.arange(len(speeds))
     report = refit_pb_head(out, batch, idx, idx, cfg, bounds=bounds)
     pb = load_pb(out)[0]
     with torch.inference_mode():
@@ -395,7 +385,7 @@ def test_a_saturation_aware_head_refit_fits_the_applied_command(tmp_path):
     # The passes never raise the loss they fit (each solve minimises a bound on it that is
     # tight at the previous solve), and the report is that loss.
     assert report["kept"] and report["train_loss_after"] <= report["train_loss_before"]
-    by_hand = float(action_loss(after, scaled.double(), bounds, "mean"))
+    by_hand = float(action_loss(after, torch.from_numpy(scaled).double(), bounds, "mean"))
     assert report["train_loss_after"] == pytest.approx(by_hand, rel=1e-4)
     # The labels saturate (throttle = clip(0.1 x gap, 0, 1)): some predictions sit past 1.
     assert float(after[:, 1].max()) > 1.0
