@@ -66,10 +66,11 @@ class PersonalizeConfig:
     # deceleration (the envelope's; sim/lookahead.py says why). Needs the look-ahead and the
     # envelope.
     lookahead_braking_frac: float = 0.0
-    # Not the authors' ("off" = their plain MSE): a PB prediction past the range the car
-    # applies costs nothing where its label sits at that bound (full throttle asked as 1.3 is
-    # full throttle; nn/fit.py). "full": at full pedal and full lock; "all": at zero pedal too.
-    saturation: Literal["off", "full", "all"] = "off"
+    # Not the authors' ("off" = their plain MSE; "full" is the default recipe): a PB prediction
+    # past the range the car applies costs nothing where its label sits at that bound (full
+    # throttle asked as 1.3 is full throttle; nn/fit.py). "full": at full pedal and full lock;
+    # "all": at zero pedal too. A driver who never saturates trains exactly as with "off".
+    saturation: Literal["off", "full", "all"] = "full"
 
     def __post_init__(self) -> None:
         # One check for every caller: the CLI, reproduce, the app and scripts.
