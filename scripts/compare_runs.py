@@ -24,8 +24,10 @@ MEASURES = {
 }
 
 
-def checks_of(run: dict, roads: list[str] | None = None) -> list[dict]:
-    """Every PB drive's checks (on `roads` only, if given), judged again by
+def checks_of(
+    run: dict, roads: list[str] | None = None, drivers: list[str] | None = None
+) -> list[dict]:
+    """Every PB drive's checks (on `roads` and of `drivers` only, if given), judged again by
     evaluate_personas.checks (the same rule for runs written before it changed)."""
     spec = importlib.util.spec_from_file_location(
         "evaluate_personas", Path(__file__).with_name("evaluate_personas.py")
@@ -35,6 +37,8 @@ def checks_of(run: dict, roads: list[str] | None = None) -> list[dict]:
     drives = run["drives"]
     out = []
     for driver in run["drivers"]:
+        if drivers is not None and driver not in drivers:
+            continue
         for seed in run["seeds"]:
             for road in run["roads"]:
                 if roads is not None and road not in roads:
@@ -45,7 +49,9 @@ def checks_of(run: dict, roads: list[str] | None = None) -> list[dict]:
     return out
 
 
-def counts(run: dict, roads: list[str] | None = None) -> dict[str, tuple[int, int]]:
+def counts(
+    run: dict, roads: list[str] | None = None, drivers: list[str] | None = None
+) -> dict[str, tuple[int, int]]:
     """Per kind of check: (passed, tried)."""
     out: dict[str, list[int]] = {}
 
@@ -54,7 +60,7 @@ def counts(run: dict, roads: list[str] | None = None) -> dict[str, tuple[int, in
         out[kind][0] += bool(ok)
         out[kind][1] += 1
 
-    for c in checks_of(run, roads):
+    for c in checks_of(run, roads, drivers):
         add("launches", c["launches"])
         add("0 off-road", c["on_road"])
         add("max speed within 10 %", c["max_speed_ok"])
@@ -76,11 +82,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("runs", type=Path, nargs="+")
     ap.add_argument("--names", help="comma-separated column names (default: the folder names)")
     ap.add_argument("--roads", help="count the checks on these roads only, comma-separated")
+    ap.add_argument("--drivers", help="only these driver specs, ; between them")
     args = ap.parse_args(argv)
     roads = args.roads.split(",") if args.roads else None
+    drivers = args.drivers.split(";") if args.drivers else None
     runs = [json.loads((r / "results.json").read_text()) for r in args.runs]
     names = args.names.split(",") if args.names else [r.name for r in args.runs]
-    table = [counts(r, roads) for r in runs]
+    table = [counts(r, roads, drivers) for r in runs]
     kinds = list(dict.fromkeys(k for t in table for k in t))
     print("| check | " + " | ".join(names) + " |")
     print("|---" * (len(names) + 1) + "|")
@@ -94,6 +102,8 @@ def main(argv: list[str] | None = None) -> None:
     print("|---" * (len(names) + 4) + "|")
     first = runs[0]
     for spec in first["drivers"]:
+        if drivers is not None and spec not in drivers:
+            continue
         for road in first["roads"]:
             if f"{spec}|{road}" not in first["drives"]:
                 continue
