@@ -48,6 +48,7 @@ from ndst_app.data.session import as_stored
 from ndst_app.drivers.envelope import DriverEnvelope
 from ndst_app.drivers.guard_rules import BIT, GUARD_RULES, rules_of
 from ndst_app.nn.pb import NDST
+from ndst_app.nn.preprocess import ACTION_HIGH, ACTION_LOW
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.sim.track import Track
 from ndst_app.types import Control, Observation
@@ -55,10 +56,6 @@ from ndst_app.types import Control, Observation
 
 class PolicyError(ValueError):
     """The networks cannot drive (their output is not finite); the drive must end."""
-
-
-_ACTION_LOW = np.array([-1.0, 0.0, 0.0])  # steering, throttle, brake as the car applies them
-_ACTION_HIGH = np.array([1.0, 1.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -276,7 +273,7 @@ class NeuralDriver:
         if pb is not None:
             # A saturation-aware PB may ask past what the car applies (throttle 1.3 is full
             # throttle, nn/fit.py); the guard and the blend work on applied commands.
-            pb = np.clip(pb, _ACTION_LOW, _ACTION_HIGH)
+            pb = np.clip(pb, ACTION_LOW, ACTION_HIGH)
         step = self.guard.pb_switch_per_s * self.dt_s
         goal = 1.0 if self.pb_enabled else 0.0
         self.pb_weight += min(step, max(-step, goal - self.pb_weight))

@@ -207,8 +207,8 @@ def saturated_targets(
 ) -> torch.Tensor:
     """The targets with each saturated label replaced by the prediction where the prediction
     is already past the bound: the car clips the command, so full throttle asked as 1.3 is
-    the same full throttle. Without it a held W (label 1.0) next to its release teaches
-    0.8-0.9 across the launch: a mean squared error pulls a bounded label inwards."""
+    the same full throttle. Without it a mean squared error pulls a bounded label inwards,
+    and a held W next to its release is learnt as less than full throttle."""
     if bounds is None:
         return target
     low, high = (b.to(dtype=pred.dtype) for b in bounds)

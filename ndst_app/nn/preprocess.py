@@ -164,6 +164,11 @@ def adjust_brightness(batch_uint8: np.ndarray, rng: np.random.Generator) -> np.n
     return out
 
 
+# (steering, throttle, brake) as the car applies them: full lock either way, pedals 0 to 1.
+ACTION_LOW = np.array([-1.0, 0.0, 0.0])
+ACTION_HIGH = np.array([1.0, 1.0, 1.0])
+
+
 @dataclass(frozen=True)
 class ActionScale:
     """Per-channel factors applied to (steering, throttle, brake) targets before the MSE.

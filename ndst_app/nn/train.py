@@ -32,7 +32,14 @@ from ndst_app.nn.fit import (
     torch_threads,
 )
 from ndst_app.nn.pb import PB
-from ndst_app.nn.preprocess import ActionScale, InputConfig, adjust_brightness, to_tensor
+from ndst_app.nn.preprocess import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    ActionScale,
+    InputConfig,
+    adjust_brightness,
+    to_tensor,
+)
 from ndst_app.nn.stopping import check_stop
 
 __all__ = [
@@ -373,10 +380,11 @@ def action_bounds(scale: ActionScale, saturation: str) -> tuple[torch.Tensor, to
         return None
     if saturation not in ("full", "all"):
         raise ValueError(f"saturation must be off, full or all, got {saturation!r}")
-    floor = 0.0 if saturation == "all" else -np.inf
-    low = scale.scale(np.array([-1.0, floor, floor], dtype=np.float32))
-    high = scale.scale(np.array([1.0, 1.0, 1.0], dtype=np.float32))
-    return torch.as_tensor(low), torch.as_tensor(high)
+    low = ACTION_LOW.astype(np.float32)
+    if saturation == "full":
+        low[1:] = -np.inf  # zero pedal stays a plain label
+    high = ACTION_HIGH.astype(np.float32)
+    return torch.as_tensor(scale.scale(low)), torch.as_tensor(scale.scale(high))
 
 
 def _hidden_and_targets(
