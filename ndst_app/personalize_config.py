@@ -9,12 +9,16 @@ start.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 if TYPE_CHECKING:
     from ndst_app.analysis.training_rows import IntentConfig
 
-__all__ = ["PersonalizeConfig"]
+__all__ = ["SATURATION_MODES", "PersonalizeConfig", "Saturation"]
+
+# How the PB's loss treats a label at a bound of the range the car applies (nn/fit.py).
+Saturation = Literal["off", "full", "all"]
+SATURATION_MODES: tuple[str, ...] = get_args(Saturation)
 
 
 @dataclass(frozen=True)
@@ -70,7 +74,7 @@ class PersonalizeConfig:
     # past the range the car applies costs nothing where its label sits at that bound (full
     # throttle asked as 1.3 is full throttle; nn/fit.py). "full": at full pedal and full lock;
     # "all": at zero pedal too. A driver who never saturates trains exactly as with "off".
-    saturation: Literal["off", "full", "all"] = "full"
+    saturation: Saturation = "full"
 
     def __post_init__(self) -> None:
         # One check for every caller: the CLI, reproduce, the app and scripts.
@@ -95,8 +99,9 @@ class PersonalizeConfig:
             )
         if self.lookahead_braking_frac > 0 and not (self.lookahead and self.envelope):
             raise ValueError("lookahead_braking_frac needs the look-ahead and the envelope on")
-        if self.saturation not in ("off", "full", "all"):
-            raise ValueError(f"saturation must be off, full or all, got {self.saturation!r}")
+        if self.saturation not in SATURATION_MODES:
+            modes = ", ".join(SATURATION_MODES)
+            raise ValueError(f"saturation must be one of {modes}, got {self.saturation!r}")
         if not self.pedal_window_s >= 0:
             raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
 

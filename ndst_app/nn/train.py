@@ -41,6 +41,7 @@ from ndst_app.nn.preprocess import (
     to_tensor,
 )
 from ndst_app.nn.stopping import check_stop
+from ndst_app.personalize_config import SATURATION_MODES
 
 __all__ = [
     "LAST_NAME",
@@ -378,8 +379,9 @@ def action_bounds(scale: ActionScale, saturation: str) -> tuple[torch.Tensor, to
     zero pedal as well, the whole range the car applies."""
     if saturation == "off":
         return None
-    if saturation not in ("full", "all"):
-        raise ValueError(f"saturation must be off, full or all, got {saturation!r}")
+    if saturation not in SATURATION_MODES:
+        modes = ", ".join(SATURATION_MODES)
+        raise ValueError(f"saturation must be one of {modes}, got {saturation!r}")
     low = ACTION_LOW.astype(np.float32)
     if saturation == "full":
         low[1:] = -np.inf  # zero pedal stays a plain label
@@ -438,11 +440,11 @@ def refit_pb_head(
     def effective(pred: np.ndarray, yy: np.ndarray) -> np.ndarray:
         return saturated_targets(torch.from_numpy(pred), torch.from_numpy(yy), bounds).numpy()
 
-    y_fit = effective(h @ w0 + b0, y)
+    w1, b1 = w0, b0
     for _ in range(passes if bounds is not None else 1):
-        solution = np.linalg.solve(gram + reg, a.T @ y_fit)
+        # Each pass fits the targets the previous solution leaves at a bound (majorize-minimize).
+        solution = np.linalg.solve(gram + reg, a.T @ effective(h @ w1 + b1, y))
         w1, b1 = solution[:-1], solution[-1]
-        y_fit = effective(h @ w1 + b1, y)
 
     def mse(hh: np.ndarray, yy: np.ndarray, w: np.ndarray, b: np.ndarray) -> float:
         pred = hh @ w + b
