@@ -124,13 +124,28 @@ def situation_bands(
     return band_ids(arrays.speeds_mps, pedal, curvature)
 
 
+def training_picks(
+    sessions: Sequence[Session], parts: Sequence[TrainingRows], leave_out_excursions: bool
+) -> list[np.ndarray]:
+    """The rows each session trains on: its usable rows (not excluded, with a frame), less the
+    rows of its excursions off the road when the recipe leaves them out."""
+    picks = []
+    for s, p in zip(sessions, parts, strict=True):
+        r = usable_rows(s)
+        picks.append(r[~p.excursions[r]] if leave_out_excursions else r)
+    return picks
+
+
 def apply_training_rows(
-    sessions: Sequence[Session], arrays: DriveArrays, cfg: PersonalizeConfig
+    sessions: Sequence[Session],
+    arrays: DriveArrays,
+    cfg: PersonalizeConfig,
+    parts: Sequence[TrainingRows],
+    picks: Sequence[np.ndarray],
 ) -> tuple[DriverEnvelope | None, int]:
-    """Put the intended labels and the targets as asked into `arrays` (in place); the driver's
-    envelope (None unless cfg.envelope) and how many rows were a wait under a target > 0."""
-    parts = [training_rows(s, cfg.intent) for s in sessions]
-    picks = [usable_rows(s) for s in sessions]
+    """Put the intended labels and the targets as asked into `arrays` (in place), from each
+    session's `parts` at its `picks` (the rows `arrays` holds); the driver's envelope (None
+    unless cfg.envelope) and how many rows were a wait under a target > 0."""
     if [len(r) for r in picks] != list(arrays.session_rows):
         raise SessionError("a session changed while it was read for training; run again")
 
@@ -156,7 +171,8 @@ def measured_envelope(
     say (the applied speeds and targets, not the training labels); the taught ranges from the
     targets the PB trains on."""
     parts = parts if parts is not None else [training_rows(s, IntentConfig()) for s in sessions]
-    picks = picks if picks is not None else [usable_rows(s) for s in sessions]
+    if picks is None:
+        picks = training_picks(sessions, parts, PersonalizeConfig().leave_out_excursions)
 
     def cat(values: list[np.ndarray]) -> np.ndarray:
         return np.concatenate(values) if values else np.empty(0)
@@ -260,16 +276,25 @@ def _personalize(
             rate = done / max(time.perf_counter() - mark, 1e-9)
             progress(Progress("decode", 0, 0, done, total, None, None, None, rate, None))
 
+    parts = [training_rows(s, cfg.intent) for s in sessions]
+    picks = training_picks(sessions, parts, cfg.leave_out_excursions)
+    excursions = sum(len(usable_rows(s)) - len(r) for s, r in zip(sessions, picks, strict=True))
     arrays = load_drive_arrays(
-        [s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads, decoded, stop
+        [s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads, decoded, stop, picks
     )
     require_validation_chunks(arrays, cfg.chunk_s)  # before the minute of feature caching
     stage("decode_s")
     left_out = {Path(k).name: v for k, v in arrays.left_out.items() if v}
     if left_out:
-        log(f"rows left out (excluded ranges or no image): {left_out}")
+        log(f"rows left out (excluded ranges, excursions off the road or no image): {left_out}")
+    if excursions:
+        log(
+            f"{excursions} rows of excursions off the road (with "
+            f"{cfg.intent.excursion_before_s:g} s before and {cfg.intent.excursion_after_s:g} s "
+            "after) are left out of training and the envelope"
+        )
     log(f"{len(arrays)} samples from {len(sessions)} session(s)")
-    envelope, waits = apply_training_rows(sessions, arrays, cfg)
+    envelope, waits = apply_training_rows(sessions, arrays, cfg, parts, picks)
     if cfg.pedal_window_s > 0:
         log(f"labels: the intended pedal, averaged over {cfg.pedal_window_s:g} s")
     if waits:
@@ -325,6 +350,7 @@ def _personalize(
         "labels": {
             "pedal_window_s": cfg.pedal_window_s,
             "wait_rows_target_zero": waits,
+            "excursion_rows_left_out": excursions,
         },
         "code_version": code_version(),
     }

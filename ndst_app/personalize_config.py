@@ -75,6 +75,11 @@ class PersonalizeConfig:
     # throttle asked as 1.3 is full throttle; nn/fit.py). "full": at full pedal and full lock;
     # "all": at zero pedal too. A driver who never saturates trains exactly as with "off".
     saturation: Saturation = "full"
+    # Not the authors' (default recipe; they trained on every row): the driver's excursions
+    # off the road, with the seconds that led there and the way back (analysis/training_rows.py),
+    # are left out of training and of the envelope, so a take where the person ran wide in a
+    # curve does not teach the PB to.
+    leave_out_excursions: bool = True
 
     def __post_init__(self) -> None:
         # One check for every caller: the CLI, reproduce, the app and scripts.
@@ -120,6 +125,7 @@ class PersonalizeConfig:
                 "road_dropout": 0.0,
                 "lookahead_braking_frac": 0.0,
                 "saturation": "off",
+                "leave_out_excursions": False,
                 **changes,
             }
         )

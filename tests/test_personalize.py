@@ -196,6 +196,41 @@ def test_unusable_sessions_are_left_out_with_a_reason(world_dirs, tmp_path):
         update_meta(first.path, excluded_all=False)
 
 
+def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(world_dirs, tmp_path):
+    import csv
+    import shutil
+
+    from ndst_app.personalize import measured_envelope
+
+    models, sessions = world_dirs
+    copied = tmp_path / "sessions"
+    shutil.copytree(sessions, copied)
+    first = sorted(training_sessions(copied, "alice")[0], key=lambda s: s.meta.session_id)[0]
+    telemetry = first.path / "telemetry.csv"
+    with telemetry.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows[50:60]:  # 0.5 s with the car 9 m beside its lane: off the road
+        row["lateral_offset_m"] = "9.0"
+    with telemetry.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    # Rows 50-59 off the road, 3 s (60 rows) before and 2 s (40 rows) after: rows 0-99.
+    messages = []
+    cfg = PersonalizeConfig(epochs=1)
+    card = load_pb(personalize("alice", copied, models, cfg, log=messages.append)["model_dir"])[1]
+    assert card["labels"]["excursion_rows_left_out"] == 100
+    assert card["training_data"]["samples"] == 240 - 100
+    assert any("100 rows of excursions off the road" in m for m in messages)
+    chosen, _ = training_sessions(copied, "alice")
+    assert card["envelope"] == json.loads(json.dumps(measured_envelope(chosen).to_dict()))
+    # The paper's method trains on every row.
+    paper = PersonalizeConfig.paper(epochs=1)
+    card = load_pb(personalize("alice", copied, models, paper, log=lambda m: None)["model_dir"])[1]
+    assert card["training_data"]["samples"] == 240
+    assert card["labels"]["excursion_rows_left_out"] == 0
+
+
 def test_personalize_cli_errors(world_dirs, tmp_path, capsys):
     models, sessions = world_dirs
     code = main(

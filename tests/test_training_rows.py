@@ -2,8 +2,16 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from ndst_app.analysis.training_rows import IntentConfig, intended_pedals, segments, wait_rows
+from ndst_app.analysis.training_rows import (
+    IntentConfig,
+    excursion_rows,
+    intended_pedals,
+    segments,
+    wait_rows,
+)
 
 DT = 0.05
 
@@ -80,3 +88,34 @@ def test_the_gaps_between_launch_taps_are_not_waits():
     speed = np.minimum(0.02 * np.arange(n), 3.0)
     waits = wait_rows(t, speed, throttle, np.full(n, 20.0), IntentConfig())
     assert not waits.any()
+
+
+def test_an_excursion_is_left_out_with_the_seconds_before_and_after():
+    t = np.arange(600) * DT  # 30 s
+    off = (t >= 10.0) & (t < 12.0)  # 2 s off the road
+    marked = excursion_rows(t, off, before_s=3.0, after_s=2.0)
+    expected = (t >= 7.0 - 1e-9) & (t <= 11.95 + 2.0 + 1e-9)
+    assert np.array_equal(marked, expected)
+    assert not excursion_rows(t, np.zeros_like(off), 3.0, 2.0).any()  # on the road: nothing
+    assert np.array_equal(excursion_rows(t, off, 0.0, 0.0), off)
+
+
+@settings(max_examples=60, deadline=None, database=None)
+@given(
+    st.lists(st.booleans(), min_size=1, max_size=200),
+    st.floats(0.0, 5.0),
+    st.floats(0.0, 5.0),
+)
+def test_excursion_rows_mark_exactly_the_rows_near_an_off_road_row(off, before_s, after_s):
+    off = np.array(off)
+    t = np.arange(len(off)) * DT
+    marked = excursion_rows(t, off, before_s, after_s)
+    for k in range(len(t)):
+        dt = t[off] - t[k]  # > 0: the car leaves the road later
+        near = bool(np.any((dt >= 0) & (dt <= before_s)) or np.any((dt <= 0) & (-dt <= after_s)))
+        assert marked[k] == near
+
+
+def test_intent_config_rejects_negative_excursion_margins():
+    with pytest.raises(ValueError, match="excursion_before_s"):
+        IntentConfig(excursion_before_s=-1.0)

@@ -12,6 +12,10 @@ The recorded columns stay what was applied; this turns them into training labels
   stop is a target of 0 in the person's head, so the rows of each stop (the approach from the
   last throttle on, the standstill until the throttle comes back) train with target 0.
   A guided take's stops have target 0 already and are not changed.
+- Excursions. A person at a keyboard sometimes takes a curve too fast and runs wide: the rows
+  off the road, the seconds that led there and the way back show what the person did not
+  mean to do, and a PB trained on them learns to leave the road. They are marked
+  (`TrainingRows.excursions`) so that training and the envelope leave them out.
 
 Only numpy and the sessions: runs without torch.
 """
@@ -22,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ndst_app.analysis.metrics import load_session_track
+from ndst_app.analysis.metrics import load_session_track, trace_from_session
 from ndst_app.data.session import Session
 
 
@@ -39,10 +43,17 @@ class IntentConfig:
     # A stop stands at least this long: the gaps between a calm driver's W taps while the car
     # is still below standstill_mps are a launch, not a wait.
     min_wait_s: float = 1.0
+    # An excursion is the rows with a wheel off the road, the mistake before (a curve entered
+    # too fast shows seconds ahead of the edge) and the way back onto the lane after.
+    excursion_before_s: float = 3.0
+    excursion_after_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not self.pedal_window_s >= 0:
             raise ValueError(f"pedal_window_s must be >= 0, got {self.pedal_window_s}")
+        for name in ("excursion_before_s", "excursion_after_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 def segments(t_s: np.ndarray) -> list[slice]:
@@ -138,6 +149,25 @@ class TrainingRows:
     target_mps: np.ndarray  # the target as the PB sees it (0 over the driver's own stops)
     waits: np.ndarray  # bool: rows whose target was set to 0
     curvature_per_m: np.ndarray  # |road curvature| at each row (track map, else yaw rate)
+    # bool: rows of an excursion off the road, with the margins before and after (all False
+    # when the track does not load: then where the road is is unknown)
+    excursions: np.ndarray
+
+
+def excursion_rows(
+    t_s: np.ndarray, off_road: np.ndarray, before_s: float, after_s: float
+) -> np.ndarray:
+    """Rows off the road, and those within `before_s` before or `after_s` after such a row."""
+    t = np.asarray(t_s, float)
+    off_t = t[np.asarray(off_road, bool)]
+    if off_t.size == 0:
+        return np.zeros(len(t), bool)
+    off_t = np.sort(off_t)
+    nxt = np.searchsorted(off_t, t, side="left")  # first off-road time >= t
+    prv = np.searchsorted(off_t, t, side="right") - 1  # last off-road time <= t
+    ahead = np.where(nxt < off_t.size, off_t[np.minimum(nxt, off_t.size - 1)] - t, np.inf)
+    behind = np.where(prv >= 0, t - off_t[np.maximum(prv, 0)], np.inf)
+    return (ahead <= before_s) | (behind <= after_s)
 
 
 def training_rows(session: Session, cfg: IntentConfig) -> TrainingRows:
@@ -153,8 +183,12 @@ def training_rows(session: Session, cfg: IntentConfig) -> TrainingRows:
         waits = wait_rows(t, speed, session.column("throttle"), target, cfg)
         target[waits] = 0.0
     track = load_session_track(session)
+    excursions = np.zeros(len(target), bool)
     if track is not None:
         curvature = np.abs(track.curvature_at(session.column("station_m")))
+        off_road = trace_from_session(session, track).off_road
+        if off_road is not None:
+            excursions = excursion_rows(t, off_road, cfg.excursion_before_s, cfg.excursion_after_s)
     else:
         curvature = np.abs(session.column("yaw_rate_rps")) / np.maximum(speed, 1.0)
-    return TrainingRows(throttle, brake, target, waits, np.asarray(curvature, float))
+    return TrainingRows(throttle, brake, target, waits, np.asarray(curvature, float), excursions)

@@ -70,13 +70,19 @@ def load_drive_arrays(
     threads: int = 2,
     progress: Callable[[int, int], None] | None = None,
     stop: StopEvent | None = None,
+    rows: Sequence[np.ndarray] | None = None,
 ) -> DriveArrays:
     """Decode every usable frame of the sessions into network-size arrays.
 
-    `progress(done, total)` is called every PROGRESS_EVERY frames; `stop` is polled as often
-    and raises Stopped (the frames not yet decoded are never started)."""
+    `rows`: per session, the row indices to load, each a subset of its `usable_rows` (the
+    default: all of them). `progress(done, total)` is called every PROGRESS_EVERY frames;
+    `stop` is polled as often and raises Stopped (the frames not yet decoded are never
+    started)."""
     sessions = [Session.open(p) for p in paths]
-    rows = [usable_rows(s) for s in sessions]
+    if rows is None:
+        rows = [usable_rows(s) for s in sessions]
+    elif len(rows) != len(sessions):
+        raise ValueError(f"rows for {len(rows)} sessions, {len(sessions)} sessions given")
     total = int(sum(len(r) for r in rows))
     if total == 0:
         names = ", ".join(str(s.path) for s in sessions)
