@@ -278,7 +278,9 @@ def _personalize(
 
     parts = [training_rows(s, cfg.intent) for s in sessions]
     picks = training_picks(sessions, parts, cfg.leave_out_excursions)
-    excursions = sum(len(usable_rows(s)) - len(r) for s, r in zip(sessions, picks, strict=True))
+    left = [len(usable_rows(s)) - len(r) for s, r in zip(sessions, picks, strict=True)]
+    excursions = sum(left)
+    excursion_s = sum(n * _row_step_s(s) for s, n in zip(sessions, left, strict=True) if n)
     arrays = load_drive_arrays(
         [s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads, decoded, stop, picks
     )
@@ -400,7 +402,15 @@ def _personalize(
     result["model_dir"] = str(out_dir) if result.get("model_path") else None
     result["coverage"] = coverage.to_dict()
     result["envelope"] = envelope.to_dict() if envelope is not None else None
+    result["excursion_s_left_out"] = excursion_s
     return result
+
+
+def _row_step_s(session: Session) -> float:
+    """The session's time step (its median; the recorders write 20 Hz)."""
+    dt = np.diff(session.column("t_s"))
+    dt = dt[np.isfinite(dt) & (dt > 0)]
+    return float(np.median(dt)) if dt.size else 0.05
 
 
 def _remove_empty(*folders: Path) -> None:

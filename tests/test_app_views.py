@@ -25,6 +25,7 @@ from ndst_app.app.texts import (
     HudState,
     coverage_html,
     envelope_note,
+    excursion_note,
     guidance_text,
     hud_html,
     sessions_markdown,
@@ -291,3 +292,6 @@ def test_the_done_message_names_a_slow_takes_limit_and_the_track_that_lifts_it()
     free = envelope_note(slow | {"taught_target_mps": [0.0, 20.0]})
     assert "A target above 20 m/s reads as 20 m/s" in free
     assert envelope_note(None) == "" and envelope_note(slow | {"max_speed_mps": "x"}) == ""
+    assert "13 s of your take around times off the road" in excursion_note(12.95)
+    assert "0.3 s of" in excursion_note(0.3)
+    assert excursion_note(0.0) == excursion_note(None) == ""

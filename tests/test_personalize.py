@@ -218,7 +218,9 @@ def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(worl
     # Rows 50-59 off the road, 3 s (60 rows) before and 2 s (40 rows) after: rows 0-99.
     messages = []
     cfg = PersonalizeConfig(epochs=1)
-    card = load_pb(personalize("alice", copied, models, cfg, log=messages.append)["model_dir"])[1]
+    result = personalize("alice", copied, models, cfg, log=messages.append)
+    assert result["excursion_s_left_out"] == pytest.approx(100 * 0.05)  # the app's Done says
+    card = load_pb(result["model_dir"])[1]
     assert card["labels"]["excursion_rows_left_out"] == 100
     assert card["training_data"]["samples"] == 240 - 100
     assert any("100 rows of excursions off the road" in m for m in messages)

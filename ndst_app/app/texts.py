@@ -384,6 +384,18 @@ def envelope_note(envelope: Mapping[str, Any] | None) -> str:
     return text
 
 
+def excursion_note(seconds: float | None) -> str:
+    """The Done message's word on the driving it left out: a person who ran wide should know
+    the PB did not learn it."""
+    if not seconds:
+        return ""
+    return (
+        f" {seconds:.{0 if seconds >= 1 else 1}f} s of your take around times off the road were"
+        " left out of"
+        " training: the PB does not learn them."
+    )
+
+
 AB_IDLE_TEXT = (
     "A (baseline, blue) and B (your personal model, red) drive the same track at once; at "
     "the end, a style table against your own drive."

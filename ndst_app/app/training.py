@@ -15,7 +15,7 @@ import numpy as np
 
 from ndst_app.app.jobs import JobState, PersonalizeJob
 from ndst_app.app.settings import AppConfig
-from ndst_app.app.texts import IDLE_TEXT, envelope_note
+from ndst_app.app.texts import IDLE_TEXT, envelope_note, excursion_note
 
 
 def loss_plot_data(s: JobState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -162,6 +162,7 @@ class Training:
                 + f", {r.get('n_train')} training samples."
                 + ("" if r.get("coverage_ok") else " Coverage had gaps (see Coverage).")
                 + envelope_note(r.get("envelope"))
+                + excursion_note(r.get("excursion_s_left_out"))
             )
             self.notify(None, "Personal model ready", f"{job.driver}/{name}", "green")
             key = f"personal:{job.driver}/{name}"
