@@ -256,7 +256,11 @@ def _personalize(
             raise SessionError(
                 f"--lookahead needs each session's track, and these do not load: {', '.join(lost)}"
             )
-    coverage = coverage_of_sessions(sessions)
+    parts = [training_rows(s, cfg.intent) for s in sessions]
+    # Coverage counts the rows training uses: without the excursions it leaves out.
+    coverage = coverage_of_sessions(
+        sessions, left_out=[p.excursions for p in parts] if cfg.leave_out_excursions else None
+    )
     log(coverage.table())
     if not coverage.ok():
         log("warning: the data cannot teach these situations: " + "; ".join(coverage.gaps))
@@ -276,7 +280,6 @@ def _personalize(
             rate = done / max(time.perf_counter() - mark, 1e-9)
             progress(Progress("decode", 0, 0, done, total, None, None, None, rate, None))
 
-    parts = [training_rows(s, cfg.intent) for s in sessions]
     picks = training_picks(sessions, parts, cfg.leave_out_excursions)
     left = [len(usable_rows(s)) - len(r) for s, r in zip(sessions, picks, strict=True)]
     excursions = sum(left)

@@ -223,6 +223,7 @@ def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(worl
     card = load_pb(result["model_dir"])[1]
     assert card["labels"]["excursion_rows_left_out"] == 100
     assert card["training_data"]["samples"] == 240 - 100
+    assert _covered_s(card["coverage"]) == pytest.approx((240 - 100) * 0.05)  # rows it trains on
     assert any("100 rows of excursions off the road" in m for m in messages)
     chosen, _ = training_sessions(copied, "alice")
     assert card["envelope"] == json.loads(json.dumps(measured_envelope(chosen).to_dict()))
@@ -231,6 +232,11 @@ def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(worl
     card = load_pb(personalize("alice", copied, models, paper, log=lambda m: None)["model_dir"])[1]
     assert card["training_data"]["samples"] == 240
     assert card["labels"]["excursion_rows_left_out"] == 0
+    assert _covered_s(card["coverage"]) == pytest.approx(240 * 0.05)
+
+
+def _covered_s(coverage: dict) -> float:
+    return coverage["standstill_s"] + sum(sum(p.values()) for p in coverage["cells"].values())
 
 
 def test_personalize_cli_errors(world_dirs, tmp_path, capsys):

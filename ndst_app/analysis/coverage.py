@@ -350,11 +350,13 @@ def coverage_of_arrays(
 def coverage_of_sessions(
     sessions: Sequence[Session],
     cfg: CoverageConfig | None = None,
+    left_out: Sequence[np.ndarray] | None = None,
 ) -> Coverage:
     """Coverage of the rows of `sessions` that training would use.
 
-    Rows outside `session.training_mask()` do not count, and each unbroken stretch of kept
-    rows is a drive of its own (a launch is not pieced together across an excluded range).
+    Rows outside `session.training_mask()` do not count, nor those `left_out` marks (per
+    session, bool per row: personalize's excursions off the road), and each unbroken stretch
+    of kept rows is a drive of its own (a launch is not pieced together across a gap).
     Each session's rows last 1 / its meta.control_hz; its track is loaded from meta.track, and
     a session whose track does not load adds no curve approaches (a note names it). `cfg`
     None means the defaults (its control_hz is not used here).
@@ -364,12 +366,16 @@ def coverage_of_sessions(
     tallies: list[_Tally] = []
     notes: list[str] = []
     excluded_all = 0
-    for session in sessions:
+    if left_out is not None and len(left_out) != len(sessions):
+        raise ValueError(f"left_out for {len(left_out)} sessions, {len(sessions)} sessions given")
+    for i, session in enumerate(sessions):
         name = session.meta.track
         if name not in tracks:
             tracks[name] = load_session_track(session)
         track = tracks[name]
         mask = np.asarray(session.training_mask(), dtype=bool)
+        if left_out is not None:
+            mask = mask & ~np.asarray(left_out[i], dtype=bool)
         if len(mask) and not mask.any():
             excluded_all += 1
         keep = np.flatnonzero(mask)
