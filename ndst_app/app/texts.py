@@ -389,9 +389,9 @@ def excursion_note(seconds: float | None) -> str:
     the PB did not learn it."""
     if not seconds:
         return ""
+    digits = 0 if seconds >= 1 else 1
     return (
-        f" {seconds:.{0 if seconds >= 1 else 1}f} s of your take around times off the road were"
-        " left out of"
+        f" {seconds:.{digits}f} s of your take around times off the road were left out of"
         " training: the PB does not learn them."
     )
 
