@@ -46,7 +46,7 @@ def describe(path: Path) -> dict[str, object]:
         "at full throttle": int(np.count_nonzero(throttle >= 1 - AT_BOUND)),
         "brake max": top(brake),
         "at full brake": int(np.count_nonzero(brake >= 1 - AT_BOUND)),
-        "|steering| max": top(steer),
+        "abs steering max": top(steer),
         "at full lock": int(np.count_nonzero(steer >= 1 - AT_BOUND)),
         "off-road events": metrics.get("off_road_events"),
         "excursion rows left out": int(len(usable) - len(picks)),
