@@ -5,9 +5,11 @@ pedal, the target as asked) on the rows it trains on, and
 - the highest throttle, brake and |steering| label, and how many rows sit at full pedal or
   full lock (within 0.001): where none do, `saturation = full` trains exactly as `off`;
 - the rows left out as excursions off the road (`leave_out_excursions`), and the off-road
-  events the drive metrics count.
+  events the drive metrics count;
+- with `--envelope`, the driver's envelope measured from the session with its excursions left
+  out (the default recipe) and from every row (the paper's rows).
 
-Usage: python scripts/label_bounds.py SESSION_DIR [...]
+Usage: python scripts/label_bounds.py SESSION_DIR [...] [--envelope]
 """
 
 from __future__ import annotations
@@ -53,9 +55,25 @@ def describe(path: Path) -> dict[str, object]:
     }
 
 
+def envelopes(path: Path) -> list[str]:
+    from ndst_app.analysis.training_rows import training_rows
+    from ndst_app.data.session import Session
+    from ndst_app.personalize import measured_envelope, training_picks
+    from ndst_app.personalize_config import PersonalizeConfig
+
+    sessions = [Session.open(path)]
+    parts = [training_rows(s, PersonalizeConfig().intent) for s in sessions]
+    out = []
+    for leave_out, what in ((True, "excursions left out"), (False, "every row")):
+        env = measured_envelope(sessions, parts, training_picks(sessions, parts, leave_out))
+        out.append(f"- {path.name}, {what}: {env.describe()}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("sessions", nargs="+", type=Path)
+    ap.add_argument("--envelope", action="store_true", help="the envelopes, with and without")
     args = ap.parse_args(argv)
     table = []
     for path in args.sessions:
@@ -70,6 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     for row in table:
         cells = (f"{v:.3g}" if isinstance(v, float) else str(v) for v in row.values())
         print("| " + " | ".join(cells) + " |")
+    if args.envelope:
+        print()
+        for path in args.sessions:
+            print("\n".join(envelopes(path)))
     return 0
 
 
