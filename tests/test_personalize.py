@@ -196,7 +196,19 @@ def test_unusable_sessions_are_left_out_with_a_reason(world_dirs, tmp_path):
         update_meta(first.path, excluded_all=False)
 
 
-def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(world_dirs, tmp_path):
+def _script(name: str):
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(name, root / f"scripts/{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(
+    world_dirs, tmp_path, capsys
+):
     import csv
     import shutil
 
@@ -227,6 +239,13 @@ def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(worl
     assert any("100 rows of excursions off the road" in m for m in messages)
     chosen, _ = training_sessions(copied, "alice")
     assert card["envelope"] == json.loads(json.dumps(measured_envelope(chosen).to_dict()))
+    # scripts/label_bounds.py reports the same rows, and both envelopes.
+    script = _script("label_bounds")
+    assert script.main([str(first.path), "--envelope"]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if first.meta.session_id in line and "|" in line)
+    assert row.rstrip(" |").endswith("| 100")
+    assert "excursions left out: top speed" in out and "every row: top speed" in out
     # The paper's method trains on every row.
     paper = PersonalizeConfig.paper(epochs=1)
     card = load_pb(personalize("alice", copied, models, paper, log=lambda m: None)["model_dir"])[1]
