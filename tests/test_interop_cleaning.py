@@ -140,7 +140,8 @@ def test_personalize_honours_and_reports_exclusions(tmp_path, capsys):
     )
     text = "\n".join(messages)
     assert f"left out {first.name}: excluded from training" in text
-    assert f"rows left out (excluded ranges or no image): {{'{second.name}': 20}}" in text
+    left_out = "rows left out (excluded ranges, excursions off the road or no image)"
+    assert f"{left_out}: {{'{second.name}': 20}}" in text
     assert "100 samples from 2 session(s)" in text
     _, card = load_pb(result["model_dir"])
     data = card["training_data"]

@@ -34,7 +34,8 @@ class DriveArrays:
     stations_m: np.ndarray  # (N,) float64 station along the session's track
     sessions: list[str]  # the sessions used, in order
     session_rows: list[int]  # rows taken from each session, in order (they sum to N)
-    left_out: dict[str, int]  # per session, rows left out (excluded or without an image)
+    # per session, rows left out (excluded, not asked for by `rows`, or without an image)
+    left_out: dict[str, int]
 
     def __len__(self) -> int:
         return len(self.speeds_mps)
