@@ -125,15 +125,14 @@ def situation_bands(
 
 
 def training_picks(
-    sessions: Sequence[Session], parts: Sequence[TrainingRows], leave_out_excursions: bool
+    usable: Sequence[np.ndarray], parts: Sequence[TrainingRows], leave_out_excursions: bool
 ) -> list[np.ndarray]:
-    """The rows each session trains on: its usable rows (not excluded, with a frame), less the
-    rows of its excursions off the road when the recipe leaves them out."""
-    picks = []
-    for s, p in zip(sessions, parts, strict=True):
-        r = usable_rows(s)
-        picks.append(r[~p.excursions[r]] if leave_out_excursions else r)
-    return picks
+    """The rows each session trains on: its usable rows (`nn.dataset.usable_rows`: not
+    excluded, with a frame), less the rows of its excursions off the road when the recipe
+    leaves them out."""
+    if not leave_out_excursions:
+        return list(usable)
+    return [r[~p.excursions[r]] for r, p in zip(usable, parts, strict=True)]
 
 
 def apply_training_rows(
@@ -146,8 +145,6 @@ def apply_training_rows(
     """Put the intended labels and the targets as asked into `arrays` (in place), from each
     session's `parts` at its `picks` (the rows `arrays` holds); the driver's envelope (None
     unless cfg.envelope) and how many rows were a wait under a target > 0."""
-    if [len(r) for r in picks] != list(arrays.session_rows):
-        raise SessionError("a session changed while it was read for training; run again")
 
     def cat(values: list[np.ndarray]) -> np.ndarray:
         return np.concatenate(values) if values else np.empty(0)
@@ -172,7 +169,8 @@ def measured_envelope(
     targets the PB trains on."""
     parts = parts if parts is not None else [training_rows(s, IntentConfig()) for s in sessions]
     if picks is None:
-        picks = training_picks(sessions, parts, PersonalizeConfig().leave_out_excursions)
+        usable = [usable_rows(s) for s in sessions]
+        picks = training_picks(usable, parts, PersonalizeConfig().leave_out_excursions)
 
     def cat(values: list[np.ndarray]) -> np.ndarray:
         return np.concatenate(values) if values else np.empty(0)
@@ -280,10 +278,11 @@ def _personalize(
             rate = done / max(time.perf_counter() - mark, 1e-9)
             progress(Progress("decode", 0, 0, done, total, None, None, None, rate, None))
 
-    picks = training_picks(sessions, parts, cfg.leave_out_excursions)
-    left = [len(usable_rows(s)) - len(r) for s, r in zip(sessions, picks, strict=True)]
+    usable = [usable_rows(s) for s in sessions]
+    picks = training_picks(usable, parts, cfg.leave_out_excursions)
+    left = [len(u) - len(r) for u, r in zip(usable, picks, strict=True)]
     excursions = sum(left)
-    excursion_s = sum(n * _row_step_s(s) for s, n in zip(sessions, left, strict=True) if n)
+    excursion_s = sum(n / s.meta.control_hz for s, n in zip(sessions, left, strict=True))
     arrays = load_drive_arrays(
         [s.path for s in sessions], input_cfg, cfg.chunk_s, cfg.threads, decoded, stop, picks
     )
@@ -407,13 +406,6 @@ def _personalize(
     result["envelope"] = envelope.to_dict() if envelope is not None else None
     result["excursion_s_left_out"] = excursion_s
     return result
-
-
-def _row_step_s(session: Session) -> float:
-    """The session's time step (its median; the recorders write 20 Hz)."""
-    dt = np.diff(session.column("t_s"))
-    dt = dt[np.isfinite(dt) & (dt > 0)]
-    return float(np.median(dt)) if dt.size else 0.05
 
 
 def _remove_empty(*folders: Path) -> None:

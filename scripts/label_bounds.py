@@ -23,17 +23,20 @@ import numpy as np
 AT_BOUND = 1e-3  # a label this close to 1 sits at the bound
 
 
-def describe(path: Path) -> dict[str, object]:
+def describe(path: Path, with_envelope: bool) -> tuple[dict[str, object], list[str]]:
+    """The session's row of the table, and (with `with_envelope`) its two envelope lines."""
     from ndst_app.analysis.metrics import drive_metrics, trace_from_session
     from ndst_app.analysis.training_rows import training_rows
     from ndst_app.data.session import Session
     from ndst_app.nn.dataset import usable_rows
+    from ndst_app.personalize import measured_envelope, training_picks
     from ndst_app.personalize_config import PersonalizeConfig
 
     session = Session.open(path)
-    rows = training_rows(session, PersonalizeConfig().intent)
-    usable = usable_rows(session)
-    picks = usable[~rows.excursions[usable]]
+    parts = [training_rows(session, PersonalizeConfig().intent)]
+    usable = [usable_rows(session)]
+    picks = training_picks(usable, parts, True)[0]
+    rows = parts[0]
     steer = np.abs(session.column("steering")[picks])
     throttle, brake = rows.throttle[picks], rows.brake[picks]
     metrics = drive_metrics(trace_from_session(session))
@@ -41,7 +44,7 @@ def describe(path: Path) -> dict[str, object]:
     def top(v: np.ndarray) -> float:
         return float(v.max()) if v.size else float("nan")
 
-    return {
+    row = {
         "session": f"{session.meta.driver}/{session.meta.session_id}",
         "rows": len(picks),
         "throttle max": top(throttle),
@@ -51,23 +54,14 @@ def describe(path: Path) -> dict[str, object]:
         "abs steering max": top(steer),
         "at full lock": int(np.count_nonzero(steer >= 1 - AT_BOUND)),
         "off-road events": metrics.get("off_road_events"),
-        "excursion rows left out": int(len(usable) - len(picks)),
+        "excursion rows left out": int(len(usable[0]) - len(picks)),
     }
-
-
-def envelopes(path: Path) -> list[str]:
-    from ndst_app.analysis.training_rows import training_rows
-    from ndst_app.data.session import Session
-    from ndst_app.personalize import measured_envelope, training_picks
-    from ndst_app.personalize_config import PersonalizeConfig
-
-    sessions = [Session.open(path)]
-    parts = [training_rows(s, PersonalizeConfig().intent) for s in sessions]
-    out = []
-    for leave_out, what in ((True, "excursions left out"), (False, "every row")):
-        env = measured_envelope(sessions, parts, training_picks(sessions, parts, leave_out))
-        out.append(f"- {path.name}, {what}: {env.describe()}")
-    return out
+    lines = []
+    if with_envelope:
+        for leave_out, what in ((True, "excursions left out"), (False, "every row")):
+            env = measured_envelope([session], parts, training_picks(usable, parts, leave_out))
+            lines.append(f"- {path.name}, {what}: {env.describe()}")
+    return row, lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,23 +69,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("sessions", nargs="+", type=Path)
     ap.add_argument("--envelope", action="store_true", help="the envelopes, with and without")
     args = ap.parse_args(argv)
-    table = []
+    table, lines = [], []
     for path in args.sessions:
         try:
-            table.append(describe(path))
+            row, more = describe(path, args.envelope)
         except (OSError, ValueError) as e:
             print(f"{path}: {e}", file=sys.stderr)
             return 1
+        table.append(row)
+        lines += more
     keys = list(table[0])
     print("| " + " | ".join(keys) + " |")
     print("|---" * len(keys) + "|")
     for row in table:
         cells = (f"{v:.3g}" if isinstance(v, float) else str(v) for v in row.values())
         print("| " + " | ".join(cells) + " |")
-    if args.envelope:
+    if lines:
         print()
-        for path in args.sessions:
-            print("\n".join(envelopes(path)))
+        print("\n".join(lines))
     return 0
 
 

@@ -435,16 +435,9 @@ def test_an_interrupted_run_leaves_no_model_and_the_previous_one_stays_the_newes
 
 
 def test_remeasure_envelope_copies_a_pb_with_the_envelope_measured_again(world_dirs, tmp_path):
-    import importlib.util
-
     from ndst_app.personalize import measured_envelope
 
-    root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location(
-        "remeasure", root / "scripts/remeasure_envelope.py"
-    )
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _script("remeasure_envelope")
     models, sessions = world_dirs
     result = personalize("alice", sessions, models, PersonalizeConfig(epochs=1), log=lambda m: None)
     src = Path(result["model_dir"])

@@ -55,6 +55,7 @@ __all__ = [
     "session_metrics",
     "style_fidelity",
     "trace_from_session",
+    "off_road_rows",
     "write_metrics_json",
 ]
 
@@ -164,14 +165,20 @@ def trace_from_session(session: Session, track: Track | None = None) -> Trace:
     guard = np.array(col("guard"), dtype=float) if "guard" in session.columns else None
     off_road = progress = None
     if track is not None:
-        wheel_track = session.meta.vehicle.get("track_width_m", DEFAULT_WHEEL_TRACK_M)
-        if not isinstance(wheel_track, int | float) or not math.isfinite(wheel_track):
-            wheel_track = DEFAULT_WHEEL_TRACK_M
-        road_offset = data["lateral_offset_m"] + track.lane_offset_m
-        off_road = np.abs(road_offset) + 0.5 * float(wheel_track) > track.half_width_m
+        off_road = off_road_rows(session, track)
         unwrapped = _unwrap_station(data["station_m"], track)
         progress = unwrapped - unwrapped[0] if len(unwrapped) else unwrapped
     return Trace(**data, off_road=off_road, guard=guard, progress_m=progress)
+
+
+def off_road_rows(session: Session, track: Track) -> np.ndarray:
+    """Bool per row: a wheel beyond the road edge, estimated from the lateral offset with the
+    car assumed parallel to the road (the wheel track from meta.vehicle)."""
+    wheel_track = session.meta.vehicle.get("track_width_m", DEFAULT_WHEEL_TRACK_M)
+    if not isinstance(wheel_track, int | float) or not math.isfinite(wheel_track):
+        wheel_track = DEFAULT_WHEEL_TRACK_M
+    road_offset = np.asarray(session.column("lateral_offset_m"), float) + track.lane_offset_m
+    return np.abs(road_offset) + 0.5 * float(wheel_track) > track.half_width_m
 
 
 def _unwrap_station(station_m: np.ndarray, track: Track | None) -> np.ndarray:

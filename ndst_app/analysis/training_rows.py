@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ndst_app.analysis.metrics import load_session_track, trace_from_session
+from ndst_app.analysis.metrics import load_session_track, off_road_rows
 from ndst_app.data.session import Session
 
 
@@ -186,9 +186,8 @@ def training_rows(session: Session, cfg: IntentConfig) -> TrainingRows:
     excursions = np.zeros(len(target), bool)
     if track is not None:
         curvature = np.abs(track.curvature_at(session.column("station_m")))
-        off_road = trace_from_session(session, track).off_road
-        if off_road is not None:
-            excursions = excursion_rows(t, off_road, cfg.excursion_before_s, cfg.excursion_after_s)
+        off_road = off_road_rows(session, track)
+        excursions = excursion_rows(t, off_road, cfg.excursion_before_s, cfg.excursion_after_s)
     else:
         curvature = np.abs(session.column("yaw_rate_rps")) / np.maximum(speed, 1.0)
     return TrainingRows(throttle, brake, target, waits, np.asarray(curvature, float), excursions)
