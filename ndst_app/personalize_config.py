@@ -143,3 +143,9 @@ class PersonalizeConfig:
         return IntentConfig(
             pedal_window_s=self.pedal_window_s, waits_target_zero=self.waits_target_zero
         )
+
+    @property
+    def excursion_margins(self) -> IntentConfig | None:
+        """How excursions off the road are left out of training and coverage (None: they are
+        kept)."""
+        return self.intent if self.leave_out_excursions else None

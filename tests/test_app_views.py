@@ -95,6 +95,30 @@ def test_live_coverage_sums_saved_and_take():
     assert merge([], cfg).total_s == 0.0
 
 
+def test_live_coverage_leaves_out_a_take_s_excursions_as_personalize_does():
+    from ndst_app.analysis.training_rows import IntentConfig
+
+    track = load_track("circuit-train")
+    wide = track.half_width_m + 1.0 - track.lane_offset_m  # a wheel beyond the road edge
+    margins = IntentConfig()
+    live = LiveCoverage(excursions=margins)
+    every_row = LiveCoverage(excursions=None)
+    for i in range(600):  # 30 s at 10 m/s, 1 s of it (t = 15-16 s) off the road
+        t = i * 0.05
+        offset = wide if 15.0 <= t < 16.0 else 0.0
+        for c in (live, every_row):
+            c.add_row(10.0, 0.0, 10.0 * t, offset, t)
+    view, kept = live.view(track), every_row.view(track)
+    # 3 s before, the 1 s off the road and 2 s after are not counted: 12.00-17.95 s, 120 rows.
+    assert view.left_out_s == pytest.approx(120 * 0.05)
+    assert view.total_s == pytest.approx(kept.total_s - 120 * 0.05)
+    assert kept.left_out_s == 0.0
+    assert "6 s off the road" in coverage_html(view) and "off the road" not in coverage_html(kept)
+    # A new take starts clean.
+    live.clear_take()
+    assert live.view(track).total_s == 0.0
+
+
 def test_hud_shows_speed_bars_and_warnings():
     car = HudState(12.5, 20.0, 0.3, 0.6, 0.0, 2, True)
     text = hud_html(HudBanner("Manual", recording=True, paused=True, rec_frames=40), [car])

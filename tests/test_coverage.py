@@ -319,6 +319,24 @@ def test_segment_ids_stop_a_launch_bridging_drives():
     assert coverage_of_arrays(v4, np.zeros(len(v4)), segment_ids=ids4).launches == 2
 
 
+def test_left_out_rows_are_not_counted_and_break_a_launch():
+    stop, _ = hold(0.0, 1.0)
+    go, _ = hold(10.0, 1.0)
+    v = np.concatenate([stop, go])
+    ax = np.zeros(len(v))
+    whole = coverage_of_arrays(v, ax)
+    assert whole.launches == 1 and whole.left_out_s == 0.0
+    gap = np.zeros(len(v), bool)
+    gap[len(stop) - 2 : len(stop) + 3] = True  # 5 rows around the moment it moves off
+    cut = coverage_of_arrays(v, ax, left_out=gap)
+    assert cut.launches == 0  # no launch is pieced together across the rows left out
+    assert cut.left_out_s == pytest.approx(5 * 0.05)
+    assert cut.total_s == pytest.approx(whole.total_s - 5 * 0.05)
+    assert coverage_of_arrays(v, ax, left_out=np.ones(len(v), bool)).total_s == 0.0
+    with pytest.raises(ValueError, match="left_out has shape"):
+        coverage_of_arrays(v, ax, left_out=gap[:-1])
+
+
 def test_curve_approaches_do_not_bridge_segments():
     track = track_from_dict(OPEN)
     s = np.array([48.0, 49.0, 51.0, 52.0])

@@ -212,6 +212,7 @@ def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(
     import csv
     import shutil
 
+    from ndst_app.app.library import load_driver_data
     from ndst_app.personalize import measured_envelope
 
     models, sessions = world_dirs
@@ -239,6 +240,10 @@ def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(
     assert any("100 rows of excursions off the road" in m for m in messages)
     chosen, _ = training_sessions(copied, "alice")
     assert card["envelope"] == json.loads(json.dumps(measured_envelope(chosen).to_dict()))
+    # The app's Coverage view counts the rows Personalize trains on.
+    shown = load_driver_data(copied, models, "alice", cfg.excursion_margins).coverage
+    assert shown.left_out_s == pytest.approx(100 * 0.05)
+    assert shown.cells == card["coverage"]["cells"]
     # scripts/label_bounds.py reports the same rows, and both envelopes.
     script = _script("label_bounds")
     assert script.main([str(first.path), "--envelope"]) == 0
@@ -252,6 +257,8 @@ def test_an_excursion_off_the_road_is_left_out_of_training_and_the_envelope(
     assert card["training_data"]["samples"] == 240
     assert card["labels"]["excursion_rows_left_out"] == 0
     assert _covered_s(card["coverage"]) == pytest.approx(240 * 0.05)
+    shown = load_driver_data(copied, models, "alice", paper.excursion_margins).coverage
+    assert shown.left_out_s == 0.0 and shown.cells == card["coverage"]["cells"]
 
 
 def _covered_s(coverage: dict) -> float:

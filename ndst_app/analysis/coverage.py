@@ -256,7 +256,9 @@ def _tally(
     return t
 
 
-def _finish(tallies: Sequence[_Tally], cfg: CoverageConfig, notes: list[str]) -> Coverage:
+def _finish(
+    tallies: Sequence[_Tally], cfg: CoverageConfig, notes: list[str], left_out_s: float = 0.0
+) -> Coverage:
     labels = band_labels(cfg)
     cell_s = sum((t.cell_s for t in tallies), np.zeros((len(labels), len(PHASES))))
 
@@ -298,6 +300,7 @@ def _finish(tallies: Sequence[_Tally], cfg: CoverageConfig, notes: list[str]) ->
         gaps=gaps,
         notes=notes,
         config=cfg,
+        left_out_s=round(left_out_s, 6),
     )
 
 
@@ -319,13 +322,15 @@ def coverage_of_arrays(
     track: Track | None = None,
     cfg: CoverageConfig | None = None,
     segment_ids: np.ndarray | Sequence[Any] | None = None,
+    left_out: np.ndarray | Sequence[bool] | None = None,
 ) -> Coverage:
     """Coverage of one or more drives given as per-row arrays at `cfg.control_hz`.
 
     Rows whose `segment_ids` differ from the previous row's start a new drive: a launch or a
     curve approach is never pieced together across drives. Curve approaches need both
-    `station_m` and `track`; without them they are 0 (and a note says so). `cfg` None means
-    the defaults.
+    `station_m` and `track`; without them they are 0 (and a note says so). Rows `left_out`
+    marks (bool per row) do not count, and the rows after such a gap start a new drive.
+    `cfg` None means the defaults.
     """
     cfg = cfg if cfg is not None else CoverageConfig()
     speed = np.atleast_1d(np.asarray(speed_mps, dtype=float))
@@ -338,13 +343,26 @@ def coverage_of_arrays(
         if station.shape != speed.shape:
             raise ValueError(f"station_m has shape {station.shape}, expected {speed.shape}")
     runs = _runs(segment_ids, len(speed))
+    dt_s = 1.0 / cfg.control_hz
+    dropped = 0
+    if left_out is not None:
+        out = np.atleast_1d(np.asarray(left_out, dtype=bool))
+        if out.shape != speed.shape:
+            raise ValueError(f"left_out has shape {out.shape}, expected {speed.shape}")
+        keep = np.flatnonzero(~out)
+        dropped = len(speed) - len(keep)
+        # A new run wherever the segment changes or rows were dropped in between.
+        new_run = (np.diff(keep) != 1) | (np.diff(runs[keep]) != 0)
+        runs = np.concatenate([[0], np.cumsum(new_run)]) if len(keep) else keep
+        speed, ax = speed[keep], ax[keep]
+        station = station[keep] if station is not None else None
     notes = []
     if station is None or track is None:
         notes.append("no track or no station given, so curve approaches are not counted")
     else:
         notes.extend(_track_notes(track, "the drive"))
-    tally = _tally(speed, ax, station, track, runs, 1.0 / cfg.control_hz, cfg)
-    return _finish([tally], cfg, notes)
+    tally = _tally(speed, ax, station, track, runs, dt_s, cfg)
+    return _finish([tally], cfg, notes, dropped * dt_s)
 
 
 def coverage_of_sessions(
@@ -366,6 +384,7 @@ def coverage_of_sessions(
     tallies: list[_Tally] = []
     notes: list[str] = []
     excluded_all = 0
+    left_out_s = 0.0
     if left_out is not None and len(left_out) != len(sessions):
         raise ValueError(f"left_out for {len(left_out)} sessions, {len(sessions)} sessions given")
     for i, session in enumerate(sessions):
@@ -374,8 +393,11 @@ def coverage_of_sessions(
             tracks[name] = load_session_track(session)
         track = tracks[name]
         mask = np.asarray(session.training_mask(), dtype=bool)
+        dt_s = 1.0 / session.meta.control_hz
         if left_out is not None:
-            mask = mask & ~np.asarray(left_out[i], dtype=bool)
+            dropped = mask & np.asarray(left_out[i], dtype=bool)
+            left_out_s += np.count_nonzero(dropped) * dt_s
+            mask = mask & ~dropped
         if len(mask) and not mask.any():
             excluded_all += 1
         keep = np.flatnonzero(mask)
@@ -386,10 +408,9 @@ def coverage_of_sessions(
         station = np.asarray(session.column("station_m"), dtype=float)[keep]
         if len(keep):
             notes.extend(_track_notes(track, f"{session.meta.driver}/{session.meta.session_id}"))
-        dt_s = 1.0 / session.meta.control_hz
         tallies.append(_tally(speed, ax, station, track, stretch, dt_s, cfg))
     if excluded_all:
         notes.append(f"{excluded_all} session(s) wholly excluded from training: not counted")
     if not sessions:
         notes.append("no sessions")
-    return _finish(tallies, cfg, notes)
+    return _finish(tallies, cfg, notes, left_out_s)

@@ -109,6 +109,8 @@ class Coverage:
     gaps: list[str]  # human-readable, one per cell or count below its minimum
     notes: list[str] = field(default_factory=list)  # remarks that are not gaps (unknown track)
     config: CoverageConfig = field(default_factory=CoverageConfig)  # the minimums applied
+    # Rows the caller left out (personalize's excursions off the road), seconds: not counted.
+    left_out_s: float = 0.0
 
     def ok(self) -> bool:
         """Whether no gap was found."""
@@ -124,6 +126,7 @@ class Coverage:
             "total_s": self.total_s,
             "gaps": list(self.gaps),
             "notes": list(self.notes),
+            "left_out_s": self.left_out_s,
             "ok": self.ok(),
             "config": {
                 k: list(v) if isinstance(v, tuple) else v

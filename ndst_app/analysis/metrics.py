@@ -55,6 +55,7 @@ __all__ = [
     "session_metrics",
     "style_fidelity",
     "trace_from_session",
+    "off_road_mask",
     "off_road_rows",
     "write_metrics_json",
 ]
@@ -172,13 +173,21 @@ def trace_from_session(session: Session, track: Track | None = None) -> Trace:
 
 
 def off_road_rows(session: Session, track: Track) -> np.ndarray:
-    """Bool per row: a wheel beyond the road edge, estimated from the lateral offset with the
-    car assumed parallel to the road (the wheel track from meta.vehicle)."""
+    """Bool per row of the session: a wheel beyond the road edge (`off_road_mask`, the wheel
+    track from meta.vehicle)."""
     wheel_track = session.meta.vehicle.get("track_width_m", DEFAULT_WHEEL_TRACK_M)
     if not isinstance(wheel_track, int | float) or not math.isfinite(wheel_track):
         wheel_track = DEFAULT_WHEEL_TRACK_M
-    road_offset = np.asarray(session.column("lateral_offset_m"), float) + track.lane_offset_m
-    return np.abs(road_offset) + 0.5 * float(wheel_track) > track.half_width_m
+    return off_road_mask(session.column("lateral_offset_m"), track, float(wheel_track))
+
+
+def off_road_mask(
+    lateral_offset_m: np.ndarray, track: Track, wheel_track_m: float = DEFAULT_WHEEL_TRACK_M
+) -> np.ndarray:
+    """Bool per row: a wheel beyond the road edge, estimated from the offset from the
+    driving-lane centre with the car assumed parallel to the road."""
+    road_offset = np.asarray(lateral_offset_m, float) + track.lane_offset_m
+    return np.abs(road_offset) + 0.5 * float(wheel_track_m) > track.half_width_m
 
 
 def _unwrap_station(station_m: np.ndarray, track: Track | None) -> np.ndarray:

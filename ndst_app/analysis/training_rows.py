@@ -28,6 +28,7 @@ import numpy as np
 
 from ndst_app.analysis.metrics import load_session_track, off_road_rows
 from ndst_app.data.session import Session
+from ndst_app.sim.track import Track
 
 
 @dataclass(frozen=True)
@@ -183,11 +184,23 @@ def training_rows(session: Session, cfg: IntentConfig) -> TrainingRows:
         waits = wait_rows(t, speed, session.column("throttle"), target, cfg)
         target[waits] = 0.0
     track = load_session_track(session)
-    excursions = np.zeros(len(target), bool)
     if track is not None:
         curvature = np.abs(track.curvature_at(session.column("station_m")))
-        off_road = off_road_rows(session, track)
-        excursions = excursion_rows(t, off_road, cfg.excursion_before_s, cfg.excursion_after_s)
     else:
         curvature = np.abs(session.column("yaw_rate_rps")) / np.maximum(speed, 1.0)
+    excursions = session_excursions(session, cfg, track)
     return TrainingRows(throttle, brake, target, waits, np.asarray(curvature, float), excursions)
+
+
+def session_excursions(
+    session: Session, cfg: IntentConfig, track: Track | None = None
+) -> np.ndarray:
+    """Bool per row: the session's excursions off the road with their margins (none where
+    the track does not load: off-road is measured against it). `track`: the session's own,
+    when the caller has it loaded."""
+    t = session.column("t_s")
+    track = track if track is not None else load_session_track(session)
+    if track is None:
+        return np.zeros(len(t), bool)
+    off_road = off_road_rows(session, track)
+    return excursion_rows(t, off_road, cfg.excursion_before_s, cfg.excursion_after_s)

@@ -77,7 +77,9 @@ class DriveTab:
             loop.io.submit(
                 loop.background,
                 "driver",
-                lambda: load_driver_data(cfg.sessions_dir, cfg.models_dir, d),
+                lambda: load_driver_data(
+                    cfg.sessions_dir, cfg.models_dir, d, cfg.personalize.excursion_margins
+                ),
             )
 
     # -- track and input ----------------------------------------------------------------

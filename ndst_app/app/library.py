@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ndst_app.analysis.coverage import Coverage, coverage_of_sessions
+from ndst_app.analysis.training_rows import IntentConfig, session_excursions
 from ndst_app.config import VehicleConfig
 from ndst_app.data.session import Session, scan_sessions
 from ndst_app.data.training_set import left_out
@@ -46,7 +47,12 @@ def training_use(s: Session) -> str:
     return "used"
 
 
-def load_driver_data(sessions_dir: Path, models_dir: Path, driver: str) -> DriverData:
+def load_driver_data(
+    sessions_dir: Path, models_dir: Path, driver: str, excursions: IntentConfig | None = None
+) -> DriverData:
+    """`excursions`: the margins Personalize leaves out around an excursion off the road
+    (`PersonalizeConfig.excursion_margins`), so that coverage counts what it trains on; None
+    counts every row."""
     sessions, broken = scan_sessions(sessions_dir, driver)
     newest = sorted(sessions, key=lambda s: s.meta.session_id, reverse=True)
     rows = [
@@ -63,7 +69,8 @@ def load_driver_data(sessions_dir: Path, models_dir: Path, driver: str) -> Drive
         for s in newest
     ]
     own = [s for s in newest if trainable(s)]
-    coverage = coverage_of_sessions(own) if own else None
+    left = None if excursions is None else [session_excursions(s, excursions) for s in own]
+    coverage = coverage_of_sessions(own, left_out=left) if own else None
     models = [f"personal:{driver}/{p.name}" for p in reversed(personal_models(models_dir, driver))]
     return DriverData(
         driver, rows, coverage, models, own, [f"{b.path.name}: {b.error}" for b in broken]

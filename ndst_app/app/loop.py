@@ -34,6 +34,7 @@ from ndst_app.app.drive_tab import DriveTab
 from ndst_app.app.handles import TARGET_GUIDED
 from ndst_app.app.input import HumanInput, InputHub
 from ndst_app.app.library import DriverData, baseline_status, warm_up
+from ndst_app.app.live_coverage import LiveCoverage
 from ndst_app.app.loaded import AutopilotLoad
 from ndst_app.app.modes import ABMode, AutopilotMode, ManualMode
 from ndst_app.app.panels import Panels
@@ -94,7 +95,12 @@ class SimLoop:
         self.joystick = None  # a LocalJoystick once the wheel input is chosen
         self.drive: DriveMode = ManualMode()
         self.pending: str | None = None  # "autopilot" or "ab" while its models load
-        self.recorder = Recorder(cfg.sessions_dir, self.world_cfg.control_hz)
+        # The live coverage leaves out what Personalize will (excursions off the road).
+        live = LiveCoverage(
+            excursions=cfg.personalize.excursion_margins,
+            wheel_track_m=self.vehicle.track_width_m,
+        )
+        self.recorder = Recorder(cfg.sessions_dir, self.world_cfg.control_hz, live)
         self.training = Training(cfg, self.h, panels.notify)
         self.rerun = RerunSwitch(cfg.rerun_image_every)
         self.driver = ""  # the valid driver name in force ("" when none)

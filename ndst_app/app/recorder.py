@@ -25,7 +25,9 @@ def take_name(w: SessionWriter) -> str:
 class Recorder:
     """At most one open take; `source` "human" (a person's take) or "policy" (autopilot)."""
 
-    def __init__(self, sessions_dir: Path, control_hz: float) -> None:
+    def __init__(
+        self, sessions_dir: Path, control_hz: float, coverage: LiveCoverage | None = None
+    ) -> None:
         self.sessions_dir = Path(sessions_dir)
         self.control_hz = control_hz
         self.writer: SessionWriter | None = None
@@ -33,7 +35,8 @@ class Recorder:
         self.last_take: SessionWriter | None = None
         self.started_t_s: float | None = None
         self.paused = False
-        self.coverage = LiveCoverage()  # the human take's rows, for the live coverage table
+        # The human take's rows, for the live coverage table.
+        self.coverage = coverage if coverage is not None else LiveCoverage()
 
     @property
     def recording(self) -> bool:
@@ -77,7 +80,9 @@ class Recorder:
         assert self.writer is not None and obs.image is not None
         self.writer.append(telemetry_row(obs, label, extra), obs.image)
         if self.source == "human":
-            self.coverage.add_row(obs.speed_mps, obs.ax_mps2, obs.station_m)
+            self.coverage.add_row(
+                obs.speed_mps, obs.ax_mps2, obs.station_m, obs.lateral_offset_m, obs.t_s
+            )
         self.paused = False
 
     def pause(self) -> None:

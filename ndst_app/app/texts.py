@@ -239,6 +239,16 @@ def sessions_markdown(rows: Sequence[Mapping[str, Any]], driver: str) -> str:
     return "\n".join(lines)
 
 
+def left_out_text(seconds: float) -> str:
+    """The coverage table's note on what it does not count."""
+    if seconds <= 0:
+        return ""
+    return (
+        f"; {seconds:.0f} s off the road, with the seconds before and after, not counted "
+        "(Personalize leaves them out)"
+    )
+
+
 def coverage_html(view: CoverageView | None) -> str:
     if view is None:
         return "<i>Enter a driver name: coverage counts that driver's sessions.</i>"
@@ -277,7 +287,7 @@ def coverage_html(view: CoverageView | None) -> str:
         f"<tr><th>band</th>{head}</tr>{rows}</table>"
         f"<div>{count(view.launches, cfg.min_launches, 'launches from standstill')}<br>"
         f"{count(view.curve_approaches, cfg.min_curve_approaches, 'curve approaches')}<br>"
-        f"total {view.total_s:.0f} s</div>{missing}</div>"
+        f"total {view.total_s:.0f} s{left_out_text(view.left_out_s)}</div>{missing}</div>"
     )
 
 
