@@ -178,6 +178,23 @@ def test_above_the_target_it_respected_the_pb_falls_back_to_the_bdm_then_coasts(
     assert d.rule_counts["target_speed"] == 3
 
 
+def test_past_a_curve_s_bound_the_throttle_is_cut_at_once():
+    d = make_driver([0.0, 0.25, 0.0], [0.0, 0.5, 0.0], cruising_driver(top_mps=30.0))
+    in_curve = replace(OBS, speed_mps=17.2, target_speed_mps=20.0)
+    # The curve bound (17.0 here): 0.2 m/s past it no throttle, not even the BDM's.
+    d.envelope_speed = lambda obs: (17.0, "curve_speed")
+    assert d.act(in_curve).throttle == 0.0
+    assert rules_of(d.last["guard"]) == ["curve_speed"]
+    # Just under it the BDM's throttle stands, as under any bound.
+    assert d.act(replace(in_curve, speed_mps=16.9)).throttle == pytest.approx(0.25)
+    # The other bounds keep coast_above_mps of room with the BDM's throttle.
+    d.envelope_speed = lambda obs: (17.0, "target_speed")
+    assert d.act(in_curve).throttle == pytest.approx(0.25)
+    d = make_driver([0.0, 0.25, 0.0], [0.0, 0.5, 0.0], cruising_driver(), curve_coast_above_mps=0.5)
+    d.envelope_speed = lambda obs: (17.0, "curve_speed")
+    assert d.act(in_curve).throttle == pytest.approx(0.25)
+
+
 def test_above_the_drivers_top_speed_the_pb_cannot_push_on():
     env = cruising_driver(top_mps=22.0)
     d = make_driver([0.0, 0.2, 0.0], [0.0, 0.9, 0.0], env)

@@ -21,8 +21,8 @@ With a PB that carries its driver's envelope (drivers/envelope.py), three more r
 car inside what its driver or the BDM would do:
 - above the envelope (the driver's top speed, the target plus their overshoot, the speed
   from which their braking meets the curves ahead) the PB may not add throttle beyond the
-  BDM's nor brake less; `coast_above_mps` past it the throttle is cut, and further past it
-  the car brakes in proportion;
+  BDM's nor brake less; `coast_above_mps` past it the throttle is cut (past a curve's bound
+  at once, `curve_coast_above_mps`), and further past it the car brakes in proportion;
 - launch: below `launch_below_mps` with a target above zero, a PB that has not asked to go
   for `launch_after_s` may not hold the car where the BDM would move off, until the car is
   past that speed (a take that taught "brake" or a creep there never strands the car; a PB
@@ -100,6 +100,11 @@ class GuardConfig:
     use_envelope: bool = True  # apply the driver's envelope when the PB's card has one
     approach_band_mps: float = 0.5  # below the envelope by less: no more throttle than the BDM
     coast_above_mps: float = 0.5  # above the envelope by more: no throttle at all
+    # The same for the curve bound: it is already a high quantile of the driver's own curve
+    # speeds plus a margin, and the BDM, seeing the straight after a curve, opens the throttle
+    # before the curve ends: let through, it took the car out of the curves faster than the
+    # driver left them.
+    curve_coast_above_mps: float = 0.0
     brake_above_mps: float = 1.5  # above the envelope by more: brake, per m/s beyond it
     brake_per_mps: float = 0.08  # brake command per m/s past brake_above_mps (up to 0.4)
     launch_after_s: float = 1.0  # not launching this long with a target > 0: the rule acts
@@ -227,7 +232,8 @@ class NeuralDriver:
             before = out.copy()
             out[1] = min(out[1], bdm[1])
             out[2] = max(out[2], bdm[2])
-            if excess > g.coast_above_mps:
+            coast = g.curve_coast_above_mps if rule == "curve_speed" else g.coast_above_mps
+            if excess > coast:
                 out[1] = 0.0
             if excess > g.brake_above_mps:
                 push = min(0.4, g.brake_per_mps * (excess - g.brake_above_mps) + 0.02)
