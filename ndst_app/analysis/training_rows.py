@@ -184,11 +184,12 @@ def training_rows(session: Session, cfg: IntentConfig) -> TrainingRows:
         waits = wait_rows(t, speed, session.column("throttle"), target, cfg)
         target[waits] = 0.0
     track = load_session_track(session)
+    excursions = np.zeros(len(target), bool)
     if track is not None:
         curvature = np.abs(track.curvature_at(session.column("station_m")))
+        excursions = session_excursions(session, cfg, track)
     else:
         curvature = np.abs(session.column("yaw_rate_rps")) / np.maximum(speed, 1.0)
-    excursions = session_excursions(session, cfg, track)
     return TrainingRows(throttle, brake, target, waits, np.asarray(curvature, float), excursions)
 
 
