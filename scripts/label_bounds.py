@@ -58,8 +58,8 @@ def describe(path: Path, with_envelope: bool) -> tuple[dict[str, object], list[s
     }
     lines = []
     if with_envelope:
-        for leave_out, what in ((True, "excursions left out"), (False, "every row")):
-            env = measured_envelope([session], parts, training_picks(usable, parts, leave_out))
+        for rows_of, what in ((picks, "excursions left out"), (usable[0], "every row")):
+            env = measured_envelope([session], parts, [rows_of])
             lines.append(f"- {path.name}, {what}: {env.describe()}")
     return row, lines
 

@@ -50,13 +50,13 @@ __all__ = [
     "drive_metrics",
     "gg_area",
     "load_session_track",
+    "off_road_mask",
+    "off_road_rows",
     "relative_difference",
     "relative_error",
     "session_metrics",
     "style_fidelity",
     "trace_from_session",
-    "off_road_mask",
-    "off_road_rows",
     "write_metrics_json",
 ]
 

@@ -184,23 +184,18 @@ def training_rows(session: Session, cfg: IntentConfig) -> TrainingRows:
         waits = wait_rows(t, speed, session.column("throttle"), target, cfg)
         target[waits] = 0.0
     track = load_session_track(session)
-    excursions = np.zeros(len(target), bool)
     if track is not None:
         curvature = np.abs(track.curvature_at(session.column("station_m")))
-        excursions = session_excursions(session, cfg, track)
     else:
         curvature = np.abs(session.column("yaw_rate_rps")) / np.maximum(speed, 1.0)
+    excursions = session_excursions(session, cfg, track)
     return TrainingRows(throttle, brake, target, waits, np.asarray(curvature, float), excursions)
 
 
-def session_excursions(
-    session: Session, cfg: IntentConfig, track: Track | None = None
-) -> np.ndarray:
-    """Bool per row: the session's excursions off the road with their margins (none where
-    the track does not load: off-road is measured against it). `track`: the session's own,
-    when the caller has it loaded."""
+def session_excursions(session: Session, cfg: IntentConfig, track: Track | None) -> np.ndarray:
+    """Bool per row: the session's excursions off the road with their margins, on its own
+    `track` (None, a track that did not load: none, off-road is measured against it)."""
     t = session.column("t_s")
-    track = track if track is not None else load_session_track(session)
     if track is None:
         return np.zeros(len(t), bool)
     off_road = off_road_rows(session, track)

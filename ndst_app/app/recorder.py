@@ -25,9 +25,7 @@ def take_name(w: SessionWriter) -> str:
 class Recorder:
     """At most one open take; `source` "human" (a person's take) or "policy" (autopilot)."""
 
-    def __init__(
-        self, sessions_dir: Path, control_hz: float, coverage: LiveCoverage | None = None
-    ) -> None:
+    def __init__(self, sessions_dir: Path, control_hz: float, coverage: LiveCoverage) -> None:
         self.sessions_dir = Path(sessions_dir)
         self.control_hz = control_hz
         self.writer: SessionWriter | None = None
@@ -35,8 +33,7 @@ class Recorder:
         self.last_take: SessionWriter | None = None
         self.started_t_s: float | None = None
         self.paused = False
-        # The human take's rows, for the live coverage table.
-        self.coverage = coverage if coverage is not None else LiveCoverage()
+        self.coverage = coverage  # the human take's rows, for the live coverage table
 
     @property
     def recording(self) -> bool:
