@@ -178,14 +178,38 @@ def measured_envelope(
     def col(name: str) -> np.ndarray:
         return cat([s.column(name)[r] for s, r in zip(sessions, picks, strict=True)])
 
-    return DriverEnvelope.measure(
+    taught = cat([p.target_mps[r] for p, r in zip(parts, picks, strict=True)])
+    envelope = DriverEnvelope.measure(
         col("speed_mps"),
         col("target_speed_mps"),
         col("ax_mps2"),
         col("ay_mps2"),
         cat([p.curvature_per_m[r] for p, r in zip(parts, picks, strict=True)]),
-        taught_target_mps=cat([p.target_mps[r] for p, r in zip(parts, picks, strict=True)]),
+        taught_target_mps=taught,
     )
+    # The progress pedal needs the road ahead of each row, so the curve bounds come first.
+    return envelope.with_progress(
+        col("speed_mps"),
+        taught,
+        cat([(p.throttle - p.brake)[r] for p, r in zip(parts, picks, strict=True)]),
+        cat([clear_road_rows(envelope, s, r) for s, r in zip(sessions, picks, strict=True)]),
+    )
+
+
+def clear_road_rows(envelope: DriverEnvelope, session: Session, rows: np.ndarray) -> np.ndarray:
+    """The envelope's clear-road bound (`DriverEnvelope.clear_road_mps`) at the session's
+    `rows`; -inf where the road ahead is unknown (its track does not load), so none counts."""
+    out = np.full(len(rows), -np.inf)
+    track = load_session_track(session)
+    if track is None:
+        return out
+    station = session.column("station_m")[rows]
+    speed = session.column("speed_mps")[rows]
+    target = session.column("target_speed_mps")[rows]
+    for i, (s, v, t) in enumerate(zip(station, speed, target, strict=True)):
+        if np.isfinite(s) and np.isfinite(v) and np.isfinite(t):
+            out[i] = envelope.clear_road_mps(track, float(s), float(v), float(t))
+    return out
 
 
 def personalize(

@@ -344,3 +344,108 @@ def test_overshoot_ignores_the_seconds_after_a_target_drop():
     # Above the target where it did not just drop: that is the driver's overshoot.
     over = DriverEnvelope.measure(speed + 1.0, target, *(np.zeros(2 * n),) * 3)
     assert over.overshoot_mps == pytest.approx(1.0)
+
+
+def progress_take(n: int = 600) -> tuple[np.ndarray, ...]:
+    """A driver far below a 30 m/s target on a clear road at 6-20 m/s, pedal 0.18-0.24;
+    the same speeds braking for a curve ahead (not clear: must not count); and 20-25 m/s
+    where they lifted off a third of the time."""
+    rng = np.random.default_rng(0)
+    v = np.concatenate([np.linspace(6.0, 20.0, n), np.linspace(6.0, 20.0, n), np.full(n, 22.0)])
+    target = np.full(len(v), 30.0)
+    pedal = np.concatenate(
+        [
+            rng.uniform(0.18, 0.24, n),
+            np.full(n, -0.3),  # braking for the curve ahead
+            np.where(np.arange(n) % 3 == 0, 0.0, 0.2),
+        ]
+    )
+    clear = np.concatenate([np.full(n, np.inf), np.full(n, 12.0), np.full(n, np.inf)])
+    return v, target, pedal, clear
+
+
+def test_the_progress_pedal_is_the_drivers_least_pedal_far_below_the_target_on_a_clear_road():
+    v, target, pedal, clear = progress_take()
+    env = cruising_driver(top_mps=30.0).with_progress(v, target, pedal, clear)
+    bands = ("0-5", "5-10", "10-15", "15-20", "20-25", "25-30", "30-35", "35-40", "40-")
+    floors = dict(zip(bands, env.progress_pedal, strict=True))
+    # The curve approach's braking does not count: the clear rows' 10th percentile.
+    for band in ("5-10", "10-15", "15-20"):
+        assert 0.18 <= floors[band] <= 0.19
+    assert floors["0-5"] == 0.0  # the launch is the launch rule's
+    assert floors["20-25"] == 0.0  # they lifted off there: no bound
+    assert floors["25-30"] == 0.0  # never driven there
+    assert env.progress_floor(12.0, 30.0, np.inf) == pytest.approx(floors["10-15"])
+    # Near the target (within progress_gap_mps), or a curve ahead: no bound.
+    assert env.progress_floor(27.5, 30.0, np.inf) == 0.0
+    assert env.progress_floor(12.0, 30.0, 25.0) == 0.0
+    # Below the top speed counts, not the target: a driver whose top was 20 m/s.
+    slow = cruising_driver(top_mps=20.0).with_progress(v, target, pedal, clear)
+    assert slow.progress_floor(18.0, 30.0, np.inf) == 0.0
+    assert slow.progress_floor(12.0, 30.0, np.inf) > 0.18
+    # An old card has none; the card keeps it; a bad value is refused by name.
+    assert cruising_driver().progress_floor(12.0, 30.0, np.inf) == 0.0
+    assert DriverEnvelope.from_dict(env.to_dict()) == env
+    with pytest.raises(ValueError, match="progress_pedal"):
+        DriverEnvelope.from_dict(env.to_dict() | {"progress_pedal": [0.2]})
+    with pytest.raises(ValueError, match="progress_pedal"):
+        DriverEnvelope.from_dict(env.to_dict() | {"progress_pedal": [1.5] * 9})
+    assert "keeps at least the throttle you kept" in env.limits_text()
+
+
+def progress_driver(pb_throttle: float, bdm=(0.0, 0.3, 0.0)) -> NeuralDriver:
+    floors = (0.0, 0.2, 0.2, 0.2, 0.2) + (0.0,) * 4
+    env = replace(cruising_driver(top_mps=30.0), progress_pedal=floors)
+    d = make_driver(list(bdm), [0.0, pb_throttle, 0.0], env)
+    d.track = load_track("straight-10km")
+    return d
+
+
+def test_far_below_the_target_on_a_clear_road_the_pb_keeps_at_least_its_drivers_pedal():
+    d = progress_driver(0.07)
+    far = replace(OBS, speed_mps=15.0, target_speed_mps=30.0, station_m=100.0)
+    assert d.act(far).throttle == pytest.approx(0.2)
+    assert rules_of(d.last["guard"]) == ["progress"]
+    # A PB asking more keeps its own pedal.
+    assert progress_driver(0.6).act(far).throttle == pytest.approx(0.6)
+    # Near the target it may lift as its driver did.
+    assert d.act(replace(far, speed_mps=27.5)).throttle == pytest.approx(0.07)
+    # A BDM braking firmly, or a curve ahead, wins.
+    braking = progress_driver(0.07, bdm=(0.0, 0.0, 0.3))
+    assert braking.act(far).throttle == 0.0 and "progress" not in rules_of(braking.last["guard"])
+    d.track = load_track("circuit-test")
+    k = np.abs(d.track.curvature_at(np.arange(0.0, d.track.length_m, 5.0)))
+    before_apex = float(np.argmax(k) * 5.0) - 40.0
+    assert d.act(replace(far, station_m=before_apex)).throttle <= 0.07
+    assert "progress" not in rules_of(d.last["guard"])
+    # Without the road ahead the rule cannot tell a clear road: it does not act.
+    d.track = None
+    assert d.act(far).throttle == pytest.approx(0.07)
+
+
+def test_a_pb_that_gives_up_on_a_straight_reaches_its_drivers_speeds_and_no_further():
+    """Step the car: a PB holding 0.07 of throttle stalls far below the target; with its
+    driver's pedal of 0.2 kept far below it, it drives on, never above target - gap."""
+    from ndst_app.config import VehicleConfig
+    from ndst_app.sim import vehicle
+
+    def run(d: NeuralDriver) -> list[float]:
+        cfg, state, speeds = VehicleConfig(), vehicle.initial_state(0.0, 0.0, 0.0, 8.0), []
+        for i in range(int(90 / 0.05)):
+            obs = replace(
+                OBS,
+                frame=i,
+                speed_mps=state.speed_mps,
+                station_m=state.x_m,
+                target_speed_mps=30.0,
+            )
+            state = vehicle.step(cfg, state, d.act(obs), 0.05)
+            speeds.append(state.speed_mps)
+        return speeds
+
+    plain = progress_driver(0.07)
+    plain.envelope = replace(plain.envelope, progress_pedal=None)
+    stalled, kept = run(plain), run(progress_driver(0.07))
+    assert max(stalled[-200:]) < 20.0
+    assert min(kept[-200:]) > max(stalled[-200:]) + 3.0
+    assert max(kept) < 30.0 - 3.0 + 0.5

@@ -396,6 +396,9 @@ def test_the_default_recipe_and_the_papers_method_from_the_cli(world_dirs, capsy
     assert cfg["pedal_window_s"] == 1.0
     env = card["envelope"]
     assert env["max_speed_mps"] > 0 and len(env["curve_ay_mps2"]) == 7
+    # The progress pedal is measured on the sessions' own tracks: one value per speed band.
+    assert len(env["progress_pedal"]) == len(env["config"]["progress_speed_edges_mps"]) + 1
+    assert all(0.0 <= p <= 1.0 for p in env["progress_pedal"])
     assert main(["personalize", *common, "--paper", *dirs]) == 0
     paper = Path(capsys.readouterr().out.strip().splitlines()[-1])
     _, card = load_pb(paper)

@@ -57,6 +57,7 @@ RULE_WORDS = {
     "target_speed": "your speed over the target",
     "curve_speed": "your curve speed",
     "launch": "launch from standstill",
+    "progress": "your pedal below the target",
 }
 
 

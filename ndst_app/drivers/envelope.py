@@ -7,7 +7,7 @@ and stored in the PB's card; while driving, the guard (drivers/neural.py) lets t
 the car above it only as far as the BDM itself goes. So a PB never takes the car where
 neither its driver nor the BDM would go.
 
-Three bounds, the lowest applies:
+Three bounds from above, the lowest applies:
 - top speed: the highest speed the driver drove, plus `speed_margin_frac`;
 - target: the target plus the driver's own overshoot (the 99th percentile of speed - target,
   away from the 10 s after a target drop) plus `target_margin_mps`: a driver who always kept
@@ -23,6 +23,14 @@ Three bounds, the lowest applies:
   driver's own braking, planned at `plan_decel_frac` of their firm deceleration, would have
   to start.
 
+And one bound from below, the driver's **progress pedal**: far below the target on a clear road
+(nothing the driver would brake for within gentle braking distance), a driver keeps going;
+per band of speed, the `progress_quantile` of their own pedal (throttle - brake, the intended
+command the PB trains on) in those rows. Bands the take hardly drove, and bands where the driver
+sometimes lifted off there, give no bound (0). While driving, in the same situation, the guard
+gives the PB at least that pedal: a PB once gave up halfway to the target on a clear
+straight, holding less throttle than its driver ever held there (docs/results.md).
+
 The envelope also keeps the range of targets the PB was taught (`taught_target_mps`) and of
 target - speed (`taught_error_mps`): while driving, the PB reads a target beyond them as the
 nearest one it was taught (`pb_target_mps`). A free take at a set speed of 20 m/s teaches
@@ -34,7 +42,7 @@ Only numpy and the track: measured from arrays, so personalize, tests and script
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -44,6 +52,8 @@ from ndst_app.sim.track import Track
 # Edges of the curvature bands (1/m): radius > 2 km counts as straight; 1-2 km, 500 m-1 km
 # (the paper's 550 m arcs), 250-500 m, 125-250 m, 60-125 m, tighter.
 CURVATURE_EDGES_PER_M: tuple[float, ...] = (0.0005, 0.001, 0.002, 0.004, 0.008, 0.016)
+# Edges of the speed bands of the progress pedal (m/s): 0-5 is a launch (the launch rule's).
+PROGRESS_SPEED_EDGES_MPS: tuple[float, ...] = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
 
 
 @dataclass(frozen=True)
@@ -76,6 +86,14 @@ class EnvelopeConfig:
     # just changed leaves the car at a speed chosen for the old one.
     ratio_settle_s: float = 5.0
     ratio_min_curve_s: float = 1.0  # a curve (steady, grip not binding) must last this long
+    progress_speed_edges_mps: tuple[float, ...] = PROGRESS_SPEED_EDGES_MPS  # band edges, increasing
+    # Far below: this much under the lower of the target and the top speed. A driver's own
+    # offset below the target (up to this) is theirs to keep.
+    progress_gap_mps: float = 3.0
+    # Clear road: every curve bound ahead can still be met braking this gently, so the rule
+    # yields well before the point where the driver, braking as they do, starts slowing.
+    progress_plan_decel_mps2: float = 1.0
+    progress_quantile: float = 0.1  # the driver's least pedal there: this quantile
 
 
 @dataclass(frozen=True)
@@ -94,6 +112,10 @@ class DriverEnvelope:
     # measured (a card older than the field), the PB reads the target as it is.
     taught_target_mps: tuple[float, float] | None = None
     taught_error_mps: tuple[float, float] | None = None
+    # Per speed band (`progress_speed_edges_mps`, the first band below the first edge), the
+    # least pedal the driver kept far below the target on a clear road; 0 = no bound there.
+    # None: not measured (a card older than the field, or no track to tell clear road).
+    progress_pedal: tuple[float, ...] | None = None
 
     # -- measuring ------------------------------------------------------------------------------
     @classmethod
@@ -151,7 +173,65 @@ class DriverEnvelope:
             taught_error_mps=_span(taught[fed] - v[fed]),
         )
 
+    def with_progress(
+        self,
+        speed_mps: np.ndarray,
+        target_mps: np.ndarray,
+        pedal: np.ndarray,
+        clear_mps: np.ndarray,
+    ) -> DriverEnvelope:
+        """This envelope with its progress pedal measured from row-aligned arrays: the
+        target the PB trains on, the intended pedal (throttle - brake) and each row's
+        `clear_mps` (`clear_road_mps`: the curves ahead met braking gently)."""
+        cfg = self.config
+        v = np.asarray(speed_mps, float)
+        far = self.far_below(v, np.asarray(target_mps, float), np.asarray(clear_mps, float))
+        p = np.asarray(pedal, float)
+        far &= np.isfinite(p)
+        band = np.digitize(v, cfg.progress_speed_edges_mps)
+        need = cfg.min_seconds_per_band * cfg.control_hz
+        floors = []
+        for b in range(len(cfg.progress_speed_edges_mps) + 1):
+            sel = far & (band == b)
+            # The first band is the launch: the launch rule's, not this one's.
+            if b == 0 or np.count_nonzero(sel) < need:
+                floors.append(0.0)
+                continue
+            floors.append(max(0.0, float(np.quantile(p[sel], cfg.progress_quantile))))
+        return replace(self, progress_pedal=tuple(floors))
+
     # -- reading --------------------------------------------------------------------------------
+    def far_below(
+        self, speed_mps: np.ndarray, target_mps: np.ndarray, clear_mps: np.ndarray
+    ) -> np.ndarray:
+        """Where the car is far below the lower of the target and the top speed on a clear
+        road (`clear_mps`: the curves-ahead bound at `progress_plan_decel_mps2`)."""
+        allowed = np.minimum(np.asarray(target_mps, float), self.top_speed_mps())
+        with np.errstate(invalid="ignore"):
+            return (
+                np.isfinite(speed_mps)
+                & (allowed >= 1.0)
+                & (allowed - speed_mps >= self.config.progress_gap_mps)
+                & (clear_mps >= allowed)
+            )
+
+    def clear_road_mps(
+        self, track: Track, station_m: float, speed_mps: float, target_mps: float
+    ) -> float:
+        """The curves-ahead bound for the progress pedal: met braking at the gentlest rate."""
+        return self.curves_ahead_mps(
+            track, station_m, speed_mps, target_mps, self.config.progress_plan_decel_mps2
+        )
+
+    def progress_floor(self, speed_mps: float, target_mps: float, clear_mps: float) -> float:
+        """The least pedal the driver kept in this state (0: none binds)."""
+        if self.progress_pedal is None:
+            return 0.0
+        if not bool(self.far_below(np.array([speed_mps]), target_mps, clear_mps)[0]):
+            return 0.0
+        band = int(np.digitize(speed_mps, self.config.progress_speed_edges_mps))
+        return self.progress_pedal[min(band, len(self.progress_pedal) - 1)]
+
     def curve_speed_mps(self, curvature_per_m: np.ndarray, target_mps: float) -> np.ndarray:
         """The speed bound of each |curvature| at this target (inf on straight road)."""
         cfg = self.config
@@ -187,12 +267,19 @@ class DriverEnvelope:
         return target_mps + self.overshoot_mps + self.config.target_margin_mps
 
     def curves_ahead_mps(
-        self, track: Track, station_m: float, speed_mps: float, target_mps: float
+        self,
+        track: Track,
+        station_m: float,
+        speed_mps: float,
+        target_mps: float,
+        decel_mps2: float | None = None,
     ) -> float:
-        """The highest speed here from which the driver's own braking meets every curve bound
-        ahead (inf when none binds)."""
+        """The highest speed here from which the driver's own braking (or `decel_mps2`) meets
+        every curve bound ahead (inf when none binds)."""
         cfg = self.config
         decel = max(cfg.min_plan_decel_mps2, cfg.plan_decel_frac * self.decel_mps2)
+        if decel_mps2 is not None:
+            decel = decel_mps2
         horizon = min(speed_mps**2 / (2.0 * decel) + 30.0, 600.0)
         ds = np.arange(0.0, horizon + 5.0, 5.0)
         k = np.abs(track.curvature_at(station_m + ds))
@@ -205,9 +292,10 @@ class DriverEnvelope:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["curve_ay_mps2"] = list(self.curve_ay_mps2)
-        for name in ("taught_target_mps", "taught_error_mps"):
+        for name in ("taught_target_mps", "taught_error_mps", "progress_pedal"):
             d[name] = None if d[name] is None else list(d[name])
-        d["config"]["curvature_edges_per_m"] = list(self.config.curvature_edges_per_m)
+        for name in ("curvature_edges_per_m", "progress_speed_edges_mps"):
+            d["config"][name] = list(getattr(self.config, name))
         return d
 
     @classmethod
@@ -220,8 +308,9 @@ class DriverEnvelope:
             raise ValueError("envelope.config must be an object")
         known = {f for f in EnvelopeConfig.__dataclass_fields__}
         cfg_kw = {k: v for k, v in raw_cfg.items() if k in known}
-        if "curvature_edges_per_m" in cfg_kw:
-            cfg_kw["curvature_edges_per_m"] = tuple(_numbers(cfg_kw["curvature_edges_per_m"]))
+        for name in ("curvature_edges_per_m", "progress_speed_edges_mps"):
+            if name in cfg_kw:
+                cfg_kw[name] = tuple(_numbers(cfg_kw[name], name))
         cfg = EnvelopeConfig(**cfg_kw)
         bands = d.get("curve_ay_mps2")
         if not isinstance(bands, list) or len(bands) != len(cfg.curvature_edges_per_m) + 1:
@@ -239,6 +328,7 @@ class DriverEnvelope:
             config=cfg,
             taught_target_mps=_pair(d.get("taught_target_mps"), "taught_target_mps"),
             taught_error_mps=_pair(d.get("taught_error_mps"), "taught_error_mps"),
+            progress_pedal=_progress(d.get("progress_pedal"), cfg),
         )
 
     def limits_text(self) -> str:
@@ -251,6 +341,8 @@ class DriverEnvelope:
         )
         if self.curve_ratio is not None:
             text += f"; in curves at most {self.curve_ratio:.0%} of the target, as you drove"
+        if self.progress_pedal is not None and any(self.progress_pedal):
+            text += "; far below the target on a clear road it keeps at least the throttle you kept"
         return text + "."
 
     def describe(self) -> str:
@@ -264,6 +356,13 @@ class DriverEnvelope:
                 f"{self.curve_ratio:.0%} of the target in curves"
                 if self.curve_ratio is not None
                 else "curve ratio not measured"
+            )
+            + (
+                ", least pedal far below the target by speed band ["
+                + ", ".join(f"{p:.2f}" if p else "-" for p in self.progress_pedal)
+                + "]"
+                if self.progress_pedal is not None
+                else ""
             )
         )
 
@@ -345,10 +444,22 @@ def _pair(v: Any, name: str) -> tuple[float, float] | None:
     return float(v[0]), float(v[1])
 
 
-def _numbers(v: Any) -> list[float]:
+def _numbers(v: Any, name: str) -> list[float]:
     if not isinstance(v, list) or not v:
-        raise ValueError("envelope.config.curvature_edges_per_m must be a list of numbers")
-    out = [_number(x, "config.curvature_edges_per_m") for x in v]
+        raise ValueError(f"envelope.config.{name} must be a list of numbers")
+    out = [_number(x, f"config.{name}") for x in v]
     if any(b <= a for a, b in zip(out, out[1:], strict=False)):
-        raise ValueError("envelope.config.curvature_edges_per_m must be increasing")
+        raise ValueError(f"envelope.config.{name} must be increasing")
+    return out
+
+
+def _progress(v: Any, cfg: EnvelopeConfig) -> tuple[float, ...] | None:
+    if v is None:
+        return None
+    bands = len(cfg.progress_speed_edges_mps) + 1
+    if not isinstance(v, list) or len(v) != bands:
+        raise ValueError(f"envelope.progress_pedal must list one value per speed band ({bands})")
+    out = tuple(_number(x, "progress_pedal") for x in v)
+    if any(x > 1.0 for x in out):
+        raise ValueError(f"envelope.progress_pedal must be pedals in [0, 1], got {v!r}")
     return out

@@ -17,7 +17,7 @@ The guard keeps the BDM's safety-critical actions, the property the paper builds
 - the PB may not push the lateral acceleration beyond `max_ay_mps2`: where the car already
   corners harder than that, it may not add throttle beyond the BDM's nor brake less;
   and its steering is clipped to the envelope unless the BDM itself asks for more.
-With a PB that carries its driver's envelope (drivers/envelope.py), three more rules keep the
+With a PB that carries its driver's envelope (drivers/envelope.py), more rules keep the
 car inside what its driver or the BDM would do:
 - above the envelope (the driver's top speed, the target plus their overshoot, the speed
   from which their braking meets the curves ahead) the PB may not add throttle beyond the
@@ -29,7 +29,11 @@ car inside what its driver or the BDM would do:
   that launches gently is left alone). With an envelope the same holds below `launch_share`
   of the lower of the target and the envelope's bound: a PB once braked to 1.5 m/s and crept
   on for 700 m of an open road under a 20 m/s target, the rule lifting it past 2 m/s each
-  time; no driver showed it that, and the bound already says where a curve asks for less.
+  time; no driver showed it that, and the bound already says where a curve asks for less;
+- progress: far below the target on a clear road, the PB's pedal is at least the one its
+  driver kept there (`DriverEnvelope.progress_floor`), unless the BDM brakes firmly or the
+  car corners past `max_ay_mps2`. It only ever acts below the envelope's bounds, so it
+  takes the car nowhere faster than the driver went.
 Every step where a rule changed the PB's output counts as one intervention, and each rule's
 steps are counted by name (`GUARD_RULES`); the per-step `guard` value is the bit mask of the
 rules that acted (bit i = GUARD_RULES[i]).
@@ -187,15 +191,28 @@ class NeuralDriver:
             )
         return min(bounds)
 
+    def progress_pedal(self, obs: Observation) -> float:
+        """The least pedal the driver kept in this state: far below the target on a clear road
+        (drivers/envelope.py); 0 when it does not apply or the road ahead is unknown."""
+        env = self.envelope
+        if env is None or env.progress_pedal is None or self.track is None:
+            return 0.0
+        clear = env.clear_road_mps(self.track, obs.station_m, obs.speed_mps, obs.target_speed_mps)
+        return env.progress_floor(obs.speed_mps, obs.target_speed_mps, clear)
+
     def guarded(
         self,
         bdm: np.ndarray,
         pb: np.ndarray,
         obs: Observation,
         envelope_bound: tuple[float, str] | None = None,
+        progress_pedal: float | None = None,
     ) -> tuple[np.ndarray, int]:
         """The PB's action bounded by the guard, and the bit mask of the rules that changed it
-        (`envelope_bound`: `envelope_speed(obs)` when the caller has it already)."""
+        (`envelope_bound`, `progress_pedal`: `envelope_speed(obs)`, `progress_pedal(obs)`
+        when the caller has them already)."""
+        if progress_pedal is None:
+            progress_pedal = self.progress_pedal(obs)
         g = self.guard
         out = pb.astype(float).copy()
         mask = 0
@@ -239,6 +256,16 @@ class NeuralDriver:
                 push = min(0.4, g.brake_per_mps * (excess - g.brake_above_mps) + 0.02)
                 out[2] = max(out[2], push)
             note(rule, before)
+        if (
+            progress_pedal > 0.0
+            and bdm[2] <= g.keep_brake_above
+            and abs(obs.ay_mps2) <= g.max_ay_mps2
+            and max(out[1], 0.0) - max(out[2], 0.0) < progress_pedal
+        ):
+            before = out.copy()
+            out[1] = max(out[1], progress_pedal)
+            out[2] = 0.0
+            note("progress", before)
         if self._stuck_s >= g.launch_after_s and bdm[1] > bdm[2] and bdm[2] <= g.keep_brake_above:
             before = out.copy()
             out[1] = max(out[1], bdm[1])
@@ -307,7 +334,7 @@ class NeuralDriver:
         stuck = waiting and (pedal < g.launch_pedal or self._still_s >= g.launch_still_s)
         self._stuck_s = self._stuck_s + self.dt_s if stuck else 0.0
         if pb is not None and self.pb_weight > 0.0:
-            safe_pb, mask = self.guarded(bdm, pb, obs, envelope_bound)
+            safe_pb, mask = self.guarded(bdm, pb, obs, envelope_bound, self.progress_pedal(obs))
             action = (1.0 - self.pb_weight) * bdm + self.pb_weight * safe_pb
             self.interventions += int(mask != 0)
             for rule in rules_of(mask):
