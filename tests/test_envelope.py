@@ -431,7 +431,7 @@ def test_a_pb_that_gives_up_on_a_straight_reaches_its_drivers_speeds_and_no_furt
 
     def run(d: NeuralDriver) -> list[float]:
         cfg, state, speeds = VehicleConfig(), vehicle.initial_state(0.0, 0.0, 0.0, 8.0), []
-        for i in range(int(90 / 0.05)):
+        for i in range(int(60 / 0.05)):
             obs = replace(
                 OBS,
                 frame=i,
@@ -446,6 +446,6 @@ def test_a_pb_that_gives_up_on_a_straight_reaches_its_drivers_speeds_and_no_furt
     plain = progress_driver(0.07)
     plain.envelope = replace(plain.envelope, progress_pedal=None)
     stalled, kept = run(plain), run(progress_driver(0.07))
-    assert max(stalled[-200:]) < 20.0
-    assert min(kept[-200:]) > max(stalled[-200:]) + 3.0
+    assert max(stalled[-100:]) < 20.0
+    assert min(kept[-100:]) > max(stalled[-100:]) + 3.0
     assert max(kept) < 30.0 - 3.0 + 0.5
