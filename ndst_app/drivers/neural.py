@@ -191,7 +191,7 @@ class NeuralDriver:
             )
         return min(bounds)
 
-    def progress_pedal(self, obs: Observation) -> float:
+    def progress_floor(self, obs: Observation) -> float:
         """The least pedal the driver kept in this state: far below the target on a clear road
         (drivers/envelope.py); 0 when it does not apply or the road ahead is unknown."""
         env = self.envelope
@@ -206,13 +206,13 @@ class NeuralDriver:
         pb: np.ndarray,
         obs: Observation,
         envelope_bound: tuple[float, str] | None = None,
-        progress_pedal: float | None = None,
+        progress_floor: float | None = None,
     ) -> tuple[np.ndarray, int]:
         """The PB's action bounded by the guard, and the bit mask of the rules that changed it
-        (`envelope_bound`, `progress_pedal`: `envelope_speed(obs)`, `progress_pedal(obs)`
+        (`envelope_bound`, `progress_floor`: `envelope_speed(obs)`, `progress_floor(obs)`
         when the caller has them already)."""
-        if progress_pedal is None:
-            progress_pedal = self.progress_pedal(obs)
+        if progress_floor is None:
+            progress_floor = self.progress_floor(obs)
         g = self.guard
         out = pb.astype(float).copy()
         mask = 0
@@ -257,13 +257,13 @@ class NeuralDriver:
                 out[2] = max(out[2], push)
             note(rule, before)
         if (
-            progress_pedal > 0.0
+            progress_floor > 0.0
             and bdm[2] <= g.keep_brake_above
             and abs(obs.ay_mps2) <= g.max_ay_mps2
-            and max(out[1], 0.0) - max(out[2], 0.0) < progress_pedal
+            and max(out[1], 0.0) - max(out[2], 0.0) < progress_floor
         ):
             before = out.copy()
-            out[1] = max(out[1], progress_pedal)
+            out[1] = max(out[1], progress_floor)
             out[2] = 0.0
             note("progress", before)
         if self._stuck_s >= g.launch_after_s and bdm[1] > bdm[2] and bdm[2] <= g.keep_brake_above:
@@ -334,7 +334,7 @@ class NeuralDriver:
         stuck = waiting and (pedal < g.launch_pedal or self._still_s >= g.launch_still_s)
         self._stuck_s = self._stuck_s + self.dt_s if stuck else 0.0
         if pb is not None and self.pb_weight > 0.0:
-            safe_pb, mask = self.guarded(bdm, pb, obs, envelope_bound, self.progress_pedal(obs))
+            safe_pb, mask = self.guarded(bdm, pb, obs, envelope_bound, self.progress_floor(obs))
             action = (1.0 - self.pb_weight) * bdm + self.pb_weight * safe_pb
             self.interventions += int(mask != 0)
             for rule in rules_of(mask):
