@@ -37,6 +37,7 @@ from ndst_app.nn.stopping import StopEvent, Stopped, check_stop
 from ndst_app.nn.train import Progress, compute_features, train_pb
 from ndst_app.personalize_config import PersonalizeConfig
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
+from ndst_app.sim.track import Track
 from ndst_app.version import code_version
 
 # Frames per BDM forward while caching features: a stop waits for at most one such batch, and
@@ -188,19 +189,29 @@ def measured_envelope(
         taught_target_mps=taught,
     )
     # The progress pedal needs the road ahead of each row, so the curve bounds come first.
+    tracks: dict[str, Track | None] = {}  # one load per track, not per session
+    for s in sessions:
+        if s.meta.track not in tracks:
+            tracks[s.meta.track] = load_session_track(s)
+    clear = [
+        clear_road_rows(envelope, s, r, tracks[s.meta.track])
+        for s, r in zip(sessions, picks, strict=True)
+    ]
     return envelope.with_progress(
         col("speed_mps"),
         taught,
         cat([(p.throttle - p.brake)[r] for p, r in zip(parts, picks, strict=True)]),
-        cat([clear_road_rows(envelope, s, r) for s, r in zip(sessions, picks, strict=True)]),
+        cat(clear),
     )
 
 
-def clear_road_rows(envelope: DriverEnvelope, session: Session, rows: np.ndarray) -> np.ndarray:
+def clear_road_rows(
+    envelope: DriverEnvelope, session: Session, rows: np.ndarray, track: Track | None
+) -> np.ndarray:
     """The envelope's clear-road bound (`DriverEnvelope.clear_road_mps`) at the session's
-    `rows`; -inf where the road ahead is unknown (its track does not load), so none counts."""
+    `rows` on its own `track`; -inf where the road ahead is unknown (None: the track did not
+    load), so none counts."""
     out = np.full(len(rows), -np.inf)
-    track = load_session_track(session)
     if track is None:
         return out
     station = session.column("station_m")[rows]

@@ -197,6 +197,10 @@ class NeuralDriver:
         env = self.envelope
         if env is None or env.progress_pedal is None or self.track is None:
             return 0.0
+        # The road-ahead scan only where the floor could bind: near the target (most steps)
+        # the rule cannot act whatever the road holds.
+        if env.progress_floor(obs.speed_mps, obs.target_speed_mps, math.inf) <= 0.0:
+            return 0.0
         clear = env.clear_road_mps(self.track, obs.station_m, obs.speed_mps, obs.target_speed_mps)
         return env.progress_floor(obs.speed_mps, obs.target_speed_mps, clear)
 
