@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ndst_app.analysis.coverage import coverage_of_sessions
-from ndst_app.analysis.metrics import load_session_track
+from ndst_app.analysis.metrics import load_session_track, load_session_tracks
 from ndst_app.analysis.row_balance import band_ids
 from ndst_app.analysis.training_rows import IntentConfig, TrainingRows, training_rows
 from ndst_app.data.session import Session, SessionError
@@ -189,10 +189,7 @@ def measured_envelope(
         taught_target_mps=taught,
     )
     # The progress pedal needs the road ahead of each row, so the curve bounds come first.
-    tracks: dict[str, Track | None] = {}  # one load per track, not per session
-    for s in sessions:
-        if s.meta.track not in tracks:
-            tracks[s.meta.track] = load_session_track(s)
+    tracks = load_session_tracks(sessions)
     clear = [
         clear_road_rows(envelope, s, r, tracks[s.meta.track])
         for s, r in zip(sessions, picks, strict=True)

@@ -19,7 +19,7 @@ without torch, viser or pybullet.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -50,6 +50,7 @@ __all__ = [
     "drive_metrics",
     "gg_area",
     "load_session_track",
+    "load_session_tracks",
     "off_road_mask",
     "off_road_rows",
     "relative_difference",
@@ -135,6 +136,15 @@ def load_session_track(session: Session) -> Track | None:
         return load_track(session.meta.track)
     except (TrackError, OSError, ValueError):
         return None
+
+
+def load_session_tracks(sessions: Sequence[Session]) -> dict[str, Track | None]:
+    """Each distinct track of the sessions (by meta.track), loaded once; None if it won't."""
+    tracks: dict[str, Track | None] = {}
+    for s in sessions:
+        if s.meta.track not in tracks:
+            tracks[s.meta.track] = load_session_track(s)
+    return tracks
 
 
 def trace_from_session(session: Session, track: Track | None = None) -> Trace:

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ndst_app.analysis.coverage import Coverage, coverage_of_sessions
-from ndst_app.analysis.metrics import load_session_track
+from ndst_app.analysis.metrics import load_session_tracks
 from ndst_app.analysis.training_rows import IntentConfig, session_excursions
 from ndst_app.config import VehicleConfig
 from ndst_app.data.session import Session, scan_sessions
@@ -72,10 +72,7 @@ def load_driver_data(
     own = [s for s in newest if trainable(s)]
     left = None
     if excursions is not None:
-        tracks = {}  # one load per track, not per session
-        for s in own:
-            if s.meta.track not in tracks:
-                tracks[s.meta.track] = load_session_track(s)
+        tracks = load_session_tracks(own)
         left = [session_excursions(s, excursions, tracks[s.meta.track]) for s in own]
     coverage = coverage_of_sessions(own, left_out=left) if own else None
     models = [f"personal:{driver}/{p.name}" for p in reversed(personal_models(models_dir, driver))]
