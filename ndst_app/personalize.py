@@ -188,17 +188,23 @@ def measured_envelope(
         cat([p.curvature_per_m[r] for p, r in zip(parts, picks, strict=True)]),
         taught_target_mps=taught,
     )
-    # The progress pedal needs the road ahead of each row, so the curve bounds come first.
+    # The own level and the progress pedal need the road ahead of each row, so the curve
+    # bounds come first; the progress pedal counts from the own level, so that comes next.
     tracks = load_session_tracks(sessions)
-    clear = [
-        clear_road_rows(envelope, s, r, tracks[s.meta.track])
-        for s, r in zip(sessions, picks, strict=True)
-    ]
+    clear = cat(
+        [
+            clear_road_rows(envelope, s, r, tracks[s.meta.track])
+            for s, r in zip(sessions, picks, strict=True)
+        ]
+    )
+    envelope = envelope.with_own_offset(
+        col("speed_mps"), col("target_speed_mps"), col("ax_mps2"), clear
+    )
     return envelope.with_progress(
         col("speed_mps"),
         taught,
         cat([(p.throttle - p.brake)[r] for p, r in zip(parts, picks, strict=True)]),
-        cat(clear),
+        clear,
     )
 
 

@@ -449,3 +449,66 @@ def test_a_pb_that_gives_up_on_a_straight_reaches_its_drivers_speeds_and_no_furt
     assert max(stalled[-100:]) < 20.0
     assert min(kept[-100:]) > max(stalled[-100:]) + 3.0
     assert max(kept) < 30.0 - 3.0 + 0.5
+
+
+def held_take(level_mps: float, ax_mps2: float = 0.0, n: int = 1200) -> tuple[np.ndarray, ...]:
+    """60 s under a steady 20 m/s target on a clear road: a keyboard saw-tooth of +-0.6 m/s
+    about `level_mps` (or a steady `ax_mps2` from it), after 15 s held under a target of 10
+    as far under it (so the seconds after the target rose must not count)."""
+    t = np.arange(n) * 0.05
+    v = level_mps + 0.6 * np.sin(np.pi * t) + ax_mps2 * t
+    ax = 0.6 * np.pi * np.cos(np.pi * t) + ax_mps2
+    before = 300
+    speed = np.concatenate([np.full(before, 10.0 - 20.0 + level_mps), v])
+    target = np.concatenate([np.full(before, 10.0), np.full(n, 20.0)])
+    accel = np.concatenate([np.zeros(before), ax])
+    return speed, target, accel, np.full(before + n, np.inf)
+
+
+def test_a_driver_who_held_their_speed_under_the_target_is_held_to_their_own_level():
+    env = cruising_driver(top_mps=30.0)
+    kept_under = env.with_own_offset(*held_take(18.0))
+    # The 99th percentile of speed - target where they held it: the saw-tooth's top, -1.4.
+    assert kept_under.own_offset_mps == pytest.approx(-1.4, abs=0.05)
+    assert kept_under.target_speed_mps(20.0) == pytest.approx(20.0 - 1.4 + 0.25, abs=0.05)
+    assert kept_under.own_level_mps(20.0) == pytest.approx(18.6, abs=0.05)
+    text = kept_under.limits_text()
+    assert "at least 1.1" in text and "under a target" in text and "1.4" in text
+    assert "own level -1.4 m/s" in kept_under.describe()
+    # At the target, over it, or never holding a speed (still accelerating toward a target
+    # they never reached): no own level, the overshoot rule as before.
+    assert env.with_own_offset(*held_take(20.0)).own_offset_mps is None
+    assert env.with_own_offset(*held_take(21.0)).own_offset_mps is None
+    climbing = env.with_own_offset(*held_take(10.0, ax_mps2=0.12))
+    assert climbing.own_offset_mps is None
+    assert climbing.target_speed_mps(20.0) == pytest.approx(20.25)
+    # Rows with a curve ahead asking for less than the target say nothing about it.
+    speed, target, ax, clear = held_take(18.0)
+    curvy = env.with_own_offset(speed, target, ax, np.full(len(speed), 5.0))
+    assert curvy.own_offset_mps is None
+    # The card keeps it; an old card has none; a bad value is refused by name.
+    assert DriverEnvelope.from_dict(kept_under.to_dict()) == kept_under
+    old = kept_under.to_dict()
+    del old["own_offset_mps"]
+    assert DriverEnvelope.from_dict(old).own_offset_mps is None
+    for bad in (0.5, float("nan"), "x"):
+        with pytest.raises(ValueError, match="own_offset_mps"):
+            DriverEnvelope.from_dict(kept_under.to_dict() | {"own_offset_mps": bad})
+
+
+def test_above_its_drivers_own_level_under_the_target_the_pb_cannot_push_on():
+    env = replace(cruising_driver(top_mps=30.0), own_offset_mps=-1.5)
+    d = make_driver([0.0, 0.3, 0.0], [0.0, 0.8, 0.0], env)
+    at = replace(OBS, target_speed_mps=20.0)
+    # Under the driver's own level (18.75 with the margin) the PB's throttle stands ...
+    assert d.act(replace(at, speed_mps=18.0)).throttle == pytest.approx(0.8)
+    # ... above it no more than the BDM's, and past it by coast_above_mps none: the PB keeps
+    # the 1.5 m/s under the target its driver kept, not the target itself.
+    assert d.act(replace(at, speed_mps=19.0)).throttle == pytest.approx(0.3)
+    assert d.act(replace(at, speed_mps=19.5)).throttle == 0.0
+    assert rules_of(d.last["guard"]) == ["target_speed"]
+    # Far below counts from the driver's own level: 3 m/s under 18.5, not under 20.
+    floors = (0.0, 0.2, 0.2, 0.2, 0.2) + (0.0,) * 4
+    slow = replace(env, progress_pedal=floors)
+    assert slow.progress_floor(16.0, 20.0, np.inf) == 0.0
+    assert slow.progress_floor(15.0, 20.0, np.inf) == pytest.approx(0.2)

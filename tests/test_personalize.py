@@ -399,6 +399,9 @@ def test_the_default_recipe_and_the_papers_method_from_the_cli(world_dirs, capsy
     # The progress pedal is measured on the sessions' own tracks: one value per speed band.
     assert len(env["progress_pedal"]) == len(env["config"]["progress_speed_edges_mps"]) + 1
     assert all(0.0 <= p <= 1.0 for p in env["progress_pedal"])
+    # The own level is in the card: measured (under the target) or null (at it).
+    assert "own_offset_mps" in env
+    assert env["own_offset_mps"] is None or env["own_offset_mps"] < 0.0
     assert main(["personalize", *common, "--paper", *dirs]) == 0
     paper = Path(capsys.readouterr().out.strip().splitlines()[-1])
     _, card = load_pb(paper)

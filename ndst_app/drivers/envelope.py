@@ -11,7 +11,10 @@ Three bounds from above, the lowest applies:
 - top speed: the highest speed the driver drove, plus `speed_margin_frac`;
 - target: the target plus the driver's own overshoot (the 99th percentile of speed - target,
   away from the 10 s after a target drop) plus `target_margin_mps`: a driver who always kept
-  to the target is held to it;
+  to the target is held to it. A driver who kept *under* it is held to their own level: where
+  they held a speed on a clear road under a steady target, the same quantile of speed -
+  target, when that is below 0 (`own_offset_mps`). A persona keeping 2 m/s under every target
+  once had a PB that drove at the target itself for 6-28 % of a drive (docs/results.md);
 - curves: for each band of road curvature, the lateral acceleration the driver accepted there
   (the `curve_quantile` of speed^2 x curvature over their rows in the band), as a speed bound
   for each curvature in the band (plus the margin); in a band they never drove, their highest
@@ -87,13 +90,20 @@ class EnvelopeConfig:
     ratio_settle_s: float = 5.0
     ratio_min_curve_s: float = 1.0  # a curve (steady, grip not binding) must last this long
     progress_speed_edges_mps: tuple[float, ...] = PROGRESS_SPEED_EDGES_MPS  # band edges, increasing
-    # Far below: this much under the lower of the target and the top speed. A driver's own
-    # offset below the target (up to this) is theirs to keep.
+    # Far below: this much under the lower of the driver's own level and the top speed. The
+    # speed just under it (their keyboard saw-tooth, a slow last approach) is theirs to keep.
     progress_gap_mps: float = 3.0
     # Clear road: every curve bound ahead can still be met braking this gently, so the rule
     # yields well before the point where the driver, braking as they do, starts slowing.
     progress_plan_decel_mps2: float = 1.0
     progress_quantile: float = 0.1  # the driver's least pedal there: this quantile
+    # The driver's own level (`own_offset_mps`) counts rows where the speed is held: |ax|
+    # averaged over this centred window under `own_offset_ax_mps2` (a window long enough to
+    # span a keyboard driver's pulses), so a gentle driver still accelerating toward a target
+    # they never reached does not read as one who keeps under it.
+    own_offset_window_s: float = 10.0
+    own_offset_ax_mps2: float = 0.1
+    own_offset_min_s: float = 10.0  # held on a clear road for less: not measured
 
 
 @dataclass(frozen=True)
@@ -116,6 +126,10 @@ class DriverEnvelope:
     # least pedal the driver kept far below the target on a clear road; 0 = no bound there.
     # None: not measured (a card older than the field, or no track to tell clear road).
     progress_pedal: tuple[float, ...] | None = None
+    # The driver's own level against the target where they held a speed on a clear road (the
+    # `overshoot_quantile` of speed - target), m/s, kept only when below 0: a driver who kept
+    # under the target. None: they reached it, the take did not show it, or an older card.
+    own_offset_mps: float | None = None
 
     # -- measuring ------------------------------------------------------------------------------
     @classmethod
@@ -200,13 +214,49 @@ class DriverEnvelope:
             floors.append(max(0.0, float(np.quantile(p[sel], cfg.progress_quantile))))
         return replace(self, progress_pedal=tuple(floors))
 
+    def with_own_offset(
+        self,
+        speed_mps: np.ndarray,
+        target_mps: np.ndarray,
+        ax_mps2: np.ndarray,
+        clear_mps: np.ndarray,
+    ) -> DriverEnvelope:
+        """This envelope with the driver's own level measured from row-aligned arrays (the
+        recorded target, the applied ax, each row's `clear_mps`): over rows where the target
+        had been steady for `overshoot_settle_s`, nothing ahead asked for less than the target
+        and the driver held their speed."""
+        cfg = self.config
+        hz = cfg.control_hz
+        v = np.asarray(speed_mps, float)
+        target = np.asarray(target_mps, float)
+        window = int(round(cfg.overshoot_settle_s * hz))
+        steady = _recent_max(target, window) + _recent_max(-target, window) <= 0.5
+        ax = np.asarray(ax_mps2, float)
+        mean_ax = _centred_mean(ax, int(round(cfg.own_offset_window_s * hz)))
+        with np.errstate(invalid="ignore"):
+            held = (
+                np.isfinite(v)
+                & (v >= 1.0)
+                & (target >= cfg.min_ratio_target_mps)
+                & steady
+                & (np.asarray(clear_mps, float) >= target)
+                & (np.abs(mean_ax) <= cfg.own_offset_ax_mps2)
+            )
+        if np.count_nonzero(held) < cfg.own_offset_min_s * hz:
+            return replace(self, own_offset_mps=None)
+        level = float(np.quantile(v[held] - target[held], cfg.overshoot_quantile))
+        return replace(self, own_offset_mps=level if level < 0.0 else None)
+
     # -- reading --------------------------------------------------------------------------------
     def far_below(
         self, speed_mps: np.ndarray, target_mps: np.ndarray, clear_mps: np.ndarray
     ) -> np.ndarray:
-        """Where the car is far below the lower of the target and the top speed on a clear
-        road (`clear_mps`: the curves-ahead bound at `progress_plan_decel_mps2`)."""
-        allowed = np.minimum(np.asarray(target_mps, float), self.top_speed_mps())
+        """Where the car is far below the lower of the driver's own level (the target, for
+        one who reached it) and the top speed on a clear road (`clear_mps`: the curves-ahead
+        bound at `progress_plan_decel_mps2`)."""
+        allowed = np.minimum(
+            self.own_level_mps(np.asarray(target_mps, float)), self.top_speed_mps()
+        )
         with np.errstate(invalid="ignore"):
             return (
                 np.isfinite(speed_mps)
@@ -263,7 +313,16 @@ class DriverEnvelope:
     def top_speed_mps(self) -> float:
         return self.max_speed_mps * (1.0 + self.config.speed_margin_frac)
 
+    def own_level_mps(self, target_mps: Any) -> Any:
+        """The speed the driver would hold under this target: the target, or less for a
+        driver who kept under it."""
+        return target_mps + min(0.0, self.own_offset_mps or 0.0)
+
     def target_speed_mps(self, target_mps: float) -> float:
+        """The bound the target sets: the driver's overshoot above it, or their own level
+        under it, plus the margin."""
+        if self.own_offset_mps is not None and self.own_offset_mps < 0.0:
+            return target_mps + self.own_offset_mps + self.config.target_margin_mps
         return target_mps + self.overshoot_mps + self.config.target_margin_mps
 
     def curves_ahead_mps(
@@ -329,15 +388,22 @@ class DriverEnvelope:
             taught_target_mps=_pair(d.get("taught_target_mps"), "taught_target_mps"),
             taught_error_mps=_pair(d.get("taught_error_mps"), "taught_error_mps"),
             progress_pedal=_progress(d.get("progress_pedal"), cfg),
+            own_offset_mps=_offset(d.get("own_offset_mps")),
         )
 
     def limits_text(self) -> str:
         """What the guard holds this PB to, in the person's terms (the app's Done message)."""
-        over = self.overshoot_mps + self.config.target_margin_mps
+        over = self.target_speed_mps(0.0)
+        if over < 0.0 and self.own_offset_mps is not None:
+            to_target = (
+                f"at least {-over:.2f} m/s under a target (you held your speed "
+                f"{-self.own_offset_mps:.2f} m/s under it)"
+            )
+        else:
+            to_target = f"at most {over:.2f} m/s above a target"
         text = (
             f"It drives at most {self.top_speed_mps():.1f} m/s (your fastest in the take, "
-            f"{self.max_speed_mps:.1f} m/s, +{self.config.speed_margin_frac:.0%}) and at most "
-            f"{over:.2f} m/s above a target"
+            f"{self.max_speed_mps:.1f} m/s, +{self.config.speed_margin_frac:.0%}) and " + to_target
         )
         if self.curve_ratio is not None:
             text += f"; in curves at most {self.curve_ratio:.0%} of the target, as you drove"
@@ -350,7 +416,13 @@ class DriverEnvelope:
         curves = ", ".join("-" if a is None else f"{a:.2f}" for a in self.curve_ay_mps2)
         return (
             f"top speed {self.max_speed_mps:.1f} m/s, {self.overshoot_mps:.1f} m/s over the "
-            f"target at most, lateral {self.ay_max_mps2:.2f} m/s^2, accepted in curves by "
+            f"target at most, "
+            + (
+                f"own level {self.own_offset_mps:+.1f} m/s against the target, "
+                if self.own_offset_mps is not None
+                else ""
+            )
+            + f"lateral {self.ay_max_mps2:.2f} m/s^2, accepted in curves by "
             f"band [{curves}] m/s^2, "
             + (
                 f"{self.curve_ratio:.0%} of the target in curves"
@@ -422,6 +494,26 @@ def _recent_max(x: np.ndarray, window: int) -> np.ndarray:
         return x
     padded = np.concatenate([np.full(window, -np.inf), x])
     return np.lib.stride_tricks.sliding_window_view(padded, window + 1).max(axis=1)
+
+
+def _centred_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Each row's mean over the `window` rows centred on it (NaN rows left out; NaN where
+    the window holds none)."""
+    ok = np.isfinite(x)
+    half = max(window // 2, 0)
+    kernel = np.ones(2 * half + 1)
+    sums = np.convolve(np.where(ok, x, 0.0), kernel, mode="same")
+    counts = np.convolve(ok.astype(float), kernel, mode="same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, sums / np.maximum(counts, 1.0), np.nan)
+
+
+def _offset(v: Any) -> float | None:
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v >= 0:
+        raise ValueError(f"envelope.own_offset_mps must be a finite number < 0 or null, got {v!r}")
+    return float(v)
 
 
 def _number(v: Any, name: str) -> float:

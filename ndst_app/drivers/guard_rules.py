@@ -12,7 +12,7 @@ GUARD_RULES: tuple[str, ...] = (
     "bdm_brake",  # the BDM brakes firmly: its brake is kept
     "lateral_accel",  # the car corners beyond max_ay_mps2: no more throttle, no less brake
     "top_speed",  # above the driver's top speed
-    "target_speed",  # above the target plus the driver's overshoot
+    "target_speed",  # above the target plus the driver's overshoot (or own level under it)
     "curve_speed",  # above the driver's speed for the curves ahead
     "launch",  # standing with a target > 0 where the BDM would move off
     "progress",  # far below the target on a clear road: at least the driver's own pedal

@@ -19,10 +19,11 @@ The guard keeps the BDM's safety-critical actions, the property the paper builds
   and its steering is clipped to the envelope unless the BDM itself asks for more.
 With a PB that carries its driver's envelope (drivers/envelope.py), more rules keep the
 car inside what its driver or the BDM would do:
-- above the envelope (the driver's top speed, the target plus their overshoot, the speed
-  from which their braking meets the curves ahead) the PB may not add throttle beyond the
-  BDM's nor brake less; `coast_above_mps` past it the throttle is cut (past a curve's bound
-  at once, `curve_coast_above_mps`), and further past it the car brakes in proportion;
+- above the envelope (the driver's top speed, the target plus their overshoot or their own
+  level under it, the speed from which their braking meets the curves ahead) the PB may not
+  add throttle beyond the BDM's nor brake less; `coast_above_mps` past it the throttle is
+  cut (past a curve's bound at once, `curve_coast_above_mps`), and further past it the car
+  brakes in proportion;
 - launch: below `launch_below_mps` with a target above zero, a PB that has not asked to go
   for `launch_after_s` may not hold the car where the BDM would move off, until the car is
   past that speed (a take that taught "brake" or a creep there never strands the car; a PB
