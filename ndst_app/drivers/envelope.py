@@ -14,7 +14,8 @@ Three bounds from above, the lowest applies:
   to the target is held to it. A driver who kept *under* it is held to their own level: where
   they held a speed on a clear road under a steady target, the same quantile of speed -
   target, when that is below 0 (`own_offset_mps`). A persona keeping 2 m/s under every target
-  once had a PB that drove at the target itself for 6-28 % of a drive (docs/results.md);
+  once had a PB that drove up to 2.9 m/s above that level, past the target itself
+  (docs/results.md);
 - curves: for each band of road curvature, the lateral acceleration the driver accepted there
   (the `curve_quantile` of speed^2 x curvature over their rows in the band), as a speed bound
   for each curvature in the band (plus the margin); in a band they never drove, their highest
