@@ -482,6 +482,9 @@ def test_a_driver_who_held_their_speed_under_the_target_is_held_to_their_own_lev
     climbing = env.with_own_offset(*held_take(10.0, ax_mps2=0.12))
     assert climbing.own_offset_mps is None
     assert climbing.target_speed_mps(20.0) == pytest.approx(20.25)
+    # A take shorter than the averaging window: nothing to measure, and no error.
+    short = [a[:140] for a in held_take(18.0)]
+    assert env.with_own_offset(*short).own_offset_mps is None
     # Rows with a curve ahead asking for less than the target say nothing about it.
     speed, target, ax, clear = held_take(18.0)
     curvy = env.with_own_offset(speed, target, ax, np.full(len(speed), 5.0))

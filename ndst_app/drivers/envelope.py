@@ -502,11 +502,15 @@ def _centred_mean(x: np.ndarray, window: int) -> np.ndarray:
     the window holds none)."""
     ok = np.isfinite(x)
     half = max(window // 2, 0)
-    kernel = np.ones(2 * half + 1)
-    sums = np.convolve(np.where(ok, x, 0.0), kernel, mode="same")
-    counts = np.convolve(ok.astype(float), kernel, mode="same")
+    # Prefix sums over windows clipped to the array: as long as the array whatever the window
+    # (np.convolve's "same" is as long as the longer of the two).
+    sums = np.concatenate([[0.0], np.cumsum(np.where(ok, x, 0.0))])
+    counts = np.concatenate([[0], np.cumsum(ok)])
+    i = np.arange(len(x))
+    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, len(x))
+    total, count = sums[hi] - sums[lo], counts[hi] - counts[lo]
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(counts > 0, sums / np.maximum(counts, 1.0), np.nan)
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
 
 def _offset(v: Any) -> float | None:
