@@ -180,10 +180,11 @@ def measured_envelope(
         return cat([s.column(name)[r] for s, r in zip(sessions, picks, strict=True)])
 
     taught = cat([p.target_mps[r] for p, r in zip(parts, picks, strict=True)])
+    speed, target, ax = col("speed_mps"), col("target_speed_mps"), col("ax_mps2")
     envelope = DriverEnvelope.measure(
-        col("speed_mps"),
-        col("target_speed_mps"),
-        col("ax_mps2"),
+        speed,
+        target,
+        ax,
         col("ay_mps2"),
         cat([p.curvature_per_m[r] for p, r in zip(parts, picks, strict=True)]),
         taught_target_mps=taught,
@@ -197,11 +198,9 @@ def measured_envelope(
             for s, r in zip(sessions, picks, strict=True)
         ]
     )
-    envelope = envelope.with_own_offset(
-        col("speed_mps"), col("target_speed_mps"), col("ax_mps2"), clear
-    )
+    envelope = envelope.with_own_offset(speed, target, ax, clear)
     return envelope.with_progress(
-        col("speed_mps"),
+        speed,
         taught,
         cat([(p.throttle - p.brake)[r] for p, r in zip(parts, picks, strict=True)]),
         clear,

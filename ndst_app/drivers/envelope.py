@@ -230,8 +230,7 @@ class DriverEnvelope:
         hz = cfg.control_hz
         v = np.asarray(speed_mps, float)
         target = np.asarray(target_mps, float)
-        window = int(round(cfg.overshoot_settle_s * hz))
-        steady = _recent_max(target, window) + _recent_max(-target, window) <= 0.5
+        steady = _steady(target, int(round(cfg.overshoot_settle_s * hz)))
         ax = np.asarray(ax_mps2, float)
         mean_ax = _centred_mean(ax, int(round(cfg.own_offset_window_s * hz)))
         with np.errstate(invalid="ignore"):
@@ -461,7 +460,7 @@ def _curve_ratio(
     """
     hz = cfg.control_hz
     window = int(round(cfg.ratio_settle_s * hz))
-    steady = _recent_max(target, window) + _recent_max(-target, window) <= 0.5
+    steady = _steady(target, window)
     free = (
         usable
         & np.isfinite(target)
@@ -495,6 +494,11 @@ def _recent_max(x: np.ndarray, window: int) -> np.ndarray:
         return x
     padded = np.concatenate([np.full(window, -np.inf), x])
     return np.lib.stride_tricks.sliding_window_view(padded, window + 1).max(axis=1)
+
+
+def _steady(target: np.ndarray, window: int) -> np.ndarray:
+    """Rows whose target has stayed within 0.5 m/s over themselves and the `window` before."""
+    return _recent_max(target, window) + _recent_max(-target, window) <= 0.5
 
 
 def _centred_mean(x: np.ndarray, window: int) -> np.ndarray:
