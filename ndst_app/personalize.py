@@ -36,6 +36,7 @@ from ndst_app.nn.preprocess import ActionScale
 from ndst_app.nn.stopping import StopEvent, Stopped, check_stop
 from ndst_app.nn.train import Progress, compute_features, train_pb
 from ndst_app.personalize_config import PersonalizeConfig
+from ndst_app.row_windows import runs_of_picks
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.sim.track import Track
 from ndst_app.version import code_version
@@ -181,6 +182,7 @@ def measured_envelope(
 
     taught = cat([p.target_mps[r] for p, r in zip(parts, picks, strict=True)])
     speed, target, ax = col("speed_mps"), col("target_speed_mps"), col("ax_mps2")
+    runs = runs_of_picks(picks)
     envelope = DriverEnvelope.measure(
         speed,
         target,
@@ -188,6 +190,7 @@ def measured_envelope(
         col("ay_mps2"),
         cat([p.curvature_per_m[r] for p, r in zip(parts, picks, strict=True)]),
         taught_target_mps=taught,
+        runs=runs,
     )
     # The own level and the progress pedal need the road ahead of each row, so the curve
     # bounds come first; the progress pedal counts from the own level, so that comes next.
@@ -198,7 +201,7 @@ def measured_envelope(
             for s, r in zip(sessions, picks, strict=True)
         ]
     )
-    envelope = envelope.with_own_offset(speed, target, ax, clear)
+    envelope = envelope.with_own_offset(speed, target, ax, clear, runs)
     return envelope.with_progress(
         speed,
         taught,

@@ -43,6 +43,7 @@ from ndst_app.analysis.coverage_model import (
 )
 from ndst_app.analysis.metrics import load_session_track
 from ndst_app.data.session import Session
+from ndst_app.row_windows import run_bounds, stretches, window_mean
 from ndst_app.sim.track import Track
 
 __all__ = [
@@ -85,37 +86,6 @@ def _runs(segment_ids: np.ndarray | None, n: int) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(ids[1:] != ids[:-1])])
 
 
-def _window_mean(ax: np.ndarray, runs: np.ndarray, half_rows: int) -> np.ndarray:
-    """ax averaged over the rows within half_rows of each row, in the same run.
-
-    Non-finite rows stay NaN and are left out of their neighbours' means; near a run's ends
-    the window holds only the rows that exist.
-    """
-    n = len(ax)
-    if half_rows <= 0 or not n:
-        return ax
-    finite = np.isfinite(ax)
-    sums = np.concatenate([[0.0], np.cumsum(np.where(finite, ax, 0.0))])
-    counts = np.concatenate([[0], np.cumsum(finite)])
-    # Each row's window, clipped to its own run.
-    bounds = np.concatenate([[0], np.flatnonzero(runs[1:] != runs[:-1]) + 1, [n]])
-    run_of = np.searchsorted(bounds, np.arange(n), side="right") - 1
-    i = np.arange(n)
-    lo = np.maximum(i - half_rows, bounds[run_of])
-    hi = np.minimum(i + half_rows + 1, bounds[run_of + 1])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = (sums[hi] - sums[lo]) / (counts[hi] - counts[lo])
-    return np.where(finite, mean, np.nan)
-
-
-def _run_bounds(runs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each row's run (start, end) bounds, and the bounds of all runs."""
-    n = len(runs)
-    bounds = np.concatenate([[0], np.flatnonzero(runs[1:] != runs[:-1]) + 1, [n]])
-    run_of = np.searchsorted(bounds, np.arange(n), side="right") - 1
-    return bounds[run_of], bounds[run_of + 1], bounds
-
-
 def _held_speed(
     ax: np.ndarray, runs: np.ndarray, dt_s: float, cfg: CoverageConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +99,7 @@ def _held_speed(
     if n == 0 or half_hold <= 0:
         return np.zeros(n, dtype=bool), np.zeros(n)
     v = np.cumsum(np.where(np.isfinite(ax), ax, 0.0)) * dt_s
-    first, end, bounds = _run_bounds(runs)
+    first, end, bounds = run_bounds(runs)
     # Range over the window clipped to the run: padding each run with its edge values keeps
     # the clipped window's max and min.
     span = np.empty(n)
@@ -242,7 +212,7 @@ def _tally(
     ok = in_band & np.isfinite(ax)
     t.unclassified_s = float(np.count_nonzero(~finite_v | (in_band & ~ok))) * dt_s
     thr = cfg.accel_threshold_mps2
-    mean_ax = _window_mean(ax, runs, round(cfg.phase_window_s / dt_s / 2))
+    mean_ax = window_mean(ax, runs, round(cfg.phase_window_s / dt_s / 2))
     held, trend = _held_speed(ax, runs, dt_s, cfg)
     # A held speed whose averaged ax already reads cruising stays so (the trend window may
     # reach into a launch next to it); otherwise its trend decides.
@@ -402,7 +372,7 @@ def coverage_of_sessions(
             excluded_all += 1
         keep = np.flatnonzero(mask)
         # A kept row whose predecessor was dropped (or another stretch's) starts a new run.
-        stretch = np.concatenate([[0], np.cumsum(np.diff(keep) != 1)]) if len(keep) else keep
+        stretch = stretches(keep)
         speed = np.asarray(session.column("speed_mps"), dtype=float)[keep]
         ax = np.asarray(session.column("ax_mps2"), dtype=float)[keep]
         station = np.asarray(session.column("station_m"), dtype=float)[keep]

@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from ndst_app.row_windows import recent_max, rows_into_run, window_mean
 from ndst_app.sim.track import Track
 
 # Edges of the curvature bands (1/m): radius > 2 km counts as straight; 1-2 km, 500 m-1 km
@@ -143,19 +144,26 @@ class DriverEnvelope:
         curvature_per_m: np.ndarray,
         cfg: EnvelopeConfig | None = None,
         taught_target_mps: np.ndarray | None = None,
+        runs: np.ndarray | None = None,
     ) -> DriverEnvelope:
         """From row-aligned arrays of the training rows (|curvature| of the road at each row;
         `taught_target_mps`: the targets the PB trains on, when they differ from the recorded
-        ones, e.g. the driver's own stops at target 0)."""
+        ones, e.g. the driver's own stops at target 0; `runs`: a run number per row,
+        `row_windows.runs_of_picks`, so that no time window reaches across a seam; None: one
+        unbroken drive)."""
         cfg = cfg or EnvelopeConfig()
         v = np.asarray(speed_mps, float)
+        runs = _runs_or_one(runs, len(v))
         ok = np.isfinite(v)
         if not ok.any():
             raise ValueError("the driver's envelope needs at least one row with a speed")
         taught = np.asarray(target_mps if taught_target_mps is None else taught_target_mps, float)
         fed = ok & np.isfinite(taught)
         target = np.asarray(target_mps, float)
-        settled = target >= _recent_max(target, int(cfg.overshoot_settle_s * cfg.control_hz)) - 0.5
+        settle = int(cfg.overshoot_settle_s * cfg.control_hz)
+        # A run's first `settle` rows have no history to tell: a target may just have dropped.
+        seen = rows_into_run(runs) >= settle
+        settled = seen & (target >= recent_max(target, runs, settle) - 0.5)
         moving = ok & np.isfinite(target) & (target >= 1.0) & (v >= 1.0) & settled
         over = v[moving] - target[moving]
         overshoot = float(np.quantile(over, cfg.overshoot_quantile)) if over.size else 0.0
@@ -175,7 +183,7 @@ class DriverEnvelope:
             enough = np.count_nonzero(sel) >= cfg.min_seconds_per_band * cfg.control_hz
             road_ay = v[sel] ** 2 * k[sel]
             accepted.append(float(np.quantile(road_ay, cfg.curve_quantile)) if enough else None)
-        ratio = _curve_ratio(v, target, ax, k, fast & np.isfinite(k), ay_max, cfg)
+        ratio = _curve_ratio(v, target, ax, k, fast & np.isfinite(k), ay_max, cfg, runs)
         return cls(
             max_speed_mps=float(np.max(v[ok])),
             overshoot_mps=max(0.0, overshoot),
@@ -221,18 +229,20 @@ class DriverEnvelope:
         target_mps: np.ndarray,
         ax_mps2: np.ndarray,
         clear_mps: np.ndarray,
+        runs: np.ndarray | None = None,
     ) -> DriverEnvelope:
         """This envelope with the driver's own level measured from row-aligned arrays (the
-        recorded target, the applied ax, each row's `clear_mps`): over rows where the target
-        had been steady for `overshoot_settle_s`, nothing ahead asked for less than the target
-        and the driver held their speed."""
+        recorded target, the applied ax, each row's `clear_mps`; `runs` as in `measure`):
+        over rows where the target had been steady for `overshoot_settle_s`, nothing ahead
+        asked for less than the target and the driver held their speed."""
         cfg = self.config
         hz = cfg.control_hz
         v = np.asarray(speed_mps, float)
+        runs = _runs_or_one(runs, len(v))
         target = np.asarray(target_mps, float)
-        steady = _steady(target, int(round(cfg.overshoot_settle_s * hz)))
+        steady = _steady(target, runs, int(round(cfg.overshoot_settle_s * hz)))
         ax = np.asarray(ax_mps2, float)
-        mean_ax = _centred_mean(ax, int(round(cfg.own_offset_window_s * hz)))
+        mean_ax = window_mean(ax, runs, int(round(cfg.own_offset_window_s * hz)) // 2)
         with np.errstate(invalid="ignore"):
             held = (
                 np.isfinite(v)
@@ -447,6 +457,7 @@ def _curve_ratio(
     usable: np.ndarray,
     ay_max: float,
     cfg: EnvelopeConfig,
+    runs: np.ndarray,
 ) -> float | None:
     """The share of the target the driver keeps in curves where grip did not limit them.
 
@@ -460,7 +471,7 @@ def _curve_ratio(
     """
     hz = cfg.control_hz
     window = int(round(cfg.ratio_settle_s * hz))
-    steady = _steady(target, window)
+    steady = _steady(target, runs, window)
     free = (
         usable
         & np.isfinite(target)
@@ -472,7 +483,8 @@ def _curve_ratio(
     rows = np.flatnonzero(free)
     if rows.size < cfg.min_seconds_per_band * hz:
         return None
-    cuts = np.flatnonzero(np.diff(rows) > 1) + 1
+    # A curve ends where its rows stop, or where its run does (a seam between two drives).
+    cuts = np.flatnonzero((np.diff(rows) > 1) | (np.diff(runs[rows]) != 0)) + 1
     per_curve = []
     for run in np.split(rows, cuts):
         if run.size < cfg.ratio_min_curve_s * hz:
@@ -487,34 +499,20 @@ def _curve_ratio(
     return float(np.quantile(per_curve, cfg.ratio_quantile))
 
 
-def _recent_max(x: np.ndarray, window: int) -> np.ndarray:
-    """Each row's highest value over itself and the `window` rows before it (NaN as -inf)."""
-    x = np.where(np.isfinite(x), x, -np.inf)
-    if window <= 0 or len(x) == 0:
-        return x
-    padded = np.concatenate([np.full(window, -np.inf), x])
-    return np.lib.stride_tricks.sliding_window_view(padded, window + 1).max(axis=1)
+def _runs_or_one(runs: np.ndarray | None, n: int) -> np.ndarray:
+    if runs is None:
+        return np.zeros(n, dtype=np.int64)
+    runs = np.asarray(runs)
+    if runs.shape != (n,):
+        raise ValueError(f"runs has shape {runs.shape}, expected ({n},)")
+    return runs
 
 
-def _steady(target: np.ndarray, window: int) -> np.ndarray:
-    """Rows whose target has stayed within 0.5 m/s over themselves and the `window` before."""
-    return _recent_max(target, window) + _recent_max(-target, window) <= 0.5
-
-
-def _centred_mean(x: np.ndarray, window: int) -> np.ndarray:
-    """Each row's mean over the `window` rows centred on it (NaN rows left out; NaN where
-    the window holds none)."""
-    ok = np.isfinite(x)
-    half = max(window // 2, 0)
-    # Prefix sums over windows clipped to the array: as long as the array whatever the window
-    # (np.convolve's "same" is as long as the longer of the two).
-    sums = np.concatenate([[0.0], np.cumsum(np.where(ok, x, 0.0))])
-    counts = np.concatenate([[0], np.cumsum(ok)])
-    i = np.arange(len(x))
-    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, len(x))
-    total, count = sums[hi] - sums[lo], counts[hi] - counts[lo]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+def _steady(target: np.ndarray, runs: np.ndarray, window: int) -> np.ndarray:
+    """Rows whose target has stayed within 0.5 m/s over themselves and the `window` rows
+    before them in their run; a run's first `window` rows cannot tell, so they are not."""
+    span = recent_max(target, runs, window) + recent_max(-target, runs, window)
+    return (rows_into_run(runs) >= window) & (span <= 0.5)
 
 
 def _offset(v: Any) -> float | None:
