@@ -54,6 +54,8 @@ ROADS: dict[str, dict[str, Any]] = {
     "circuit_test": {"track": "circuit-test", "target_speed_mps": 18.0, "laps": 1},
     # S-bends that reverse from one direction into the other; no model trained on them.
     "sbend_test": {"track": "sbend-test", "target_speed_mps": 18.0, "laps": 1},
+    # Hairpins of 35-40 m, tighter than any curve of a training track (60 m); open, 2.6 km.
+    "hairpin_test": {"track": "hairpin-test", "target_speed_mps": 18.0, "distance_m": 2500.0},
 }
 KEYS = (
     "distance_m",

@@ -70,6 +70,7 @@ def test_every_bundled_track_loads():
         "circuit-train",
         "circuit-test",
         "sbend-test",
+        "hairpin-test",
     }
     for name in bundled_track_names():
         load_track(name)
@@ -91,6 +92,15 @@ def test_sbend_track_is_s_bends_no_model_trained_on():
     assert "sbend-test" not in trained
     assert reversals("sbend-test") >= 12 > 2 >= max(reversals(n) for n in trained)
     assert load_track("sbend-test").min_radius_m == 70
+
+
+def test_hairpin_road_is_tighter_than_any_curve_a_model_trained_on():
+    card = json.loads((Path(__file__).parents[1] / "models/baseline/card.json").read_text())
+    trained = card["training_data"]["tracks"]
+    assert "hairpin-test" not in trained
+    hairpin = load_track("hairpin-test")
+    assert not hairpin.closed
+    assert hairpin.min_radius_m == 35 < 60 <= min(load_track(n).min_radius_m for n in trained)
 
 
 def test_pose_and_projection_round_trip():
