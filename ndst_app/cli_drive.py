@@ -79,6 +79,14 @@ class _DriveBar:
                 "track for too long (status no_progress)",
                 file=sys.stderr,
             )
+        if summary is not None and summary.status == "end_of_track":
+            # An open track can end before the asked duration or distance: say so, or a
+            # 300 s take that stopped at 270 s looks complete and short for no reason.
+            print(
+                f"note: the track ended after {summary.distance_m:.0f} m and "
+                f"{summary.duration_s:.1f} s, before the asked limit (status end_of_track)",
+                file=sys.stderr,
+            )
         if summary is not None and summary.off_road_events:
             print(f"warning: left the road {summary.off_road_events} time(s)", file=sys.stderr)
 
