@@ -18,10 +18,11 @@ and each seed:
 
 Usage: python scripts/evaluate_personas.py [--drivers "persona:calm;persona:sporty"]
        [--take guided|free|random] [--seeds 0,1,2] [--out runs/persona-eval] [--jobs 2]
-       [--models-dir models] [--duration 300] [--recipe balance_strength=0.5]
+       [--models-dir models] [--duration 300] [--sessions 1] [--recipe balance_strength=0.5]
        [--reference runs/an-earlier-run]
 
 `--recipe` changes PersonalizeConfig fields from the app's defaults (to compare a recipe);
+`--sessions N` records each take as N sessions of duration / N (a person's several sittings);
 `--reference` takes the BDM's and the drivers' own drives from an earlier run's results.json
 instead of driving them again (they do not depend on the PB). Takes and PBs already in OUT
 and the models folder are used again when they were made the same way.
@@ -73,9 +74,9 @@ FREE_STOP_AT_S = 120.0  # the free take's own stop
 FREE_STOP_HOLD_S = 4.0
 
 
-def driver_name(spec: str, take: str, seed: int) -> str:
+def driver_name(spec: str, take: str, seed: int, parts: int = 1) -> str:
     short = re.sub(r"[^A-Za-z0-9_.-]+", "-", spec.replace("persona:", "p-"))[:40].strip("-.")
-    return f"eval-{short}-{take}-s{seed}"
+    return f"eval-{short}-{take}{parts if parts > 1 else ''}-s{seed}"
 
 
 class OwnStop:
@@ -104,15 +105,31 @@ class OwnStop:
 
 
 def record_take(
-    spec: str, take: str, seed: int, sessions: Path, duration_s: float, take_track: str = TAKE_TRACK
-) -> str:
-    """The driver's take on `take_track`; returns the session folder. A complete take of
-    this driver already in `sessions` is used again (a rerun after a crash records nothing)."""
+    spec: str,
+    take: str,
+    seed: int,
+    sessions: Path,
+    duration_s: float,
+    take_track: str = TAKE_TRACK,
+    parts: int = 1,
+) -> list[str]:
+    """The driver's take on `take_track`, in `parts` sessions of duration_s / parts each (a
+    person who drives their five minutes in several sittings; part i > 0 follows programme
+    and driver seed seed + 1000 i); returns the session folders. Complete sessions of this
+    driver already in `sessions` are used again (a rerun after a crash records nothing)."""
     from ndst_app.data.session import list_sessions
 
-    done = [t for t in list_sessions(sessions, driver_name(spec, take, seed)) if t.meta.complete]
-    if done:
-        return str(done[-1].path)
+    name = driver_name(spec, take, seed, parts)
+    done = [str(t.path) for t in list_sessions(sessions, name) if t.meta.complete]
+    return done + [
+        _record_part(spec, take, seed + 1000 * i, sessions, duration_s / parts, take_track, name)
+        for i in range(len(done), parts)
+    ]
+
+
+def _record_part(
+    spec: str, take: str, seed: int, sessions: Path, duration_s: float, take_track: str, name: str
+) -> str:
     from ndst_app.policies import make_driver, parse_policy
     from ndst_app.recording import StopRule, record_headless
     from ndst_app.sim.targets import parse_target_profile
@@ -142,7 +159,7 @@ def record_take(
         StopRule(duration_s=duration_s),
         make,
         sessions,
-        driver_name(spec, take, seed),
+        name,
         "scripted",
         extra,
     )
@@ -173,17 +190,24 @@ def parse_recipe(text: str) -> dict[str, Any]:
 
 
 def train(
-    spec: str, take: str, seed: int, sessions: Path, models: Path, changes: dict[str, Any]
+    spec: str,
+    take: str,
+    seed: int,
+    sessions: Path,
+    models: Path,
+    changes: dict[str, Any],
+    parts: int = 1,
 ) -> dict[str, Any]:
     from ndst_app.workflows.personalize import PersonalizeJob, personalize
 
     config = recipe(seed, changes)
-    reused = trained_on_take(driver_name(spec, take, seed), sessions, models, asdict(config))
+    name = driver_name(spec, take, seed, parts)
+    reused = trained_on_take(name, sessions, models, asdict(config))
     if reused is not None:
         return reused
     t0 = time.perf_counter()
     r = personalize(
-        PersonalizeJob(driver_name(spec, take, seed), sessions, models, config=config),
+        PersonalizeJob(name, sessions, models, config=config),
         log=lambda m: None,
     )
     return {
@@ -295,6 +319,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/persona-eval"))
     ap.add_argument("--models-dir", type=Path, default=Path("models"))
     ap.add_argument("--duration", type=float, default=300.0, help="take length, s (300)")
+    ap.add_argument("--sessions", type=int, default=1, help="record the take in N sessions (1)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--take-track", default=TAKE_TRACK, help=f"track of the takes ({TAKE_TRACK})")
     ap.add_argument("--roads", default=",".join(ROADS), help="roads to drive, comma-separated")
@@ -317,7 +342,14 @@ def main() -> None:
     with ProcessPoolExecutor(args.jobs) as pool:
         takes = {
             (spec, seed): pool.submit(
-                record_take, spec, args.take, seed, sessions, args.duration, args.take_track
+                record_take,
+                spec,
+                args.take,
+                seed,
+                sessions,
+                args.duration,
+                args.take_track,
+                args.sessions,
             )
             for spec, seed in pairs
         }
@@ -325,7 +357,7 @@ def main() -> None:
         print(f"takes recorded: {len(takes)}", flush=True)
         trained = {
             (spec, seed): pool.submit(
-                train, spec, args.take, seed, sessions, args.models_dir, changes
+                train, spec, args.take, seed, sessions, args.models_dir, changes, args.sessions
             )
             for spec, seed in pairs
         }
@@ -353,6 +385,7 @@ def main() -> None:
         results = reused | {f"{k[0]}|{k[1]}": f.result() for k, f in jobs.items()}
     lines = [
         f"# Drivers from a {args.duration / 60:g}-minute {args.take} take on {args.take_track} "
+        + (f"in {args.sessions} sessions " if args.sessions > 1 else "")
         + (f"(app defaults, with {args.recipe})" if changes else "(app defaults)"),
         "",
     ]
@@ -406,6 +439,7 @@ def main() -> None:
             {
                 "take": args.take,
                 "take_track": args.take_track,
+                "sessions_per_take": args.sessions,
                 "recipe": changes,
                 "reference": str(args.reference) if args.reference else None,
                 "drivers": specs,
