@@ -16,7 +16,9 @@ MAX_DURATION_S = 86_400.0  # one day of simulated time
 MAX_DISTANCE_M = 2_000_000.0  # 2,000 km: a day at 23 m/s
 MAX_LAPS = 10_000  # laps of a closed track (the shortest bundled one: 28,000 km)
 NO_PROGRESS_S = 60.0  # a drive ends when the car has moved less than NO_PROGRESS_M this long
-NO_PROGRESS_M = 0.5  # along the track; a stop of the target profiles holds 3 s
+# Along the track: less than this in NO_PROGRESS_S (0.08 m/s on average) goes nowhere, also
+# for a car that creeps in stops and starts (a PB once rolled 0.3 m every 4 s for 30 min).
+NO_PROGRESS_M = 5.0
 
 
 def budget_problem(value: float | int | None, limit: float, unit: str) -> str | None:

@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -211,3 +212,25 @@ def test_no_progress_bar_prints_eta_nan():
     assert "nan" not in text and "eta    ?s" in text
     with pytest.raises(ValueError, match="finite total"):
         ProgressBar(float("inf"))
+
+
+def test_a_car_creeping_in_stops_and_starts_makes_no_progress():
+    # 0.3 m every 4 s (a PB that brakes to a stand each time the launch rule lets go) is
+    # 4.5 m a minute: going nowhere, and the drive ends.
+    from ndst_app.recording import ProgressWatch
+
+    watch = ProgressWatch(60.0)
+    stalled_at = None
+    for step in range(2 * 60 * 20):
+        t = step * 0.05
+        obs = SimpleNamespace(t_s=t, progress_m=0.3 * (step // 80))
+        if watch.stalled(obs):
+            stalled_at = t
+            break
+    assert stalled_at == pytest.approx(60.0, abs=0.1)
+    # Driving on at a walking pace is progress.
+    watch = ProgressWatch(60.0)
+    assert not any(
+        watch.stalled(SimpleNamespace(t_s=s * 0.05, progress_m=s * 0.05 * 1.5))
+        for s in range(3 * 60 * 20)
+    )

@@ -280,6 +280,26 @@ def test_a_pb_asking_a_throttle_too_small_to_roll_is_no_launch():
     assert u.throttle == pytest.approx(0.406) and "launch" in rules_of(d.last["guard"])
 
 
+def test_a_pb_asking_throttle_under_a_firm_brake_is_no_launch():
+    """The post-process cancels the throttle under a brake above firm_brake, so throttle 0.63
+    with brake 0.46 is a brake, not +0.17 of pedal: the rule acts after launch_after_s and
+    goes on acting while the car rolls, instead of letting go at 0.3 m/s and waiting 4 s."""
+    standing = replace(OBS, speed_mps=0.0, target_speed_mps=18.0)
+    d = make_driver([0.0, 0.395, -0.03], [0.0, 0.628, 0.46], None)
+    for _ in range(25):
+        u = d.act(standing)
+    assert u.throttle == pytest.approx(0.628) and u.brake == 0.0
+    assert "launch" in rules_of(d.last["guard"])
+    for v in (0.35, 1.0, 1.9):
+        u = d.act(replace(standing, speed_mps=v))
+        assert u.throttle == pytest.approx(0.628) and "launch" in rules_of(d.last["guard"])
+    # Under firm_brake the pedal is throttle - brake, as before: 0.3 - 0.1 launches gently.
+    d = make_driver([0.0, 0.395, -0.03], [0.0, 0.3, 0.1], None)
+    for _ in range(30):
+        u = d.act(standing)
+    assert u.throttle == pytest.approx(0.3) and d.last["guard"] == 0.0
+
+
 def test_with_an_envelope_a_pb_creeping_far_under_the_target_is_overruled_too():
     env = cruising_driver(top_mps=30.0)  # never above a target; top speed 30 m/s
     creep = replace(OBS, speed_mps=4.0, target_speed_mps=20.0)

@@ -302,6 +302,10 @@ class NeuralDriver:
         bdm, pb = self.policy.predict_frame(image, obs.speed_mps, self.pb_target_mps(obs), ahead)
         return self.decide(obs, bdm, pb)
 
+    def _launch_pedal(self, pb: np.ndarray) -> float:
+        throttle, brake = max(float(pb[1]), 0.0), max(float(pb[2]), 0.0)
+        return -brake if brake > self.post.firm_brake else throttle - brake
+
     def decide(self, obs: Observation, bdm: np.ndarray, pb: np.ndarray | None) -> Control:
         """The command from the networks' raw outputs for obs: guard, PB blend, post-process."""
         if not np.all(np.isfinite(bdm)) or (pb is not None and not np.all(np.isfinite(pb))):
@@ -332,10 +336,13 @@ class NeuralDriver:
             and obs.target_speed_mps >= g.launch_min_target_mps
         )
         self._still_s = self._still_s + self.dt_s if waiting and obs.speed_mps < 0.3 else 0.0
-        # The pedals as applied (a negative brake is no brake): a PB once asked throttle 0.026
-        # and brake -0.027, "0.053 of pedal", and the car stood for 60 s. A car that has not
-        # rolled for `launch_still_s` is not launching, whatever its PB asks.
-        pedal = max(float(pb[1]), 0.0) - max(float(pb[2]), 0.0) if pb is not None else 0.0
+        # The pedals as applied: a negative brake is no brake (a PB once asked throttle 0.026
+        # and brake -0.027, "0.053 of pedal", and the car stood for 60 s), and a firm brake
+        # cancels the throttle in the post-process (a PB asking throttle 0.63 and brake 0.46
+        # in a hairpin read as launching, +0.17, and stood, rolling 0.3 m/s every 4 s when the
+        # still clause let it go). A car that has not rolled for `launch_still_s` is not
+        # launching, whatever its PB asks.
+        pedal = self._launch_pedal(pb) if pb is not None else 0.0
         stuck = waiting and (pedal < g.launch_pedal or self._still_s >= g.launch_still_s)
         self._stuck_s = self._stuck_s + self.dt_s if stuck else 0.0
         if pb is not None and self.pb_weight > 0.0:
