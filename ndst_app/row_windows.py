@@ -15,6 +15,18 @@ from collections.abc import Sequence
 import numpy as np
 
 
+def runs_of(labels: np.ndarray | None, n: int, name: str = "segment_ids") -> np.ndarray:
+    """A run number per row, changing wherever `labels` (one per row: segment ids, or run
+    numbers already) does; None: one run. A `labels` of another length is refused, naming
+    it `name`."""
+    if labels is None or n == 0:
+        return np.zeros(n, dtype=np.int64)
+    ids = np.asarray(labels)
+    if ids.shape != (n,):
+        raise ValueError(f"{name} has shape {ids.shape}, expected ({n},)")
+    return np.concatenate([[0], np.cumsum(ids[1:] != ids[:-1])])
+
+
 def stretches(rows: np.ndarray) -> np.ndarray:
     """A run number per entry of `rows` (row indices of one drive, ascending), new wherever
     a row was skipped."""

@@ -43,7 +43,7 @@ from ndst_app.analysis.coverage_model import (
 )
 from ndst_app.analysis.metrics import load_session_track
 from ndst_app.data.session import Session
-from ndst_app.row_windows import run_bounds, stretches, window_mean
+from ndst_app.row_windows import run_bounds, runs_of, stretches, window_mean
 from ndst_app.sim.track import Track
 
 __all__ = [
@@ -74,16 +74,6 @@ class _Tally:
     launches: int = 0
     curve_approaches: int = 0
     total_s: float = 0.0
-
-
-def _runs(segment_ids: np.ndarray | None, n: int) -> np.ndarray:
-    """A run number per row, changing wherever the segment id does."""
-    if segment_ids is None or n == 0:
-        return np.zeros(n, dtype=np.int64)
-    ids = np.asarray(segment_ids)
-    if ids.shape != (n,):
-        raise ValueError(f"segment_ids has shape {ids.shape}, expected ({n},)")
-    return np.concatenate([[0], np.cumsum(ids[1:] != ids[:-1])])
 
 
 def _held_speed(
@@ -312,7 +302,7 @@ def coverage_of_arrays(
         station = np.atleast_1d(np.asarray(station_m, dtype=float))
         if station.shape != speed.shape:
             raise ValueError(f"station_m has shape {station.shape}, expected {speed.shape}")
-    runs = _runs(segment_ids, len(speed))
+    runs = runs_of(segment_ids, len(speed))
     dt_s = 1.0 / cfg.control_hz
     dropped = 0
     if left_out is not None:

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from ndst_app.row_windows import recent_max, rows_into_run, window_mean
+from ndst_app.row_windows import recent_max, rows_into_run, runs_of, window_mean
 from ndst_app.sim.track import Track
 
 # Edges of the curvature bands (1/m): radius > 2 km counts as straight; 1-2 km, 500 m-1 km
@@ -153,7 +153,7 @@ class DriverEnvelope:
         unbroken drive)."""
         cfg = cfg or EnvelopeConfig()
         v = np.asarray(speed_mps, float)
-        runs = _runs_or_one(runs, len(v))
+        runs = runs_of(runs, len(v), "runs")
         ok = np.isfinite(v)
         if not ok.any():
             raise ValueError("the driver's envelope needs at least one row with a speed")
@@ -238,7 +238,7 @@ class DriverEnvelope:
         cfg = self.config
         hz = cfg.control_hz
         v = np.asarray(speed_mps, float)
-        runs = _runs_or_one(runs, len(v))
+        runs = runs_of(runs, len(v), "runs")
         target = np.asarray(target_mps, float)
         steady = _steady(target, runs, int(round(cfg.overshoot_settle_s * hz)))
         ax = np.asarray(ax_mps2, float)
@@ -497,15 +497,6 @@ def _curve_ratio(
     if not per_curve:
         return None
     return float(np.quantile(per_curve, cfg.ratio_quantile))
-
-
-def _runs_or_one(runs: np.ndarray | None, n: int) -> np.ndarray:
-    if runs is None:
-        return np.zeros(n, dtype=np.int64)
-    runs = np.asarray(runs)
-    if runs.shape != (n,):
-        raise ValueError(f"runs has shape {runs.shape}, expected ({n},)")
-    return runs
 
 
 def _steady(target: np.ndarray, runs: np.ndarray, window: int) -> np.ndarray:

@@ -78,14 +78,18 @@ class PostProcess:
     firm_steer_factor: float = 0.9  # the authors' value
     brake_deadband: float = 0.02  # below: brake 0 (the authors: 0.2, see above)
 
+    def cancels_throttle(self, brake: float) -> bool:
+        """Whether `apply` drops the throttle for this brake whatever the throttle."""
+        return brake > min(self.hard_brake, self.firm_brake)
+
     def apply(self, steering: float, throttle: float, brake: float) -> Control:
         steering = min(1.0, max(-1.0, steering))
         throttle = min(1.0, max(0.0, throttle))
         brake = min(1.0, max(0.0, brake))
-        if brake > self.hard_brake:
-            return Control(steering * self.hard_steer_factor, 0.0, brake)
-        if brake > self.firm_brake:
-            return Control(steering * self.firm_steer_factor, 0.0, brake)
+        if self.cancels_throttle(brake):
+            hard = brake > self.hard_brake
+            factor = self.hard_steer_factor if hard else self.firm_steer_factor
+            return Control(steering * factor, 0.0, brake)
         if brake < self.brake_deadband:
             return Control(steering, throttle, 0.0)
         # Gentle braking: the pedals are exclusive, the larger one wins.
@@ -304,7 +308,7 @@ class NeuralDriver:
 
     def _launch_pedal(self, pb: np.ndarray) -> float:
         throttle, brake = max(float(pb[1]), 0.0), max(float(pb[2]), 0.0)
-        return -brake if brake > self.post.firm_brake else throttle - brake
+        return -brake if self.post.cancels_throttle(brake) else throttle - brake
 
     def decide(self, obs: Observation, bdm: np.ndarray, pb: np.ndarray | None) -> Control:
         """The command from the networks' raw outputs for obs: guard, PB blend, post-process."""
