@@ -193,7 +193,8 @@ def measured_envelope(
         runs=runs,
     )
     # The own level and the progress pedal need the road ahead of each row, so the curve
-    # bounds come first; the progress pedal counts from the own level, so that comes next.
+    # bounds come first; the aimed speed and the progress pedal count from the own level, so
+    # that comes next.
     tracks = load_session_tracks(sessions)
     clear = cat(
         [
@@ -202,6 +203,9 @@ def measured_envelope(
         ]
     )
     envelope = envelope.with_own_offset(speed, target, ax, clear, runs)
+    # The level a cut-short fastest stretch was heading for raises the top speed, and so the
+    # speeds the progress pedal counts as far below.
+    envelope = envelope.with_aim(speed, target, ax, runs)
     return envelope.with_progress(
         speed,
         taught,

@@ -535,3 +535,75 @@ def test_above_its_drivers_own_level_under_the_target_the_pb_cannot_push_on():
     slow = replace(env, progress_pedal=floors)
     assert slow.progress_floor(16.0, 20.0, np.inf) == 0.0
     assert slow.progress_floor(15.0, 20.0, np.inf) == pytest.approx(0.2)
+
+
+def fast_stretch(top_mps: float, then_ax_mps2: float, n_up: int = 400) -> tuple[np.ndarray, ...]:
+    """A take's fastest stretch: 20 s at 0.3 m/s^2 up to `top_mps` under a 29 m/s target,
+    then 10 s at `then_ax_mps2` (braking for a curve, or holding the speed reached)."""
+    up = np.linspace(top_mps - 6.0, top_mps, n_up)
+    after = top_mps + then_ax_mps2 * np.arange(1, 201) / 20.0
+    speed = np.concatenate([up, after])
+    target = np.full(len(speed), 29.0)
+    ax = np.concatenate([np.full(n_up, 0.3), np.full(200, then_ax_mps2)])
+    return speed, target, ax
+
+
+def test_a_fastest_stretch_cut_short_sets_the_top_speed_to_where_the_driver_was_heading():
+    # A driver who keeps 1.5 m/s under the target (own level 27.5), still accelerating at
+    # 25 m/s when a curve made them brake: the top-speed bound is the 27.5 they were heading for.
+    base = replace(cruising_driver(top_mps=25.0), own_offset_mps=-1.5)
+    cut = base.with_aim(*fast_stretch(25.0, -1.0))
+    assert cut.aimed_speed_mps == pytest.approx(27.5)
+    assert cut.top_speed_mps() == pytest.approx(27.5 * 1.03)
+    assert "still accelerating toward" in cut.limits_text() and "27.5" in cut.limits_text()
+    assert "heading for 27.5" in cut.describe()
+    # Reached their level (within aim_margin_mps of it) and held it: their fastest stands.
+    held = base.with_aim(*fast_stretch(26.8, 0.0))
+    assert held.aimed_speed_mps is None
+    assert held.top_speed_mps() == pytest.approx(base.top_speed_mps())
+    # Coasting into their fastest (not accelerating): a speed they chose, not one cut short.
+    speed, target, ax = fast_stretch(25.0, -1.0)
+    assert base.with_aim(speed, target, np.where(ax > 0, 0.05, ax)).aimed_speed_mps is None
+    # A driver who kept to the target is heading for the target itself.
+    to_target = replace(base, own_offset_mps=None).with_aim(*fast_stretch(25.0, -1.0))
+    assert to_target.aimed_speed_mps == pytest.approx(29.0)
+
+
+def test_the_aim_window_stays_inside_the_run_of_the_fastest_row():
+    base = replace(cruising_driver(top_mps=25.0), own_offset_mps=-1.5)
+    speed, target, ax = fast_stretch(25.0, -1.0)
+    top = int(np.argmax(speed))
+    # The fastest row opens a new run (a second session starting at speed): no row of its
+    # run shows the driver accelerating there, so nothing says the stretch was cut short.
+    runs = np.where(np.arange(len(speed)) < top, 0, 1)
+    assert base.with_aim(speed, target, ax, runs).aimed_speed_mps is None
+    assert base.with_aim(speed, target, ax, np.zeros(len(speed), int)).aimed_speed_mps == (
+        pytest.approx(27.5)
+    )
+
+
+def test_the_aimed_speed_round_trips_and_an_old_card_keeps_the_fastest_as_the_top():
+    cut = replace(cruising_driver(top_mps=25.0), own_offset_mps=-1.5).with_aim(
+        *fast_stretch(25.0, -1.0)
+    )
+    assert DriverEnvelope.from_dict(cut.to_dict()) == cut
+    old = cut.to_dict()
+    del old["aimed_speed_mps"]
+    assert DriverEnvelope.from_dict(old).aimed_speed_mps is None
+    for bad in (-1.0, float("nan"), "27", True):
+        with pytest.raises(ValueError, match="aimed_speed_mps"):
+            DriverEnvelope.from_dict(cut.to_dict() | {"aimed_speed_mps": bad})
+
+
+def test_a_pb_whose_drivers_fastest_stretch_was_cut_short_may_go_on_to_their_level():
+    cut = replace(cruising_driver(top_mps=25.0), own_offset_mps=-1.5).with_aim(
+        *fast_stretch(25.0, -1.0)
+    )
+    on_straight = replace(OBS, speed_mps=26.0, target_speed_mps=29.0)
+    assert make_driver([0.0, 0.2, 0.0], [0.0, 0.9, 0.0], cut).act(on_straight).throttle == (
+        pytest.approx(0.9)
+    )
+    # Past the level they were heading for, the target's bound holds it as before.
+    d = make_driver([0.0, 0.2, 0.0], [0.0, 0.9, 0.0], cut)
+    assert d.act(replace(on_straight, speed_mps=28.6)).throttle == 0.0
+    assert rules_of(d.last["guard"]) == ["target_speed"]

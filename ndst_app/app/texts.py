@@ -387,7 +387,7 @@ def envelope_note(envelope: Mapping[str, Any] | None) -> str:
             f" A target above {taught[1]:g} m/s reads as {taught[1]:g} m/s to it, the highest"
             " your take had."
         )
-    if env.max_speed_mps < TOP_BAND_MPS:
+    if max(env.max_speed_mps, env.aimed_speed_mps or 0.0) < TOP_BAND_MPS:
         text += (
             f" Your take never went above {env.max_speed_mps:.0f} m/s: for a PB that drives"
             " faster, record a guided take with long straights (personal-train)."

@@ -8,7 +8,12 @@ the car above it only as far as the BDM itself goes. So a PB never takes the car
 neither its driver nor the BDM would go.
 
 Three bounds from above, the lowest applies:
-- top speed: the highest speed the driver drove, plus `speed_margin_frac`;
+- top speed: the highest speed the driver drove, plus `speed_margin_frac`; or, when the take
+  ended their fastest stretch for them (at their fastest they were still accelerating, more
+  than `aim_margin_mps` under their own level at the target), the level they were heading
+  for (`aimed_speed_mps`). A gentle driver's fastest on circuit-train's 450 m straights was
+  25 m/s while accelerating toward a 29 m/s target they held at 27.5; held to 25, their PB
+  never drove a long straight as they would (docs/results.md);
 - target: the target plus the driver's own overshoot (the 99th percentile of speed - target,
   away from the 10 s after a target drop) plus `target_margin_mps`: a driver who always kept
   to the target is held to it. A driver who kept *under* it is held to their own level: where
@@ -106,6 +111,11 @@ class EnvelopeConfig:
     own_offset_window_s: float = 10.0
     own_offset_ax_mps2: float = 0.1
     own_offset_min_s: float = 10.0  # held on a clear road for less: not measured
+    # The fastest stretch was cut short (`aimed_speed_mps`) when, at the fastest row, the
+    # speed was more than this under the driver's own level at that target ...
+    aim_margin_mps: float = 1.0
+    aim_window_s: float = 5.0  # ... and ax averaged over this long before it was above
+    # `own_offset_ax_mps2`: the driver was still accelerating, not holding a speed they chose.
 
 
 @dataclass(frozen=True)
@@ -132,6 +142,10 @@ class DriverEnvelope:
     # `overshoot_quantile` of speed - target), m/s, kept only when below 0: a driver who kept
     # under the target. None: they reached it, the take did not show it, or an older card.
     own_offset_mps: float | None = None
+    # The speed the driver was heading for when their fastest stretch ended, still
+    # accelerating: their own level at the target there (above `max_speed_mps`). None: they
+    # chose their top speed (or an older card); the top-speed bound is then their fastest.
+    aimed_speed_mps: float | None = None
 
     # -- measuring ------------------------------------------------------------------------------
     @classmethod
@@ -257,6 +271,33 @@ class DriverEnvelope:
         level = float(np.quantile(v[held] - target[held], cfg.overshoot_quantile))
         return replace(self, own_offset_mps=level if level < 0.0 else None)
 
+    def with_aim(
+        self,
+        speed_mps: np.ndarray,
+        target_mps: np.ndarray,
+        ax_mps2: np.ndarray,
+        runs: np.ndarray | None = None,
+    ) -> DriverEnvelope:
+        """This envelope with `aimed_speed_mps` measured from row-aligned arrays (the
+        recorded target, the applied ax; `runs` as in `measure`); after `with_own_offset`,
+        since the level they were heading for is their own."""
+        cfg = self.config
+        v = np.asarray(speed_mps, float)
+        runs = runs_of(runs, len(v), "runs")
+        target = np.asarray(target_mps, float)
+        ok = np.isfinite(v) & np.isfinite(target)
+        if not ok.any():
+            return replace(self, aimed_speed_mps=None)
+        top = int(np.flatnonzero(ok)[np.argmax(v[ok])])
+        level = float(self.own_level_mps(target[top]))
+        window = int(round(cfg.aim_window_s * cfg.control_hz))
+        first = top - min(window, int(rows_into_run(runs)[top]))
+        ax = np.asarray(ax_mps2, float)[first:top]
+        ax = ax[np.isfinite(ax)]
+        accelerating = ax.size > 0 and float(np.mean(ax)) > cfg.own_offset_ax_mps2
+        cut_short = accelerating and v[top] < level - cfg.aim_margin_mps
+        return replace(self, aimed_speed_mps=level if cut_short else None)
+
     # -- reading --------------------------------------------------------------------------------
     def far_below(
         self, speed_mps: np.ndarray, target_mps: np.ndarray, clear_mps: np.ndarray
@@ -321,7 +362,9 @@ class DriverEnvelope:
         return float(target)
 
     def top_speed_mps(self) -> float:
-        return self.max_speed_mps * (1.0 + self.config.speed_margin_frac)
+        """The top-speed bound: the driver's fastest, or the speed they were heading for."""
+        top = max(self.max_speed_mps, self.aimed_speed_mps or 0.0)
+        return top * (1.0 + self.config.speed_margin_frac)
 
     def own_level_mps(self, target_mps: Any) -> Any:
         """The speed the driver would hold under this target: the target, or less for a
@@ -399,6 +442,9 @@ class DriverEnvelope:
             taught_error_mps=_pair(d.get("taught_error_mps"), "taught_error_mps"),
             progress_pedal=_progress(d.get("progress_pedal"), cfg),
             own_offset_mps=_offset(d.get("own_offset_mps")),
+            aimed_speed_mps=None
+            if d.get("aimed_speed_mps") is None
+            else _number(d.get("aimed_speed_mps"), "aimed_speed_mps"),
         )
 
     def limits_text(self) -> str:
@@ -411,10 +457,16 @@ class DriverEnvelope:
             )
         else:
             to_target = f"at most {over:.2f} m/s above a target"
-        text = (
-            f"It drives at most {self.top_speed_mps():.1f} m/s (your fastest in the take, "
-            f"{self.max_speed_mps:.1f} m/s, +{self.config.speed_margin_frac:.0%}) and " + to_target
-        )
+        margin = f"+{self.config.speed_margin_frac:.0%}"
+        if self.aimed_speed_mps is not None and self.aimed_speed_mps > self.max_speed_mps:
+            why = (
+                f"the speed you were still accelerating toward when your fastest stretch "
+                f"ended, {self.aimed_speed_mps:.1f} m/s, {margin}; your fastest was "
+                f"{self.max_speed_mps:.1f} m/s"
+            )
+        else:
+            why = f"your fastest in the take, {self.max_speed_mps:.1f} m/s, {margin}"
+        text = f"It drives at most {self.top_speed_mps():.1f} m/s ({why}) and " + to_target
         if self.curve_ratio is not None:
             text += f"; in curves at most {self.curve_ratio:.0%} of the target, as you drove"
         if self.progress_pedal is not None and any(self.progress_pedal):
@@ -425,8 +477,13 @@ class DriverEnvelope:
         """One line for logs and the app."""
         curves = ", ".join("-" if a is None else f"{a:.2f}" for a in self.curve_ay_mps2)
         return (
-            f"top speed {self.max_speed_mps:.1f} m/s, {self.overshoot_mps:.1f} m/s over the "
-            f"target at most, "
+            f"top speed {self.max_speed_mps:.1f} m/s"
+            + (
+                f" (heading for {self.aimed_speed_mps:.1f} m/s)"
+                if self.aimed_speed_mps is not None
+                else ""
+            )
+            + f", {self.overshoot_mps:.1f} m/s over the target at most, "
             + (
                 f"own level {self.own_offset_mps:+.1f} m/s against the target, "
                 if self.own_offset_mps is not None

@@ -32,8 +32,9 @@ class DriveConfig(Route):
     # the session's driver name (letters, digits, _ . -); default: the policy's (baseline,
     # the personal driver's name, ...)
     label: str | None = None
-    # End the drive, status "no_progress", when the car has moved less than 0.5 m along the
-    # track for this much simulated time (a PB that never launches); None: never.
+    # End the drive, status "no_progress", when the car has moved less than NO_PROGRESS_M
+    # (ndst_app/limits.py) along the track for this much simulated time (a PB that never
+    # launches); None: never.
     no_progress_s: float | None = NO_PROGRESS_S
 
 
