@@ -249,10 +249,13 @@ def trained_on_take(
 
 
 def run_drive(
-    policy: str, road: str, out: Path, models: Path, max_m: float | None = None
+    policy: str, road: str, out: Path, models: Path, max_m: float | None = None, seed: int = 0
 ) -> dict[str, Any]:
+    """One drive of `policy` on `road` (`seed`: the driver's noise; the references are 0)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    cfg = DriveConfig(policy=policy, out_dir=out / road, models_dir=models, **ROADS[road])
+    cfg = DriveConfig(
+        policy=policy, out_dir=out / road, models_dir=models, seed=seed, **ROADS[road]
+    )
     if max_m is not None:  # a quick look at the plumbing, not a result
         cfg = replace(cfg, laps=None, distance_m=min(max_m, cfg.distance_m or max_m))
     r = drive(cfg)

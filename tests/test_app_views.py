@@ -313,6 +313,10 @@ def test_the_done_message_names_a_slow_takes_limit_and_the_track_that_lifts_it()
     assert "personal-train" in note
     fast = envelope_note(slow | {"max_speed_mps": 32.0})
     assert "at most 33.0 m/s" in fast and "personal-train" not in fast
+    # Cut short on the way to 29 m/s: the PB may go on to 29, and no track needs naming.
+    heading = envelope_note(slow | {"aimed_speed_mps": 29.0})
+    assert "at most 29.9 m/s" in heading and "still accelerating toward" in heading
+    assert "your fastest was 24.0 m/s" in heading and "personal-train" not in heading
     free = envelope_note(slow | {"taught_target_mps": [0.0, 20.0]})
     assert "A target above 20 m/s reads as 20 m/s" in free
     assert envelope_note(None) == "" and envelope_note(slow | {"max_speed_mps": "x"}) == ""
