@@ -14,7 +14,8 @@ Usage: python scripts/driver_spread.py --drivers "persona:calm;persona:sporty"
        --roads straight,ndst_test,circuit_test --seeds 0,1,2 --out runs/spread
        [--reference runs/pe-now] [--run runs/pe-now] [--jobs 2]
 `--reference`: seed 0's drives from an earlier evaluate_personas run (they are its
-references) instead of driving them again. Writes OUT/results.json and OUT/results.md.
+references) instead of driving them again. Writes OUT/results.json and OUT/results.md; the
+drives already in OUT/results.json are used again.
 """
 
 from __future__ import annotations
@@ -69,13 +70,17 @@ def main() -> None:
     if args.reference is not None:
         reference = json.loads((args.reference / "results.json").read_text())["drives"]
     args.out.mkdir(parents=True, exist_ok=True)
-    drives: dict[str, Any] = {}
+    # A rerun (say, with --run once that run has finished) drives nothing driven already.
+    done = args.out / "results.json"
+    drives: dict[str, Any] = json.loads(done.read_text())["drives"] if done.exists() else {}
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         jobs = {}
         for spec in specs:
             for road in roads:
                 for seed in seeds:
                     key = f"{spec}|{road}|{seed}"
+                    if key in drives:
+                        continue
                     if seed == seeds[0] and f"{spec}|{road}" in reference:
                         drives[key] = reference[f"{spec}|{road}"]
                         continue
