@@ -607,3 +607,43 @@ def test_a_pb_whose_drivers_fastest_stretch_was_cut_short_may_go_on_to_their_lev
     d = make_driver([0.0, 0.2, 0.0], [0.0, 0.9, 0.0], cut)
     assert d.act(replace(on_straight, speed_mps=28.6)).throttle == 0.0
     assert rules_of(d.last["guard"]) == ["target_speed"]
+
+
+def test_beyond_a_cut_short_fastest_stretch_the_pb_keeps_its_drivers_acceleration_to_their_level():
+    """Step the car on straight-10km at a 29 m/s target: the driver kept 1.5 m/s under it and
+    was cut short at 25 m/s still accelerating at 0.3 m/s^2. A PB that fades to 0.1 of
+    throttle there is carried on to 1 m/s under the level they were heading for, no further."""
+    from ndst_app.config import VehicleConfig
+    from ndst_app.sim import vehicle
+
+    cut = replace(cruising_driver(top_mps=25.0), own_offset_mps=-1.5).with_aim(
+        *fast_stretch(25.0, -1.0)
+    )
+    assert cut.aim_accel_mps2 == pytest.approx(0.3)
+    at = replace(OBS, speed_mps=25.5, target_speed_mps=29.0, station_m=100.0)
+    assert cut.progress_accel_mps2(25.5, 29.0, np.inf) == pytest.approx(0.3)
+    assert cut.progress_accel_mps2(24.5, 29.0, np.inf) == 0.0  # within the take: its pedal's
+    assert cut.progress_accel_mps2(26.6, 29.0, np.inf) == 0.0  # within 1 m/s of the level
+    assert cut.progress_accel_mps2(25.5, 29.0, 26.0) == 0.0  # a curve ahead asks for less
+    assert cut.progress_accel_mps2(25.5, 20.0, np.inf) == 0.0  # a lower target's level
+    d = make_driver([0.0, 0.1, 0.0], [0.0, 0.1, 0.0], cut)
+    d.track = load_track("straight-10km")
+    pedal = vehicle.throttle_brake_for_accel(VehicleConfig(), 25.5, 0.3)[0]
+    assert d.act(at).throttle == pytest.approx(pedal) and pedal > 0.1
+    assert rules_of(d.last["guard"]) == ["progress"]
+
+    def run(driver: NeuralDriver) -> list[float]:
+        cfg, state, speeds = VehicleConfig(), vehicle.initial_state(0.0, 0.0, 0.0, 25.0), []
+        for i in range(int(60 / 0.05)):
+            obs = replace(at, frame=i, speed_mps=state.speed_mps, station_m=state.x_m)
+            state = vehicle.step(cfg, state, driver.act(obs), 0.05)
+            speeds.append(state.speed_mps)
+        return speeds
+
+    carried = run(d)
+    assert min(carried[-200:]) > 26.0 and max(carried) < 29.0 - 1.5 - 1.0 + 0.2
+    # An older card (no aimed speed) leaves the PB its own pedal, and it fades.
+    old = make_driver([0.0, 0.1, 0.0], [0.0, 0.1, 0.0], replace(cut, aimed_speed_mps=None))
+    old.track = d.track
+    assert old.act(at).throttle == pytest.approx(0.1)
+    assert max(run(old)[-200:]) < 25.0

@@ -38,7 +38,11 @@ per band of speed, the `progress_quantile` of their own pedal (throttle - brake,
 command the PB trains on) in those rows. Bands the take hardly drove, and bands where the driver
 sometimes lifted off there, give no bound (0). While driving, in the same situation, the guard
 gives the PB at least that pedal: a PB once gave up halfway to the target on a clear
-straight, holding less throttle than its driver ever held there (docs/results.md).
+straight, holding less throttle than its driver ever held there (docs/results.md). Beyond
+the take's fastest speed, for a driver whose fastest stretch was cut short, the take shows no
+pedal, only that they were still on their way: there the bound from below is the acceleration
+they still had (`aim_accel_mps2`, `progress_accel_mps2`), up to `aim_margin_mps` under the level
+they were heading for; the guard turns it into a pedal with the car's model.
 
 The envelope also keeps the range of targets the PB was taught (`taught_target_mps`) and of
 target - speed (`taught_error_mps`): while driving, the PB reads a target beyond them as the
@@ -146,6 +150,8 @@ class DriverEnvelope:
     # accelerating: their own level at the target there (above `max_speed_mps`). None: they
     # chose their top speed (or an older card); the top-speed bound is then their fastest.
     aimed_speed_mps: float | None = None
+    # With it: their mean acceleration over `aim_window_s` before that fastest row, m/s^2.
+    aim_accel_mps2: float | None = None
 
     # -- measuring ------------------------------------------------------------------------------
     @classmethod
@@ -294,9 +300,11 @@ class DriverEnvelope:
         first = top - min(window, int(rows_into_run(runs)[top]))
         ax = np.asarray(ax_mps2, float)[first:top]
         ax = ax[np.isfinite(ax)]
-        accelerating = ax.size > 0 and float(np.mean(ax)) > cfg.own_offset_ax_mps2
-        cut_short = accelerating and v[top] < level - cfg.aim_margin_mps
-        return replace(self, aimed_speed_mps=level if cut_short else None)
+        accel = float(np.mean(ax)) if ax.size else 0.0
+        cut_short = accel > cfg.own_offset_ax_mps2 and v[top] < level - cfg.aim_margin_mps
+        if not cut_short:
+            return replace(self, aimed_speed_mps=None, aim_accel_mps2=None)
+        return replace(self, aimed_speed_mps=level, aim_accel_mps2=accel)
 
     # -- reading --------------------------------------------------------------------------------
     def far_below(
@@ -332,6 +340,17 @@ class DriverEnvelope:
             return 0.0
         band = int(np.digitize(speed_mps, self.config.progress_speed_edges_mps))
         return self.progress_pedal[min(band, len(self.progress_pedal) - 1)]
+
+    def progress_accel_mps2(self, speed_mps: float, target_mps: float, clear_mps: float) -> float:
+        """Beyond the take's fastest speed and more than `aim_margin_mps` under the level a
+        cut-short driver was heading for (at this target), on a clear road: the acceleration
+        they still had when the stretch was cut (0: none applies). The take shows no pedal
+        there, only that they were still on their way."""
+        if self.aimed_speed_mps is None or not self.aim_accel_mps2:
+            return 0.0
+        level = min(self.aimed_speed_mps, float(self.own_level_mps(target_mps)))
+        on_the_way = self.max_speed_mps <= speed_mps < level - self.config.aim_margin_mps
+        return self.aim_accel_mps2 if on_the_way and clear_mps >= level else 0.0
 
     def curve_speed_mps(self, curvature_per_m: np.ndarray, target_mps: float) -> np.ndarray:
         """The speed bound of each |curvature| at this target (inf on straight road)."""
@@ -442,9 +461,8 @@ class DriverEnvelope:
             taught_error_mps=_pair(d.get("taught_error_mps"), "taught_error_mps"),
             progress_pedal=_progress(d.get("progress_pedal"), cfg),
             own_offset_mps=_offset(d.get("own_offset_mps")),
-            aimed_speed_mps=None
-            if d.get("aimed_speed_mps") is None
-            else _number(d.get("aimed_speed_mps"), "aimed_speed_mps"),
+            aimed_speed_mps=_optional(d, "aimed_speed_mps"),
+            aim_accel_mps2=_optional(d, "aim_accel_mps2"),
         )
 
     def limits_text(self) -> str:
@@ -462,7 +480,8 @@ class DriverEnvelope:
             why = (
                 f"the speed you were still accelerating toward when your fastest stretch "
                 f"ended, {self.aimed_speed_mps:.1f} m/s, {margin}; your fastest was "
-                f"{self.max_speed_mps:.1f} m/s"
+                f"{self.max_speed_mps:.1f} m/s, and on a clear road beyond it it keeps at "
+                f"least the {self.aim_accel_mps2 or 0.0:.2f} m/s^2 you were accelerating at"
             )
         else:
             why = f"your fastest in the take, {self.max_speed_mps:.1f} m/s, {margin}"
@@ -569,6 +588,10 @@ def _offset(v: Any) -> float | None:
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v >= 0:
         raise ValueError(f"envelope.own_offset_mps must be a finite number < 0 or null, got {v!r}")
     return float(v)
+
+
+def _optional(d: dict[str, Any], name: str) -> float | None:
+    return None if d.get(name) is None else _number(d.get(name), name)
 
 
 def _number(v: Any, name: str) -> float:

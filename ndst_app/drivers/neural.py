@@ -33,8 +33,11 @@ car inside what its driver or the BDM would do:
   time; no driver showed it that, and the bound already says where a curve asks for less;
 - progress: far below the target on a clear road, the PB's pedal is at least the one its
   driver kept there (`DriverEnvelope.progress_floor`), unless the BDM brakes firmly or the
-  car corners past `max_ay_mps2`. It only ever acts below the envelope's bounds, so it
-  takes the car nowhere faster than the driver went.
+  car corners past `max_ay_mps2`; and beyond the take's fastest speed, for a driver whose
+  fastest stretch was cut short while accelerating, the pedal for the acceleration they
+  still had, up to `aim_margin_mps` under the level they were heading for. It only ever
+  acts below the envelope's bounds, so it takes the car nowhere faster than the driver
+  went or was going.
 Every step where a rule changed the PB's output counts as one intervention, and each rule's
 steps are counted by name (`GUARD_RULES`); the per-step `guard` value is the bit mask of the
 rules that acted (bit i = GUARD_RULES[i]).
@@ -56,6 +59,7 @@ from ndst_app.nn.pb import NDST
 from ndst_app.nn.preprocess import ACTION_HIGH, ACTION_LOW
 from ndst_app.sim.lookahead import LookaheadConfig, curvature_lookahead
 from ndst_app.sim.track import Track
+from ndst_app.sim.vehicle import throttle_brake_for_accel
 from ndst_app.types import Control, Observation
 
 
@@ -197,17 +201,25 @@ class NeuralDriver:
         return min(bounds)
 
     def progress_floor(self, obs: Observation) -> float:
-        """The least pedal the driver kept in this state: far below the target on a clear road
-        (drivers/envelope.py); 0 when it does not apply or the road ahead is unknown."""
+        """The least pedal the driver kept in this state: far below the target on a clear road,
+        or beyond the take's fastest on the way to the level they were heading for, the pedal
+        for the acceleration they still had (drivers/envelope.py); 0 when neither applies or
+        the road ahead is unknown."""
         env = self.envelope
-        if env is None or env.progress_pedal is None or self.track is None:
+        if env is None or self.track is None:
             return 0.0
-        # The road-ahead scan only where the floor could bind: near the target (most steps)
+        v, target = obs.speed_mps, obs.target_speed_mps
+        # The road-ahead scan only where a floor could bind: near the target (most steps)
         # the rule cannot act whatever the road holds.
-        if env.progress_floor(obs.speed_mps, obs.target_speed_mps, math.inf) <= 0.0:
+        could = env.progress_floor(v, target, math.inf) > 0.0
+        if not could and env.progress_accel_mps2(v, target, math.inf) <= 0.0:
             return 0.0
-        clear = env.clear_road_mps(self.track, obs.station_m, obs.speed_mps, obs.target_speed_mps)
-        return env.progress_floor(obs.speed_mps, obs.target_speed_mps, clear)
+        clear = env.clear_road_mps(self.track, obs.station_m, v, target)
+        floor = env.progress_floor(v, target, clear)
+        accel = env.progress_accel_mps2(v, target, clear)
+        if accel > 0.0:
+            floor = max(floor, throttle_brake_for_accel(self.vehicle, v, accel)[0])
+        return floor
 
     def guarded(
         self,
