@@ -622,7 +622,9 @@ def test_beyond_a_cut_short_fastest_stretch_the_pb_keeps_its_drivers_acceleratio
     assert cut.aim_accel_mps2 == pytest.approx(0.3)
     at = replace(OBS, speed_mps=25.5, target_speed_mps=29.0, station_m=100.0)
     assert cut.progress_accel_mps2(25.5, 29.0, np.inf) == pytest.approx(0.3)
-    assert cut.progress_accel_mps2(24.5, 29.0, np.inf) == 0.0  # within the take: its pedal's
+    # From the speeds of its last 5 s of acceleration (25 - 0.3 x 5 = 23.5) ...
+    assert cut.progress_accel_mps2(24.0, 29.0, np.inf) == pytest.approx(0.3)
+    assert cut.progress_accel_mps2(23.4, 29.0, np.inf) == 0.0  # below: its pedal floor's
     assert cut.progress_accel_mps2(26.6, 29.0, np.inf) == 0.0  # within 1 m/s of the level
     assert cut.progress_accel_mps2(25.5, 29.0, 26.0) == 0.0  # a curve ahead asks for less
     assert cut.progress_accel_mps2(25.5, 20.0, np.inf) == 0.0  # a lower target's level

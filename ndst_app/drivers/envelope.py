@@ -40,9 +40,10 @@ sometimes lifted off there, give no bound (0). While driving, in the same situat
 gives the PB at least that pedal: a PB once gave up halfway to the target on a clear
 straight, holding less throttle than its driver ever held there (docs/results.md). Beyond
 the take's fastest speed, for a driver whose fastest stretch was cut short, the take shows no
-pedal, only that they were still on their way: there the bound from below is the acceleration
-they still had (`aim_accel_mps2`, `progress_accel_mps2`), up to `aim_margin_mps` under the level
-they were heading for; the guard turns it into a pedal with the car's model.
+pedal, only that they were still on their way: from the speeds of their last seconds of
+acceleration up to `aim_margin_mps` under the level they were heading for, the bound from below
+is the acceleration they still had (`aim_accel_mps2`, `progress_accel_mps2`); the guard turns it
+into a pedal with the car's model.
 
 The envelope also keeps the range of targets the PB was taught (`taught_target_mps`) and of
 target - speed (`taught_error_mps`): while driving, the PB reads a target beyond them as the
@@ -342,14 +343,17 @@ class DriverEnvelope:
         return self.progress_pedal[min(band, len(self.progress_pedal) - 1)]
 
     def progress_accel_mps2(self, speed_mps: float, target_mps: float, clear_mps: float) -> float:
-        """Beyond the take's fastest speed and more than `aim_margin_mps` under the level a
-        cut-short driver was heading for (at this target), on a clear road: the acceleration
-        they still had when the stretch was cut (0: none applies). The take shows no pedal
-        there, only that they were still on their way."""
+        """From the speeds a cut-short driver accelerated through in the last `aim_window_s`
+        before their fastest (their fastest less that acceleration times the window) up to
+        `aim_margin_mps` under the level they were heading for at this target, on a clear
+        road: the acceleration they still had when the stretch was cut (0: none applies).
+        Beyond their fastest the take shows no pedal, only that they were on their way."""
         if self.aimed_speed_mps is None or not self.aim_accel_mps2:
             return 0.0
+        cfg = self.config
         level = min(self.aimed_speed_mps, float(self.own_level_mps(target_mps)))
-        on_the_way = self.max_speed_mps <= speed_mps < level - self.config.aim_margin_mps
+        start = self.max_speed_mps - self.aim_accel_mps2 * cfg.aim_window_s
+        on_the_way = start <= speed_mps < level - cfg.aim_margin_mps
         return self.aim_accel_mps2 if on_the_way and clear_mps >= level else 0.0
 
     def curve_speed_mps(self, curvature_per_m: np.ndarray, target_mps: float) -> np.ndarray:

@@ -33,9 +33,9 @@ car inside what its driver or the BDM would do:
   time; no driver showed it that, and the bound already says where a curve asks for less;
 - progress: far below the target on a clear road, the PB's pedal is at least the one its
   driver kept there (`DriverEnvelope.progress_floor`), unless the BDM brakes firmly or the
-  car corners past `max_ay_mps2`; and beyond the take's fastest speed, for a driver whose
-  fastest stretch was cut short while accelerating, the pedal for the acceleration they
-  still had, up to `aim_margin_mps` under the level they were heading for. It only ever
+  car corners past `max_ay_mps2`; and for a driver whose fastest stretch was cut short
+  while accelerating, from the speeds of its last seconds up to `aim_margin_mps` under the
+  level they were heading for, the pedal for the acceleration they still had. It only ever
   acts below the envelope's bounds, so it takes the car nowhere faster than the driver
   went or was going.
 Every step where a rule changed the PB's output counts as one intervention, and each rule's
@@ -202,9 +202,9 @@ class NeuralDriver:
 
     def progress_floor(self, obs: Observation) -> float:
         """The least pedal the driver kept in this state: far below the target on a clear road,
-        or beyond the take's fastest on the way to the level they were heading for, the pedal
-        for the acceleration they still had (drivers/envelope.py); 0 when neither applies or
-        the road ahead is unknown."""
+        or, on the way from a cut-short fastest stretch to the level they were heading for,
+        the pedal for the acceleration they still had (drivers/envelope.py); 0 when neither
+        applies or the road ahead is unknown."""
         env = self.envelope
         if env is None or self.track is None:
             return 0.0
