@@ -110,7 +110,7 @@ def main() -> None:
                 values = [drives[f"{spec}|{road}|{s}"].get(key) for s in seeds]
                 own = spread(values)
                 pb_errs: list[Any] = []
-                if run is not None:
+                if run is not None and values[0] is not None:
                     for seed in run.get("seeds", []):
                         pb = run["drives"].get(f"PB {spec} s{seed}|{road}")
                         if pb is not None:
