@@ -294,7 +294,7 @@ class DriverEnvelope:
         target = np.asarray(target_mps, float)
         ok = np.isfinite(v) & np.isfinite(target)
         if not ok.any():
-            return replace(self, aimed_speed_mps=None)
+            return replace(self, aimed_speed_mps=None, aim_accel_mps2=None)
         top = int(np.flatnonzero(ok)[np.argmax(v[ok])])
         level = float(self.own_level_mps(target[top]))
         window = int(round(cfg.aim_window_s * cfg.control_hz))
@@ -480,16 +480,22 @@ class DriverEnvelope:
         else:
             to_target = f"at most {over:.2f} m/s above a target"
         margin = f"+{self.config.speed_margin_frac:.0%}"
-        if self.aimed_speed_mps is not None and self.aimed_speed_mps > self.max_speed_mps:
+        aimed = self.aimed_speed_mps is not None and self.aimed_speed_mps > self.max_speed_mps
+        if aimed:
             why = (
                 f"the speed you were still accelerating toward when your fastest stretch "
                 f"ended, {self.aimed_speed_mps:.1f} m/s, {margin}; your fastest was "
-                f"{self.max_speed_mps:.1f} m/s, and on a clear road beyond it it keeps at "
-                f"least the {self.aim_accel_mps2 or 0.0:.2f} m/s^2 you were accelerating at"
+                f"{self.max_speed_mps:.1f} m/s"
             )
         else:
             why = f"your fastest in the take, {self.max_speed_mps:.1f} m/s, {margin}"
         text = f"It drives at most {self.top_speed_mps():.1f} m/s ({why}) and " + to_target
+        if aimed and self.aim_accel_mps2:
+            text += (
+                f"; on a clear road it goes on accelerating at least at the "
+                f"{self.aim_accel_mps2:.2f} m/s^2 you still had, up to "
+                f"{self.config.aim_margin_mps:g} m/s under that speed"
+            )
         if self.curve_ratio is not None:
             text += f"; in curves at most {self.curve_ratio:.0%} of the target, as you drove"
         if self.progress_pedal is not None and any(self.progress_pedal):

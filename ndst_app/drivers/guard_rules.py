@@ -15,7 +15,9 @@ GUARD_RULES: tuple[str, ...] = (
     "target_speed",  # above the target plus the driver's overshoot (or own level under it)
     "curve_speed",  # above the driver's speed for the curves ahead
     "launch",  # standing with a target > 0 where the BDM would move off
-    "progress",  # far below the target on a clear road: at least the driver's own pedal
+    # far below the target on a clear road: at least the driver's own pedal (or the
+    # acceleration a driver cut short on their way to their level still had)
+    "progress",
 )
 BIT = {name: 1 << i for i, name in enumerate(GUARD_RULES)}
 
