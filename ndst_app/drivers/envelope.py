@@ -293,19 +293,21 @@ class DriverEnvelope:
         runs = runs_of(runs, len(v), "runs")
         target = np.asarray(target_mps, float)
         ok = np.isfinite(v) & np.isfinite(target)
-        if not ok.any():
-            return replace(self, aimed_speed_mps=None, aim_accel_mps2=None)
-        top = int(np.flatnonzero(ok)[np.argmax(v[ok])])
-        level = float(self.own_level_mps(target[top]))
-        window = int(round(cfg.aim_window_s * cfg.control_hz))
-        first = top - min(window, int(rows_into_run(runs)[top]))
-        ax = np.asarray(ax_mps2, float)[first:top]
-        ax = ax[np.isfinite(ax)]
-        accel = float(np.mean(ax)) if ax.size else 0.0
-        cut_short = accel > cfg.own_offset_ax_mps2 and v[top] < level - cfg.aim_margin_mps
-        if not cut_short:
-            return replace(self, aimed_speed_mps=None, aim_accel_mps2=None)
-        return replace(self, aimed_speed_mps=level, aim_accel_mps2=accel)
+        cut_short, level, accel = False, 0.0, 0.0
+        if ok.any():
+            top = int(np.flatnonzero(ok)[np.argmax(v[ok])])
+            level = float(self.own_level_mps(target[top]))
+            window = int(round(cfg.aim_window_s * cfg.control_hz))
+            first = top - min(window, int(rows_into_run(runs)[top]))
+            ax = np.asarray(ax_mps2, float)[first:top]
+            ax = ax[np.isfinite(ax)]
+            accel = float(np.mean(ax)) if ax.size else 0.0
+            cut_short = accel > cfg.own_offset_ax_mps2 and v[top] < level - cfg.aim_margin_mps
+        return replace(
+            self,
+            aimed_speed_mps=level if cut_short else None,
+            aim_accel_mps2=accel if cut_short else None,
+        )
 
     # -- reading --------------------------------------------------------------------------------
     def far_below(
@@ -457,9 +459,7 @@ class DriverEnvelope:
             ay_max_mps2=_number(d.get("ay_max_mps2"), "ay_max_mps2"),
             decel_mps2=_number(d.get("decel_mps2"), "decel_mps2"),
             curve_ay_mps2=curve,
-            curve_ratio=None
-            if d.get("curve_ratio") is None
-            else _number(d.get("curve_ratio"), "curve_ratio"),
+            curve_ratio=_optional(d, "curve_ratio"),
             config=cfg,
             taught_target_mps=_pair(d.get("taught_target_mps"), "taught_target_mps"),
             taught_error_mps=_pair(d.get("taught_error_mps"), "taught_error_mps"),
@@ -480,8 +480,7 @@ class DriverEnvelope:
         else:
             to_target = f"at most {over:.2f} m/s above a target"
         margin = f"+{self.config.speed_margin_frac:.0%}"
-        aimed = self.aimed_speed_mps is not None and self.aimed_speed_mps > self.max_speed_mps
-        if aimed:
+        if self.aimed_speed_mps is not None:
             why = (
                 f"the speed you were still accelerating toward when your fastest stretch "
                 f"ended, {self.aimed_speed_mps:.1f} m/s, {margin}; your fastest was "
@@ -490,7 +489,7 @@ class DriverEnvelope:
         else:
             why = f"your fastest in the take, {self.max_speed_mps:.1f} m/s, {margin}"
         text = f"It drives at most {self.top_speed_mps():.1f} m/s ({why}) and " + to_target
-        if aimed and self.aim_accel_mps2:
+        if self.aimed_speed_mps is not None and self.aim_accel_mps2:
             text += (
                 f"; on a clear road it goes on accelerating at least at the "
                 f"{self.aim_accel_mps2:.2f} m/s^2 you still had, up to "
