@@ -206,6 +206,8 @@ def measured_envelope(
     # The level a cut-short fastest stretch was heading for raises the top speed, and so the
     # speeds the progress pedal counts as far below.
     envelope = envelope.with_aim(speed, target, ax, runs)
+    # The approach counts from the level it is headed for, so after both.
+    envelope = envelope.with_approach(speed, target, ax, clear, runs)
     return envelope.with_progress(
         speed,
         taught,

@@ -121,6 +121,18 @@ class EnvelopeConfig:
     aim_margin_mps: float = 1.0
     aim_window_s: float = 5.0  # ... and ax averaged over this long before it was above
     # `own_offset_ax_mps2`: the driver was still accelerating, not holding a speed they chose.
+    # The bottom of the driver's held band (`hold_low_mps`): this quantile of speed - target
+    # over the rows `own_offset_mps` counts. A keyboard driver holds a saw-tooth: they let the
+    # speed fall to here, then press again until their level.
+    hold_low_quantile: float = 0.05
+    # The driver's approach (`approach_accel_mps2`): below their held band, up to
+    # `progress_gap_mps` under their level, on a clear road under a steady target, this
+    # quantile of ax; under `own_offset_ax_mps2` it is no approach (the driver let it roll).
+    approach_quantile: float = 0.5
+    # An approach ends this far under the lower of the driver's level and their fastest: the
+    # target bound holds the throttle to the BDM's from `approach_band_mps` (0.5 m/s) under
+    # the level plus `target_margin_mps`, and the approach stops short of that.
+    approach_release_mps: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -153,6 +165,12 @@ class DriverEnvelope:
     aimed_speed_mps: float | None = None
     # With it: their mean acceleration over `aim_window_s` before that fastest row, m/s^2.
     aim_accel_mps2: float | None = None
+    # The bottom of the band they held a speed in, as speed - target (m/s, any sign), and
+    # their acceleration when below it on a clear road (m/s^2, > 0): an approach, which the
+    # guard carries on from below that band to their level (`approach_accel_mps2_at`). None:
+    # not measured (too few rows, the driver let it roll there, or an older card).
+    hold_low_mps: float | None = None
+    approach_accel_mps2: float | None = None
 
     # -- measuring ------------------------------------------------------------------------------
     @classmethod
@@ -309,7 +327,84 @@ class DriverEnvelope:
             aim_accel_mps2=accel if cut_short else None,
         )
 
+    def with_approach(
+        self,
+        speed_mps: np.ndarray,
+        target_mps: np.ndarray,
+        ax_mps2: np.ndarray,
+        clear_mps: np.ndarray,
+        runs: np.ndarray | None = None,
+    ) -> DriverEnvelope:
+        """This envelope with the driver's held band and approach measured from row-aligned
+        arrays (as `with_own_offset`, after it and `with_aim`: the band counts from their
+        own level): `hold_low_mps` over the rows where they held a speed, and
+        `approach_accel_mps2` over the rows on a clear road, under a steady target, between
+        `progress_gap_mps` under their level and the bottom of that band."""
+        cfg = self.config
+        hz = cfg.control_hz
+        v = np.asarray(speed_mps, float)
+        runs = runs_of(runs, len(v), "runs")
+        target = np.asarray(target_mps, float)
+        ax = np.asarray(ax_mps2, float)
+        clear = np.asarray(clear_mps, float)
+        steady = _steady(target, runs, int(round(cfg.overshoot_settle_s * hz)))
+        mean_ax = window_mean(ax, runs, int(round(cfg.own_offset_window_s * hz)) // 2)
+        with np.errstate(invalid="ignore"):
+            road = (
+                np.isfinite(v)
+                & (v >= 1.0)
+                & (target >= cfg.min_ratio_target_mps)
+                & steady
+                & (clear >= target)
+            )
+            held = road & (np.abs(mean_ax) <= cfg.own_offset_ax_mps2)
+        none = replace(self, hold_low_mps=None, approach_accel_mps2=None)
+        if np.count_nonzero(held) < cfg.own_offset_min_s * hz:
+            return none
+        low = float(np.quantile(v[held] - target[held], cfg.hold_low_quantile))
+        level = self.approach_level_mps(target)
+        with np.errstate(invalid="ignore"):
+            below = (
+                road & np.isfinite(ax) & (v >= level - cfg.progress_gap_mps) & (v < target + low)
+            )
+        if np.count_nonzero(below) < cfg.min_seconds_per_band * hz:
+            return replace(none, hold_low_mps=low)
+        accel = float(np.quantile(ax[below], cfg.approach_quantile))
+        if accel <= cfg.own_offset_ax_mps2:
+            return replace(none, hold_low_mps=low)
+        return replace(self, hold_low_mps=low, approach_accel_mps2=accel)
+
     # -- reading --------------------------------------------------------------------------------
+    def approach_level_mps(self, target_mps: Any) -> Any:
+        """Where an approach is headed: the lower of the driver's own level at the target and
+        the fastest they drove or were heading for."""
+        return np.minimum(
+            self.own_level_mps(target_mps), max(self.max_speed_mps, self.aimed_speed_mps or 0.0)
+        )
+
+    def below_hold_band(self, speed_mps: float, target_mps: float) -> bool:
+        """Under the band the driver held a speed in: where they would have pressed again."""
+        return self.hold_low_mps is not None and speed_mps < target_mps + self.hold_low_mps
+
+    def approach_done(self, speed_mps: float, target_mps: float) -> bool:
+        """At (or past) where the driver's approach ends: `approach_release_mps` under the
+        level it is headed for."""
+        level = float(self.approach_level_mps(target_mps))
+        return speed_mps >= level - self.config.approach_release_mps
+
+    def approach_accel_mps2_at(
+        self, speed_mps: float, target_mps: float, clear_mps: float
+    ) -> float:
+        """On an approach (the caller keeps that state: from `below_hold_band` until
+        `approach_done`), from `progress_gap_mps` under the driver's level until it ends, on
+        a clear road: the acceleration the driver had below their held band (0: none)."""
+        if not self.approach_accel_mps2 or self.hold_low_mps is None:
+            return 0.0
+        cfg = self.config
+        level = float(self.approach_level_mps(target_mps))
+        inside = level - cfg.progress_gap_mps <= speed_mps < level - cfg.approach_release_mps
+        return self.approach_accel_mps2 if inside and clear_mps >= level else 0.0
+
     def far_below(
         self, speed_mps: np.ndarray, target_mps: np.ndarray, clear_mps: np.ndarray
     ) -> np.ndarray:
@@ -467,6 +562,8 @@ class DriverEnvelope:
             own_offset_mps=_offset(d.get("own_offset_mps")),
             aimed_speed_mps=_optional(d, "aimed_speed_mps"),
             aim_accel_mps2=_optional(d, "aim_accel_mps2"),
+            hold_low_mps=_finite(d, "hold_low_mps"),
+            approach_accel_mps2=_optional(d, "approach_accel_mps2"),
         )
 
     def limits_text(self) -> str:
@@ -601,6 +698,15 @@ def _offset(v: Any) -> float | None:
 
 def _optional(d: dict[str, Any], name: str) -> float | None:
     return None if d.get(name) is None else _number(d.get(name), name)
+
+
+def _finite(d: dict[str, Any], name: str) -> float | None:
+    v = d.get(name)
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"envelope.{name} must be a finite number or null, got {v!r}")
+    return float(v)
 
 
 def _number(v: Any, name: str) -> float:

@@ -37,7 +37,11 @@ car inside what its driver or the BDM would do:
   while accelerating, from the speeds of its last seconds up to `aim_margin_mps` under the
   level they were heading for, the pedal for the acceleration they still had. It only ever
   acts below the envelope's bounds, so it takes the car nowhere faster than the driver
-  went or was going.
+  went or was going. And on an approach (from where the speed fell under the band the
+  driver held a speed in, until `approach_release_mps` under their level), from
+  `progress_gap_mps` under that level, the pedal for the acceleration the driver had there:
+  a PB that eases off early levels inside the last metres per second, short of where its
+  driver, pressing until their level, let go.
 Every step where a rule changed the PB's output counts as one intervention, and each rule's
 steps are counted by name (`GUARD_RULES`); the per-step `guard` value is the bit mask of the
 rules that acted (bit i = GUARD_RULES[i]).
@@ -178,6 +182,7 @@ class NeuralDriver:
         self.rule_counts = dict.fromkeys(GUARD_RULES, 0)
         self._stuck_s = 0.0
         self._still_s = 0.0
+        self._approaching = False
         self.last: dict[str, float] = {}
 
     def envelope_speed(self, obs: Observation) -> tuple[float, str]:
@@ -200,11 +205,32 @@ class NeuralDriver:
             )
         return min(bounds)
 
+    def follow_approach(self, obs: Observation) -> None:
+        """Keep the approach state: on from where the speed falls under the band the driver
+        held a speed in (where they would press again) until the speed reaches where their
+        approach ends, as a keyboard driver presses at the bottom of their saw-tooth and lets
+        go at its top (drivers/envelope.py)."""
+        env = self.envelope
+        if env is None:
+            return
+        v, target = obs.speed_mps, obs.target_speed_mps
+        if env.approach_done(v, target):
+            self._approaching = False
+        elif env.below_hold_band(v, target):
+            self._approaching = True
+
+    def _approach_accel(self, v: float, target: float, clear: float) -> float:
+        env = self.envelope
+        if env is None or not self._approaching:
+            return 0.0
+        return env.approach_accel_mps2_at(v, target, clear)
+
     def progress_floor(self, obs: Observation) -> float:
-        """The least pedal the driver kept in this state: far below the target on a clear road,
-        or, on the way from a cut-short fastest stretch to the level they were heading for,
-        the pedal for the acceleration they still had (drivers/envelope.py); 0 when neither
-        applies or the road ahead is unknown."""
+        """The least pedal the driver kept in this state: far below the target on a clear road;
+        on the way from a cut-short fastest stretch to the level they were heading for, the
+        pedal for the acceleration they still had; on an approach to their level, the pedal
+        for the acceleration they had there (drivers/envelope.py). 0 when none applies or the
+        road ahead is unknown."""
         env = self.envelope
         if env is None or self.track is None:
             return 0.0
@@ -212,11 +238,14 @@ class NeuralDriver:
         # The road-ahead scan only where a floor could bind: near the target (most steps)
         # the rule cannot act whatever the road holds.
         could = env.progress_floor(v, target, math.inf) > 0.0
-        if not could and env.progress_accel_mps2(v, target, math.inf) <= 0.0:
+        could = could or env.progress_accel_mps2(v, target, math.inf) > 0.0
+        if not could and self._approach_accel(v, target, math.inf) <= 0.0:
             return 0.0
         clear = env.clear_road_mps(self.track, obs.station_m, v, target)
         floor = env.progress_floor(v, target, clear)
-        accel = env.progress_accel_mps2(v, target, clear)
+        accel = max(
+            env.progress_accel_mps2(v, target, clear), self._approach_accel(v, target, clear)
+        )
         if accel > 0.0:
             floor = max(floor, throttle_brake_for_accel(self.vehicle, v, accel)[0])
         return floor
@@ -361,6 +390,7 @@ class NeuralDriver:
         pedal = self._launch_pedal(pb) if pb is not None else 0.0
         stuck = waiting and (pedal < g.launch_pedal or self._still_s >= g.launch_still_s)
         self._stuck_s = self._stuck_s + self.dt_s if stuck else 0.0
+        self.follow_approach(obs)
         if pb is not None and self.pb_weight > 0.0:
             safe_pb, mask = self.guarded(bdm, pb, obs, envelope_bound, self.progress_floor(obs))
             action = (1.0 - self.pb_weight) * bdm + self.pb_weight * safe_pb
