@@ -649,3 +649,93 @@ def test_beyond_a_cut_short_fastest_stretch_the_pb_keeps_its_drivers_acceleratio
     old.track = d.track
     assert old.act(at).throttle == pytest.approx(0.1)
     assert max(run(old)[-200:]) < 25.0
+
+
+def approach_take(ax_mps2: float = 0.5, ramps: int = 2) -> tuple[np.ndarray, ...]:
+    """`held_take(18.0)` (a saw-tooth of 17.4-18.6 under a steady 20 m/s target), then
+    `ramps` times back from 15 m/s to the bottom of that band at `ax_mps2`, as after a
+    slow lorry, each followed by 20 s of the saw-tooth again."""
+    speed, target, ax, clear = held_take(18.0)
+    parts = [(speed, target, ax)]
+    tooth = held_take(18.0)
+    for _ in range(ramps):
+        up = np.arange(15.0, 17.4, ax_mps2 * 0.05) if ax_mps2 > 0 else np.full(100, 15.0)
+        parts.append((up, np.full(len(up), 20.0), np.full(len(up), ax_mps2)))
+        parts.append(tuple(a[300:700] for a in tooth[:3]))
+    speed, target, ax = (np.concatenate(p) for p in zip(*parts, strict=True))
+    return speed, target, ax, np.full(len(speed), np.inf)
+
+
+def test_a_keyboard_drivers_held_band_and_approach_are_measured_where_they_held_and_pressed():
+    base = cruising_driver(top_mps=30.0)
+    speed, target, ax, clear = approach_take()
+    env = base.with_own_offset(speed, target, ax, clear).with_approach(speed, target, ax, clear)
+    # The band's bottom: the 5th percentile of speed - target where they held it, 17.4 - 20.
+    assert env.hold_low_mps == pytest.approx(-2.6, abs=0.05)
+    # Below it, from 3 m/s under their level (18.6): the acceleration they had there.
+    assert env.approach_accel_mps2 == pytest.approx(0.5)
+    assert env.below_hold_band(17.3, 20.0) and not env.below_hold_band(17.5, 20.0)
+    assert env.approach_done(18.6, 20.0) and not env.approach_done(18.5, 20.0)
+    assert env.approach_accel_mps2_at(16.0, 20.0, np.inf) == pytest.approx(0.5)
+    assert env.approach_accel_mps2_at(18.0, 20.0, np.inf) == pytest.approx(0.5)
+    assert env.approach_accel_mps2_at(15.5, 20.0, np.inf) == 0.0  # far below: the pedal floor's
+    assert env.approach_accel_mps2_at(18.62, 20.0, np.inf) == 0.0  # where the approach ends
+    assert env.approach_accel_mps2_at(16.0, 20.0, 17.0) == 0.0  # a curve ahead asks for less
+    # The level an approach heads for is never above the fastest they drove or aimed at.
+    slow_top = replace(env, max_speed_mps=17.0)
+    assert slow_top.approach_level_mps(20.0) == pytest.approx(17.0)
+    # Letting it roll back up is holding a speed, not an approach: the band reaches down to
+    # the roll and nothing is under it. Too short a take measures nothing.
+    roll = approach_take(0.05)
+    rolled = base.with_own_offset(*roll).with_approach(*roll)
+    assert rolled.hold_low_mps < -4.0 and rolled.approach_accel_mps2 is None
+    short = [a[:140] for a in (speed, target, ax, clear)]
+    assert env.with_approach(*short).hold_low_mps is None
+    assert env.with_approach(*short).approach_accel_mps2 is None
+    # The card keeps both; an old card has neither; a bad value is refused by name.
+    assert DriverEnvelope.from_dict(env.to_dict()) == env
+    old = env.to_dict()
+    del old["hold_low_mps"], old["approach_accel_mps2"]
+    assert DriverEnvelope.from_dict(old).approach_accel_mps2 is None
+    for name, bad in (("hold_low_mps", float("nan")), ("approach_accel_mps2", -0.5)):
+        with pytest.raises(ValueError, match=name):
+            DriverEnvelope.from_dict(env.to_dict() | {name: bad})
+    assert "approach" in env.describe() and "presses again" in env.limits_text()
+
+
+def test_a_pb_that_eases_off_early_is_carried_on_its_approach_to_where_its_driver_let_go():
+    """Step the car on straight-10km at a 20 m/s target from 15 m/s: the driver held a
+    saw-tooth of 17.4-18.6 and came back up below it at 0.5 m/s^2. A PB whose pedal levels
+    the car at 16.8 m/s is carried to the driver's level (the band's top, 18.6) and then left
+    to its own pedal until the speed falls under the band again, as the driver pressed."""
+    from ndst_app.config import VehicleConfig
+    from ndst_app.sim import vehicle
+
+    cfg = VehicleConfig()
+    speed, target, ax, clear = approach_take()
+    base = cruising_driver(top_mps=30.0).with_own_offset(speed, target, ax, clear)
+    env = base.with_approach(speed, target, ax, clear)
+    holds = vehicle.throttle_brake_for_accel(cfg, 16.8, 0.0)[0]
+    at = replace(OBS, target_speed_mps=20.0, station_m=100.0)
+
+    def run(
+        envelope: DriverEnvelope, start_mps: float, pedal: float = holds
+    ) -> tuple[list[float], int]:
+        d = make_driver([0.0, pedal, 0.0], [0.0, pedal, 0.0], envelope)
+        d.track = load_track("straight-10km")
+        state, speeds = vehicle.initial_state(0.0, 0.0, 0.0, start_mps), []
+        for i in range(int(90 / 0.05)):
+            obs = replace(at, frame=i, speed_mps=state.speed_mps, station_m=state.x_m)
+            state = vehicle.step(cfg, state, d.act(obs), 0.05)
+            speeds.append(state.speed_mps)
+        return speeds, d.rule_counts["progress"]
+
+    carried, acted = run(env, 15.0)
+    assert max(carried) > 18.5 and max(carried) < 18.6 + 0.25
+    assert min(carried[-600:]) > 17.2 and acted > 0  # pressed again under the band
+    # An older card (no approach measured): the PB levels where its pedal leaves it.
+    alone, none = run(base, 15.0)
+    assert max(alone) < 17.0 and none == 0
+    # Inside the band from the start, a PB holding its own speed there is left alone.
+    inside, untouched = run(env, 17.8, vehicle.throttle_brake_for_accel(cfg, 17.8, 0.0)[0])
+    assert untouched == 0 and min(inside) > 17.7

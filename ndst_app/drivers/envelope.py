@@ -129,10 +129,12 @@ class EnvelopeConfig:
     # `progress_gap_mps` under their level, on a clear road under a steady target, this
     # quantile of ax; under `own_offset_ax_mps2` it is no approach (the driver let it roll).
     approach_quantile: float = 0.5
-    # An approach ends this far under the lower of the driver's level and their fastest: the
-    # target bound holds the throttle to the BDM's from `approach_band_mps` (0.5 m/s) under
-    # the level plus `target_margin_mps`, and the approach stops short of that.
-    approach_release_mps: float = 0.3
+    # An approach ends this far under the lower of the driver's level and their fastest. The
+    # level is the top of the band they held, where a keyboard driver lets go; a PB let go
+    # 0.3 m/s under it levelled where its driver never did (docs/results.md). The floor acts
+    # inside the target bound's approach band (no throttle beyond the BDM's from 0.25 m/s
+    # under the level), but only up to the driver's own level, 0.75 m/s short of the cut.
+    approach_release_mps: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -592,6 +594,12 @@ class DriverEnvelope:
                 f"{self.aim_accel_mps2:.2f} m/s^2 you still had, up to "
                 f"{self.config.aim_margin_mps:g} m/s under that speed"
             )
+        if self.approach_accel_mps2 and self.hold_low_mps is not None:
+            text += (
+                f"; when its speed falls under the band you held yours in, it presses again "
+                f"at least at the {self.approach_accel_mps2:.2f} m/s^2 you had there, up to "
+                f"{self.config.approach_release_mps:g} m/s under your level"
+            )
         if self.curve_ratio is not None:
             text += f"; in curves at most {self.curve_ratio:.0%} of the target, as you drove"
         if self.progress_pedal is not None and any(self.progress_pedal):
@@ -612,6 +620,12 @@ class DriverEnvelope:
             + (
                 f"own level {self.own_offset_mps:+.1f} m/s against the target, "
                 if self.own_offset_mps is not None
+                else ""
+            )
+            + (
+                f"approach {self.approach_accel_mps2:.2f} m/s^2 from under "
+                f"{self.hold_low_mps:+.1f} m/s against the target, "
+                if self.approach_accel_mps2 and self.hold_low_mps is not None
                 else ""
             )
             + f"lateral {self.ay_max_mps2:.2f} m/s^2, accepted in curves by "
