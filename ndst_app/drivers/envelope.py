@@ -43,7 +43,12 @@ the take's fastest speed, for a driver whose fastest stretch was cut short, the 
 pedal, only that they were still on their way: from the speeds of their last seconds of
 acceleration up to `aim_margin_mps` under the level they were heading for, the bound from below
 is the acceleration they still had (`aim_accel_mps2`, `progress_accel_mps2`); the guard turns it
-into a pedal with the car's model.
+into a pedal with the car's model. And near their level: a keyboard driver holds a saw-tooth,
+letting the speed fall to the bottom of a band (`hold_low_mps`) and pressing again up to its
+top, their level. Coming back up from under that band on a clear road they accelerated at
+`approach_accel_mps2`; the guard carries a PB on such an approach, from `progress_gap_mps`
+under the level up to the level (`approach_accel_mps2_at`), where a PB that eased off early
+would level inside the last metres per second, short of where its driver let go.
 
 The envelope also keeps the range of targets the PB was taught (`taught_target_mps`) and of
 target - speed (`taught_error_mps`): while driving, the PB reads a target beyond them as the
