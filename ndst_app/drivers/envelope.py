@@ -134,11 +134,10 @@ class EnvelopeConfig:
     # `progress_gap_mps` under their level, on a clear road under a steady target, this
     # quantile of ax; under `own_offset_ax_mps2` it is no approach (the driver let it roll).
     approach_quantile: float = 0.5
-    # An approach ends this far under the lower of the driver's level and their fastest. The
-    # level is the top of the band they held, where a keyboard driver lets go; a PB let go
-    # 0.3 m/s under it levelled where its driver never did (docs/results.md). The floor acts
-    # inside the target bound's approach band (no throttle beyond the BDM's from 0.25 m/s
-    # under the level), but only up to the driver's own level, 0.75 m/s short of the cut.
+    # An approach ends this far under the lower of the driver's level and their fastest: the
+    # level is the top of the band they held, where a keyboard driver lets go. The floor so
+    # acts inside the target bound's approach band (no throttle beyond the BDM's from 0.25 m/s
+    # under the level), but never past a speed the driver held, 0.75 m/s short of the cut.
     approach_release_mps: float = 0.0
 
 
@@ -282,22 +281,9 @@ class DriverEnvelope:
         over rows where the target had been steady for `overshoot_settle_s`, nothing ahead
         asked for less than the target and the driver held their speed."""
         cfg = self.config
+        v, target = np.asarray(speed_mps, float), np.asarray(target_mps, float)
+        held = _held_rows(cfg, v, target, ax_mps2, clear_mps, runs)[1]
         hz = cfg.control_hz
-        v = np.asarray(speed_mps, float)
-        runs = runs_of(runs, len(v), "runs")
-        target = np.asarray(target_mps, float)
-        steady = _steady(target, runs, int(round(cfg.overshoot_settle_s * hz)))
-        ax = np.asarray(ax_mps2, float)
-        mean_ax = window_mean(ax, runs, int(round(cfg.own_offset_window_s * hz)) // 2)
-        with np.errstate(invalid="ignore"):
-            held = (
-                np.isfinite(v)
-                & (v >= 1.0)
-                & (target >= cfg.min_ratio_target_mps)
-                & steady
-                & (np.asarray(clear_mps, float) >= target)
-                & (np.abs(mean_ax) <= cfg.own_offset_ax_mps2)
-            )
         if np.count_nonzero(held) < cfg.own_offset_min_s * hz:
             return replace(self, own_offset_mps=None)
         level = float(np.quantile(v[held] - target[held], cfg.overshoot_quantile))
@@ -349,22 +335,9 @@ class DriverEnvelope:
         `progress_gap_mps` under their level and the bottom of that band."""
         cfg = self.config
         hz = cfg.control_hz
-        v = np.asarray(speed_mps, float)
-        runs = runs_of(runs, len(v), "runs")
-        target = np.asarray(target_mps, float)
+        v, target = np.asarray(speed_mps, float), np.asarray(target_mps, float)
         ax = np.asarray(ax_mps2, float)
-        clear = np.asarray(clear_mps, float)
-        steady = _steady(target, runs, int(round(cfg.overshoot_settle_s * hz)))
-        mean_ax = window_mean(ax, runs, int(round(cfg.own_offset_window_s * hz)) // 2)
-        with np.errstate(invalid="ignore"):
-            road = (
-                np.isfinite(v)
-                & (v >= 1.0)
-                & (target >= cfg.min_ratio_target_mps)
-                & steady
-                & (clear >= target)
-            )
-            held = road & (np.abs(mean_ax) <= cfg.own_offset_ax_mps2)
+        road, held = _held_rows(cfg, v, target, ax, clear_mps, runs)
         none = replace(self, hold_low_mps=None, approach_accel_mps2=None)
         if np.count_nonzero(held) < cfg.own_offset_min_s * hz:
             return none
@@ -603,7 +576,11 @@ class DriverEnvelope:
             text += (
                 f"; when its speed falls under the band you held yours in, it presses again "
                 f"at least at the {self.approach_accel_mps2:.2f} m/s^2 you had there, up to "
-                f"{self.config.approach_release_mps:g} m/s under your level"
+                + (
+                    f"{self.config.approach_release_mps:g} m/s under your level"
+                    if self.config.approach_release_mps
+                    else "your level"
+                )
             )
         if self.curve_ratio is not None:
             text += f"; in curves at most {self.curve_ratio:.0%} of the target, as you drove"
@@ -698,6 +675,35 @@ def _curve_ratio(
     if not per_curve:
         return None
     return float(np.quantile(per_curve, cfg.ratio_quantile))
+
+
+def _held_rows(
+    cfg: EnvelopeConfig,
+    speed_mps: np.ndarray,
+    target_mps: np.ndarray,
+    ax_mps2: np.ndarray,
+    clear_mps: np.ndarray,
+    runs: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rows on a clear road (nothing ahead asks for less than the target) under a target
+    steady for `overshoot_settle_s`, and among them those where the driver held their speed
+    (|ax| averaged over `own_offset_window_s` within `own_offset_ax_mps2`)."""
+    hz = cfg.control_hz
+    v, target = speed_mps, target_mps
+    runs = runs_of(runs, len(v), "runs")
+    steady = _steady(target, runs, int(round(cfg.overshoot_settle_s * hz)))
+    ax = np.asarray(ax_mps2, float)
+    mean_ax = window_mean(ax, runs, int(round(cfg.own_offset_window_s * hz)) // 2)
+    with np.errstate(invalid="ignore"):
+        road = (
+            np.isfinite(v)
+            & (v >= 1.0)
+            & (target >= cfg.min_ratio_target_mps)
+            & steady
+            & (np.asarray(clear_mps, float) >= target)
+        )
+        held = road & (np.abs(mean_ax) <= cfg.own_offset_ax_mps2)
+    return road, held
 
 
 def _steady(target: np.ndarray, runs: np.ndarray, window: int) -> np.ndarray:
