@@ -16,7 +16,8 @@ GUARD_RULES: tuple[str, ...] = (
     "curve_speed",  # above the driver's speed for the curves ahead
     "launch",  # standing with a target > 0 where the BDM would move off
     # far below the target on a clear road: at least the driver's own pedal (or the
-    # acceleration a driver cut short on their way to their level still had)
+    # acceleration a driver cut short on their way to their level still had, or the one a
+    # driver had on an approach from under their held band to their level)
     "progress",
 )
 BIT = {name: 1 << i for i, name in enumerate(GUARD_RULES)}
